@@ -1,0 +1,31 @@
+# One venv, installed by this file alone. torch is pinned (a CPU wheel of 2.13.0 is on disk).
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
+
+.PHONY: install demo test bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[train,sim,test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+## The main job on its embedded default.
+demo: $(STAMP)
+	$(BIN)/hit-edge demo
+
+## The whole test suite (what CI runs).
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+## Benchmarks (speed targets live here, never in tests).
+bench: $(STAMP)
+	$(BIN)/python -m pytest -q benchmarks --benchmark-enable --benchmark-columns=median,iqr,ops
+
+clean:
+	rm -rf $(VENV) .numba_cache .pytest_cache

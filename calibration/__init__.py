@@ -1,0 +1,1 @@
+"""calibration: featurizer constants, int8 calibration and accuracy/latency trade-off profiles."""

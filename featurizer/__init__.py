@@ -1,0 +1,1 @@
+"""featurizer: numba fixed-budget behavior-aware features (paper §4.2, App. D). numpy in, numpy out; no torch."""

@@ -1,0 +1,64 @@
+"""``hit-edge``: one entry point, one thin subcommand per job.
+
+Each subcommand lives in its own module, which exposes
+
+* ``add_arguments(parser: argparse.ArgumentParser) -> None``
+* ``run(args: argparse.Namespace) -> int`` (the exit code)
+
+Modules are imported only when their subcommand is chosen, so ``hit-edge run``
+never imports torch and a missing optional extra fails only for the command
+that needs it.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from hit.errors import HitEdgeError
+
+# name -> (module, one-line help). Later issues add rows here.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("hit.sim.cli", "generate SUMO highway scenes with heterogeneous, labelled drivers"),
+    "data": ("hit.data.cli", "inspect datasets: `hit-edge data stats PATH...`"),
+    "demo": ("hit.demo", "the main job on its embedded default (see README)"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    lines = [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    return argparse.ArgumentParser(
+        prog="hit-edge",
+        description="hit-edge: quantized edge runtime for HiT (S) trajectory prediction.",
+        epilog="commands:\n" + "\n".join(lines) + "\n\n`hit-edge COMMAND --help` explains each.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        usage="hit-edge COMMAND [options]",
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = _top_parser()
+    if not argv or argv[0] in ("-h", "--help"):
+        top.print_help()
+        return 0 if argv else 2
+    name = argv[0]
+    if name not in COMMANDS:
+        top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
+    module_name, help_ = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(
+        prog=f"hit-edge {name}", description=(module.__doc__ or help_).strip(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except HitEdgeError as exc:
+        print(f"hit-edge {name}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""hit.data: loaders (source formats -> hit.schema.Tracks), paper-protocol windows, dataset stats. numpy only."""

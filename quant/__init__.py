@@ -1,0 +1,1 @@
+"""quant: structured pruning, ONNX export and int8 quantization."""

@@ -1,0 +1,1 @@
+"""transports: Zenoh, CAN (python-can + cantools) and file replay sources/sinks. No model code."""
