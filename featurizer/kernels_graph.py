@@ -1,0 +1,294 @@
+"""njit kernels: one history step of one target's node set -> polar features and the three
+centralities of §4.2.2 (dynamic degree, dynamic closeness, eigenvector).
+
+Only numba functions live here; they read the flat parameter vector of ``featurizer.config``
+(indices ``P_*``) and write into caller-provided arrays (no allocation, fixed budget).
+
+Choices where the paper is ambiguous (reasons in docs/featurizer.md):
+
+* Frame: polar coordinates of every node are taken relative to the TARGET's position AT THAT
+  STEP (translation only, road axes kept): ρ = |p_i - p_0|, θ = atan2(x_i - x_0, y_i - y_0),
+  i.e. 0 straight ahead along the road, positive to the right. Per-step origin makes ρ the
+  inter-vehicle distance at that time and lets the streaming path compute a step once and keep
+  it (a t0 origin would change every past value each frame). θ differences are wrapped to [0, π].
+* Speed v = |(vx, vy)|; scalar acceleration a = (v·a) / max(|v|, v_eps) (signed tangential,
+  continuous). The closeness distance d̄ uses the vectors ‖v_i - v_j‖, ‖a_i - a_j‖ as eq. 12 writes.
+* DGG edge (eq. 8): centre-to-centre Euclidean distance ≤ r (no vehicle extents in the input).
+* Ā is the kernel weight ON DGG EDGES ONLY (ā_ij A_ij), so L̄ = D̄ - Ā is a proper Laplacian
+  (the paper's D̄ sums over N_i only) and I + εL̄ is symmetric positive definite (Cholesky).
+* Dynamic degree: the paper's J_i = x_i + ε Σ_j ā_ij (x_i - x_j) equals ((I + εL̄) x)_i = d_i
+  identically -- it collapses to the classical degree. We output J(D) = x(ε) = (I + εL̄)^-1 d
+  (the paper's "degree centrality considering indirect interaction"); ``degree_literal`` computes
+  the literal formula so the tests can show the identity.
+* Closeness (eq. 12): |N_i| / Σ_{j∈N_i} w̄_ij d̄_ij; 0 for isolated nodes; denominator floored.
+* Eigenvector (eq. 13 as printed sums distances; we use what its text describes): the Perron
+  vector of Ā (DGG-restricted weights) by power iteration on Ā + I, per connected component,
+  each component's vector scaled to Euclidean norm sqrt(|c| / n_present) (a connected graph
+  gives the usual unit-norm vector, as networkx). Isolated nodes get 0. Start: the previous
+  step's value (warm start; positive), else 1. Stop when max |x_k+1 - x_k| < tol (the kept
+  vector is x_k, so an unchanged graph reproduces the previous value exactly) or after the
+  iteration budget; the caller counts non-converged solves.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from featurizer.config import (P_CLOSE_EPS, P_EIG_ITERS, P_EIG_TOL, P_EPS, P_ETA, P_GAM, P_R,
+                               P_SIG, P_VEPS)
+
+
+@njit(cache=True)
+def polar_step(state, present, p, polar):
+    """Polar features of one step. state (N, 6) float64 [x, y, vx, vy, ax, ay] (m, m/s, m/s²);
+    present (N,) bool; writes polar (N, 4) float64 [ρ m, θ rad, v m/s, a m/s²]; zero where absent
+    or when the target (node 0) is absent."""
+    n_nodes = state.shape[0]
+    for i in range(n_nodes):
+        for k in range(4):
+            polar[i, k] = 0.0
+    if not present[0]:
+        return
+    veps = p[P_VEPS]
+    x0 = state[0, 0]
+    y0 = state[0, 1]
+    for i in range(n_nodes):
+        if not present[i]:
+            continue
+        rx = state[i, 0] - x0
+        ry = state[i, 1] - y0
+        vx = state[i, 2]
+        vy = state[i, 3]
+        sp = math.sqrt(vx * vx + vy * vy)
+        polar[i, 0] = math.sqrt(rx * rx + ry * ry)
+        polar[i, 1] = math.atan2(rx, ry) if i != 0 else 0.0
+        polar[i, 2] = sp
+        polar[i, 3] = (vx * state[i, 4] + vy * state[i, 5]) / max(sp, veps)
+
+
+@njit(cache=True)
+def wrapped_angle_diff(a, b):
+    """|a - b| wrapped to [0, π] (radians)."""
+    d = abs(a - b) % (2.0 * math.pi)
+    if d > math.pi:
+        d = 2.0 * math.pi - d
+    return d
+
+
+@njit(cache=True)
+def pair_terms(state, polar, i, j, p):
+    """For nodes i, j: (dist m, ā kernel weight, w̄ closeness weight, d̄ closeness distance)."""
+    dx = state[i, 0] - state[j, 0]
+    dy = state[i, 1] - state[j, 1]
+    dist = math.sqrt(dx * dx + dy * dy)
+    drho = polar[i, 0] - polar[j, 0]
+    dth = wrapped_angle_diff(polar[i, 1], polar[j, 1])
+    dv = polar[i, 2] - polar[j, 2]
+    da = polar[i, 3] - polar[j, 3]
+    s0 = p[P_SIG]
+    s1 = p[P_SIG + 1]
+    s2 = p[P_SIG + 2]
+    s3 = p[P_SIG + 3]
+    abar = math.exp(-(drho * drho / (2.0 * s0 * s0) + dth * dth / (2.0 * s1 * s1)
+                      + dv * dv / (2.0 * s2 * s2) + da * da / (2.0 * s3 * s3)))
+    wbar = math.exp(-(p[P_GAM] * abs(drho) + p[P_GAM + 1] * dth + p[P_GAM + 2] * abs(dv)
+                      + p[P_GAM + 3] * abs(da)))
+    dvx = state[i, 2] - state[j, 2]
+    dvy = state[i, 3] - state[j, 3]
+    dax = state[i, 4] - state[j, 4]
+    day = state[i, 5] - state[j, 5]
+    dbar = math.sqrt(p[P_ETA] * drho * drho + p[P_ETA + 1] * dth * dth
+                     + p[P_ETA + 2] * (dvx * dvx + dvy * dvy) + p[P_ETA + 3] * (dax * dax + day * day))
+    return dist, abar, wbar, dbar
+
+
+@njit(cache=True)
+def cholesky_solve(m, b, n, x):
+    """Solve m[:n, :n] x = b[:n] for symmetric positive definite m (overwritten by its Cholesky
+    factor, lower triangle). x (>= n,) float64 receives the solution."""
+    for j in range(n):
+        s = m[j, j]
+        for k in range(j):
+            s -= m[j, k] * m[j, k]
+        d = math.sqrt(s)
+        m[j, j] = d
+        for i in range(j + 1, n):
+            s = m[i, j]
+            for k in range(j):
+                s -= m[i, k] * m[j, k]
+            m[i, j] = s / d
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= m[i, k] * x[k]
+        x[i] = s / m[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= m[k, i] * x[k]
+        x[i] = s / m[i, i]
+
+
+@njit(cache=True)
+def components(ab, n, comp, stack):
+    """Connected components of the weighted adjacency ab[:n, :n] (edge if > 0).
+    comp[:n] <- component label 0..nc-1 (labels in order of the smallest member); returns nc."""
+    for a in range(n):
+        comp[a] = -1
+    nc = 0
+    for a in range(n):
+        if comp[a] >= 0:
+            continue
+        comp[a] = nc
+        top = 0
+        stack[top] = a
+        top += 1
+        while top > 0:
+            top -= 1
+            u = stack[top]
+            for v in range(n):
+                if ab[u, v] > 0.0 and comp[v] < 0:
+                    comp[v] = nc
+                    stack[top] = v
+                    top += 1
+        nc += 1
+    return nc
+
+
+@njit(cache=True)
+def perron_power(ab, n, comp, nc, x, y, csize, cnorm, tol, max_iter):
+    """Per-component Perron vector of ab[:n, :n] by power iteration on ab + I.
+
+    x[:n] holds a positive start and receives the result; each component scaled to Euclidean
+    norm sqrt(|c| / n); components of size 1 set to 0. Returns (iterations, converged)."""
+    for c in range(nc):
+        csize[c] = 0.0
+    for a in range(n):
+        csize[comp[a]] += 1.0
+    # normalise the start
+    for c in range(nc):
+        cnorm[c] = 0.0
+    for a in range(n):
+        cnorm[comp[a]] += x[a] * x[a]
+    for a in range(n):
+        c = comp[a]
+        x[a] = x[a] * math.sqrt(csize[c] / n) / math.sqrt(cnorm[c]) if csize[c] > 1.0 else 0.0
+    it = 0
+    converged = False
+    while it < max_iter:
+        for a in range(n):
+            s = x[a]
+            for b in range(n):
+                s += ab[a, b] * x[b]
+            y[a] = s
+        for c in range(nc):
+            cnorm[c] = 0.0
+        for a in range(n):
+            cnorm[comp[a]] += y[a] * y[a]
+        delta = 0.0
+        for a in range(n):
+            c = comp[a]
+            if csize[c] > 1.0:
+                y[a] = y[a] * math.sqrt(csize[c] / n) / math.sqrt(cnorm[c])
+            else:
+                y[a] = 0.0
+            dd = abs(y[a] - x[a])
+            if dd > delta:
+                delta = dd
+        it += 1
+        if delta < tol:
+            converged = True
+            break
+        for a in range(n):
+            x[a] = y[a]
+    return it, converged
+
+
+@njit(cache=True)
+def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, stack):
+    """Polar features and centralities of one step of one target's node set.
+
+    state (N, 6) float64 road frame (any origin); present (N,) bool, node 0 = target;
+    p (N_PARAMS,) float64; warm (N,) float64 eigenvector start (previous step's J(E), <= 0 = none).
+    Writes polar (N, 4) float64 and cent (N, 3) float64 = [J(D), J(C), J(E)], zero for absent
+    nodes and for every node when the target is absent.
+    Scratch: idx (N,) int64, ab, mc (N, N) float64, vec (6N,) float64, comp, stack (N,) int64.
+    Returns (eigen iterations, eigen converged) -- (0, True) when there is nothing to solve.
+    """
+    n_nodes = state.shape[0]
+    polar_step(state, present, p, polar)
+    for i in range(n_nodes):
+        cent[i, 0] = 0.0
+        cent[i, 1] = 0.0
+        cent[i, 2] = 0.0
+    if not present[0]:
+        return 0, True
+    n = 0
+    for i in range(n_nodes):
+        if present[i]:
+            idx[n] = i
+            n += 1
+    deg = vec[0:n_nodes]
+    cden = vec[n_nodes:2 * n_nodes]
+    x = vec[2 * n_nodes:3 * n_nodes]
+    y = vec[3 * n_nodes:4 * n_nodes]
+    csize = vec[4 * n_nodes:5 * n_nodes]
+    cnorm = vec[5 * n_nodes:6 * n_nodes]
+    r = p[P_R]
+    for a in range(n):
+        deg[a] = 0.0
+        cden[a] = 0.0
+        for b in range(n):
+            ab[a, b] = 0.0
+    n_edges = 0
+    for a in range(n):
+        i = idx[a]
+        for b in range(a + 1, n):
+            j = idx[b]
+            dist, abar, wbar, dbar = pair_terms(state, polar, i, j, p)
+            if dist <= r:
+                n_edges += 1
+                ab[a, b] = abar
+                ab[b, a] = abar
+                deg[a] += 1.0
+                deg[b] += 1.0
+                cden[a] += wbar * dbar
+                cden[b] += wbar * dbar
+    # dynamic degree: (I + ε L̄) x = d
+    eps = p[P_EPS]
+    for a in range(n):
+        s = 0.0
+        for b in range(n):
+            s += ab[a, b]
+            mc[a, b] = -eps * ab[a, b]
+        mc[a, a] = 1.0 + eps * s
+    cholesky_solve(mc, deg, n, x)
+    ceps = p[P_CLOSE_EPS]
+    for a in range(n):
+        i = idx[a]
+        cent[i, 0] = x[a]
+        cent[i, 1] = deg[a] / max(cden[a], ceps) if deg[a] > 0.0 else 0.0
+    if n_edges == 0:
+        return 0, True
+    # eigenvector centrality
+    nc = components(ab, n, comp, stack)
+    for a in range(n):
+        w = warm[idx[a]]
+        x[a] = w if w > 0.0 else 1.0
+    it, conv = perron_power(ab, n, comp, nc, x, y, csize, cnorm, p[P_EIG_TOL], int(p[P_EIG_ITERS]))
+    for a in range(n):
+        cent[idx[a], 2] = x[a]
+    return it, conv
+
+
+@njit(cache=True)
+def degree_literal(x, ab, n, eps, out):
+    """The paper's literal J_i = x_i + ε Σ_j ā_ij (x_i - x_j) for the compact system ab[:n, :n]
+    (equals the classical degree when x solves (I + εL̄) x = d; kept to show that)."""
+    for a in range(n):
+        s = 0.0
+        for b in range(n):
+            s += ab[a, b] * (x[a] - x[b])
+        out[a] = x[a] + eps * s

@@ -1,0 +1,276 @@
+"""Strict, fast CSV reading for the loaders: numbers in, clear errors out.
+
+What is *fatal* (``DataFormatError`` naming file, 1-based line, column, reason) and
+what is *content* (the row is kept here as NaN and the loader skips and counts it):
+
+fatal (the file is not what it claims to be)
+    * not UTF-8 text, NUL bytes;
+    * an empty file, or a header that lacks a required column;
+    * a row whose field count differs from the header's (a truncated last line
+      is this case: ``row has 7 fields, header has 12 (file truncated?)``);
+    * a cell that is not a number where a number is expected (``expected a number,
+      got 'abc'``), or not an integer where an integer is expected.
+
+content (returned as NaN; the loader decides and counts)
+    * an empty cell, ``nan`` / ``NaN``, ``inf``: the loader skips rows with such a
+      value in a required column as "missing or NaN value in column 'X'".
+
+Blank lines are ignored and counted by the loader as "blank line".
+
+Fields are split on ``,`` without quoting: none of the supported formats (NGSIM,
+highD) quotes fields, and a stray quote then shows up as a bad number on its own
+line instead of silently swallowing the following lines. A ``\\r\\n`` line end is
+accepted. A cut that happens to fall exactly inside the last field of the last line
+(the row still has all its fields) cannot be told from a short number; such a file
+is read, with ``last_line_unterminated`` set so the loader can note it.
+
+The file is read in chunks of lines (bounded memory for multi-GB NGSIM files), with
+a tqdm bar over bytes for large files.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from itertools import islice
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from hit.errors import DataFormatError
+
+CHUNK_LINES = 200_000
+PROGRESS_MIN_BYTES = 64 * 2**20
+
+
+@dataclass
+class CsvTable:
+    """Columns read from one CSV file.
+
+    ``cols`` maps each requested column name (as the caller spelled it) to a 1-D
+    array over the data rows: float64 for numeric columns (NaN where the cell was
+    empty or NaN), ``str`` arrays for text columns. ``line`` holds the 1-based file
+    line number of each row (int64). Optional columns absent from the header are
+    missing from ``cols``.
+    """
+
+    path: Path
+    header: list[str]
+    line: np.ndarray
+    cols: dict[str, np.ndarray]
+    blank_lines: int = 0
+    first_blank_line: int | None = None
+    last_line_unterminated: bool = False
+    rows: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.rows = int(self.line.shape[0])
+
+    def __len__(self) -> int:
+        return self.rows
+
+    def has(self, name: str) -> bool:
+        return name in self.cols
+
+
+def read_header(path) -> list[str]:
+    """The first line of ``path`` split on commas (stripped, BOM removed); [] if empty."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            first = f.readline(1 << 20)
+    except OSError as exc:
+        raise DataFormatError(path, f"cannot open ({exc.strerror or exc})") from exc
+    try:
+        text = first.decode("utf-8")
+    except UnicodeDecodeError:
+        return []
+    text = text.lstrip("\ufeff").rstrip("\r\n")
+    return [h.strip() for h in text.split(",")] if text.strip() else []
+
+
+def read_csv(
+    path,
+    numeric: Sequence[str] = (),
+    integer: Sequence[str] = (),
+    text: Sequence[str] = (),
+    optional: Sequence[str] = (),
+    progress: bool | None = None,
+) -> CsvTable:
+    """Read the named columns of a headed CSV file.
+
+    ``numeric`` columns become float64, ``integer`` columns float64 holding whole
+    numbers (checked; NaN allowed), ``text`` columns str. Header names are matched
+    case-insensitively after stripping spaces. Names listed in ``optional`` may be
+    missing from the header. ``progress=None`` shows a bar for files over 64 MiB.
+    Raises ``DataFormatError`` for the fatal problems listed in the module docstring.
+    """
+    path = Path(path)
+    kinds = {**{n: "float" for n in numeric}, **{n: "int" for n in integer}, **{n: "str" for n in text}}
+    try:
+        size = os.path.getsize(path)
+        f = open(path, "rb")
+    except OSError as exc:
+        raise DataFormatError(path, f"cannot open ({exc.strerror or exc})") from exc
+    with f:
+        head_raw = f.readline()
+        if not head_raw.strip():
+            raise DataFormatError(path, "empty file, expected a header line", line=1)
+        head = _decode(path, head_raw, 1).lstrip("\ufeff").rstrip("\r\n")
+        header = [h.strip() for h in head.split(",")]
+        lookup = {h.lower(): i for i, h in enumerate(header)}
+        index: dict[str, int] = {}
+        missing = []
+        for name in kinds:
+            i = lookup.get(name.lower())
+            if i is None:
+                if name not in optional:
+                    missing.append(name)
+            else:
+                index[name] = i
+        if missing:
+            raise DataFormatError(path, f"header lacks column(s) {missing}; header is {header}", line=1)
+        n_fields = len(header)
+
+        parts: dict[str, list[np.ndarray]] = {n: [] for n in index}
+        lines_parts: list[np.ndarray] = []
+        blank = 0
+        first_blank = None
+        unterminated = False
+        line_no = 2  # file line of the next raw line
+        show = (size >= PROGRESS_MIN_BYTES) if progress is None else progress
+        with tqdm(total=size, unit="B", unit_scale=True, desc=f"read {path.name}", disable=not show, leave=False) as bar:
+            bar.update(len(head_raw))
+            while True:
+                raw = list(islice(f, CHUNK_LINES))
+                if not raw:
+                    break
+                bar.update(sum(map(len, raw)))
+                if not raw[-1].endswith(b"\n"):
+                    unterminated = True
+                chunk_text = _decode_chunk(path, raw, line_no)
+                lines = chunk_text.replace("\r\n", "\n").split("\n")
+                if chunk_text.endswith("\n"):
+                    lines.pop()  # the empty string after the final line end
+                if "\x00" in chunk_text:
+                    i = next(k for k, s in enumerate(lines) if "\x00" in s)
+                    raise DataFormatError(path, "NUL byte in text (binary garbage?)", line=line_no + i)
+                rows = [s.split(",") for s in lines]
+                nf = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
+                line_nums = np.arange(line_no, line_no + len(rows), dtype=np.int64)
+                bad = np.nonzero(nf != n_fields)[0]
+                if bad.size:
+                    is_blank = np.array([nf[i] == 1 and not rows[i][0].strip() for i in bad], dtype=bool)
+                    if is_blank.any():
+                        blank += int(is_blank.sum())
+                        if first_blank is None:
+                            first_blank = int(line_nums[bad[is_blank][0]])
+                    bad_rows = bad[~is_blank]
+                    if bad_rows.size:
+                        first_bad = int(bad_rows[0])
+                        # report the earliest problem: check the numbers of the rows before it first
+                        good_before = [k for k in range(first_bad) if nf[k] == n_fields]
+                        _convert_all(path, [rows[k] for k in good_before], line_nums[good_before], index, kinds)
+                        last = (line_no + len(rows) - 1 == line_nums[first_bad]) and unterminated
+                        hint = " (file truncated?)" if last else ""
+                        raise DataFormatError(
+                            path, f"row has {nf[first_bad]} fields, header has {n_fields}{hint}",
+                            line=int(line_nums[first_bad]),
+                        )
+                    keep = np.ones(len(rows), dtype=bool)
+                    keep[bad] = False
+                    rows = [r for r, k in zip(rows, keep) if k]
+                    line_nums = line_nums[keep]
+                converted = _convert_all(path, rows, line_nums, index, kinds)
+                for name, arr in converted.items():
+                    parts[name].append(arr)
+                lines_parts.append(line_nums)
+                line_no += len(lines)
+    cols = {}
+    for name in index:
+        if parts[name]:
+            cols[name] = np.concatenate(parts[name])
+        else:
+            cols[name] = np.zeros(0, dtype=np.str_ if kinds[name] == "str" else np.float64)
+    line_arr = np.concatenate(lines_parts) if lines_parts else np.zeros(0, np.int64)
+    return CsvTable(path=path, header=header, line=line_arr, cols=cols, blank_lines=blank,
+                    first_blank_line=first_blank, last_line_unterminated=unterminated)
+
+
+def _decode(path: Path, raw: bytes, line: int) -> str:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(path, f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start} in the line)",
+                              line=line) from exc
+
+
+def _decode_chunk(path: Path, raw: list[bytes], first_line: int) -> str:
+    blob = b"".join(raw)
+    try:
+        return blob.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = first_line + blob.count(b"\n", 0, exc.start)
+        start = blob.rfind(b"\n", 0, exc.start) + 1
+        raise DataFormatError(
+            path, f"not UTF-8 text (byte 0x{blob[exc.start]:02x} at offset {exc.start - start} in the line)",
+            line=line,
+        ) from exc
+
+
+def _convert_all(path, rows, line_nums, index, kinds) -> dict[str, np.ndarray]:
+    """Convert the wanted columns of ``rows``; on any bad cell raise for the earliest one."""
+    out = {}
+    failures = []
+    for name, j in index.items():
+        cells = [r[j] for r in rows]
+        try:
+            out[name] = _convert(cells, kinds[name])
+        except _BadCell as bad:
+            failures.append((bad.row, name, bad.reason))
+    if failures:
+        row, name, reason = min(failures, key=lambda f: f[0])
+        raise DataFormatError(path, reason, line=int(line_nums[row]), column=name)
+    return out
+
+
+class _BadCell(Exception):
+    def __init__(self, row: int, reason: str):
+        super().__init__(reason)
+        self.row = row
+        self.reason = reason
+
+
+def _convert(cells: list[str], kind: str) -> np.ndarray:
+    if kind == "str":
+        return np.array([c.strip() for c in cells], dtype=np.str_) if cells else np.zeros(0, np.str_)
+    try:
+        arr = np.array(cells, dtype=np.float64)
+    except ValueError:
+        arr = _convert_slow(cells)
+    if kind == "int":
+        finite = np.isfinite(arr)
+        frac = np.zeros(arr.shape, dtype=bool)
+        frac[finite] = arr[finite] != np.floor(arr[finite])
+        if frac.any():
+            i = int(np.argmax(frac))
+            raise _BadCell(i, f"expected an integer, got {cells[i].strip()!r}")
+    return arr
+
+
+def _convert_slow(cells: list[str]) -> np.ndarray:
+    """Cell by cell: empty -> NaN, otherwise float(); raise _BadCell at the first bad cell."""
+    out = np.empty(len(cells), dtype=np.float64)
+    for i, c in enumerate(cells):
+        s = c.strip()
+        if not s:
+            out[i] = np.nan
+            continue
+        try:
+            out[i] = float(s)
+        except ValueError:
+            raise _BadCell(i, f"expected a number, got {c!r}") from None
+        if "_" in s:  # float() accepts '1_000'; a CSV number never has it
+            raise _BadCell(i, f"expected a number, got {c!r}")
+    return out

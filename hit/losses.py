@@ -1,0 +1,141 @@
+"""Training losses of HiT (S) (paper §5.1 "Loss Function", Appendix F).
+
+* ``bivariate_nll``: the exact negative log-density of a bivariate Gaussian per
+  future step (paper eq. ``nll``)::
+
+      NLL = log(2π) + log σx + log σy + ½·log(1−ρ²)
+            + [dx²/σx² + dy²/σy² − 2ρ·dx·dy/(σx·σy)] / (2(1−ρ²))
+
+  with dx = x − μx, dy = y − μy. The CS-LSTM reference code (``maskedNLL``) uses
+  ½·σ² style terms and drops the factor 2 on the ρ term; that is *not* a
+  log-density and is not inherited here (tested against ``scipy.stats``).
+* ``mse``: squared displacement, m² (the paper's trajectory loss L_tra).
+* Kendall et al. homoscedastic uncertainty weighting of the two (App. F)::
+
+      L = ½·exp(−s_nll)·L'_nll + ½·exp(−s_mse)·L_mse + ½·(s_nll + s_mse),   s = log σ²
+
+  where L'_nll = NLL − NLL_min ≥ 0. Shifting by the analytic lower bound NLL_min
+  (σ = σ_min, |ρ| = ρ_max, zero error) does not change the model's gradients but
+  keeps the weighted term non-negative: Kendall's form is unbounded below for a
+  negative loss (s → −∞), which a Gaussian NLL easily becomes. ``s`` is also
+  clamped to [−``s_clamp``, ``s_clamp``].
+* plus the maneuver cross-entropy (lateral + longitudinal, ``ce_weight``), as CS-LSTM
+  adds it; it is not part of the paper's two-task weighting.
+
+Trajectory terms use the decoder output of the ground-truth maneuver mode during
+training (P(Y | M, X), App. A, as CS-LSTM trains); evaluation picks the mode from
+predicted probabilities only (``hit.model.most_likely``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as Fn
+
+from hit.errors import ConfigError
+from hit.model import N_LON, HiTOutput
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def bivariate_nll(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """−log N(target | μ, Σ) per point.
+
+    params: (..., 5) μx, μy, σx (>0), σy (>0), ρ (|ρ|<1); target: (..., 2), same unit
+    as μ. Returns (...) in nats (per point, for the unit of the inputs).
+    """
+    mux, muy, sx, sy, rho = params.unbind(-1)
+    zx = (target[..., 0] - mux) / sx
+    zy = (target[..., 1] - muy) / sy
+    one_m_r2 = 1.0 - rho * rho
+    quad = zx * zx + zy * zy - 2.0 * rho * zx * zy
+    return LOG_2PI + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m_r2) + quad / (2.0 * one_m_r2)
+
+
+def nll_lower_bound(sigma_min: float, rho_max: float) -> float:
+    """Smallest possible ``bivariate_nll`` when σ ≥ sigma_min and |ρ| ≤ rho_max."""
+    return LOG_2PI + 2.0 * math.log(sigma_min) + 0.5 * math.log(1.0 - rho_max * rho_max)
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``values`` over entries where ``mask`` (same shape, bool) is True (all if None)."""
+    if mask is None:
+        return values.mean()
+    m = mask.to(values.dtype)
+    return (values * m).sum() / m.sum().clamp_min(1.0)
+
+
+def select_mode(out: HiTOutput, lat: torch.Tensor, lon: torch.Tensor) -> torch.Tensor:
+    """Trajectory (B, F, 5) of the ground-truth mode 3·lat + lon (mode 0 for 1-mode models)."""
+    B, M = out.traj.shape[:2]
+    if M == 1:
+        return out.traj[:, 0]
+    mode = lat.long() * N_LON + lon.long()
+    return out.traj[torch.arange(B, device=mode.device), mode]
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the loss terms. ``nll_floor``: see ``nll_lower_bound``."""
+
+    uncertainty_weighting: bool = True  # Kendall et al.; False = NLL + MSE with weight 1 each
+    nll_floor: float = nll_lower_bound(0.01, 0.99)  # matches HiTConfig defaults (σ_min 0.01 m, ρ_max 0.99)
+    ce_weight: float = 1.0
+    s_clamp: float = 10.0
+
+    def __post_init__(self):
+        if self.ce_weight < 0 or self.s_clamp <= 0:
+            raise ConfigError(f"LossConfig: ce_weight must be >= 0 and s_clamp > 0, got {self}")
+
+
+class LossTerms(NamedTuple):
+    """All scalars (0-dim tensors). ``total`` is what is minimised."""
+
+    total: torch.Tensor
+    nll: torch.Tensor  # mean bivariate NLL of the ground-truth mode, nats per point
+    mse: torch.Tensor  # mean squared displacement of the ground-truth mode's μ, m²
+    ce: torch.Tensor  # lateral + longitudinal cross-entropy (0 for models without maneuvers)
+    s_nll: torch.Tensor
+    s_mse: torch.Tensor
+
+
+class HiTLoss(nn.Module):
+    """L_overall of App. F plus maneuver CE. Holds the learned log-variances ``s_nll``, ``s_mse``.
+
+    forward(out, fut (B,F,2) m, lat (B,) int, lon (B,) int, fut_mask (B,F) bool or None) -> LossTerms.
+    Put this module's parameters in the optimiser and its state in the checkpoint.
+    """
+
+    def __init__(self, cfg: LossConfig = LossConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.s_nll = nn.Parameter(torch.zeros(()))
+        self.s_mse = nn.Parameter(torch.zeros(()))
+
+    def forward(self, out: HiTOutput, fut, lat, lon, fut_mask=None) -> LossTerms:
+        cfg = self.cfg
+        traj = select_mode(out, lat, lon)  # (B,F,5)
+        nll = masked_mean(bivariate_nll(traj, fut), fut_mask)
+        mse = masked_mean(((traj[..., :2] - fut) ** 2).sum(-1), fut_mask)
+        if out.lat_logits is not None:
+            ce = Fn.cross_entropy(out.lat_logits, lat.long()) + Fn.cross_entropy(out.lon_logits, lon.long())
+        else:
+            ce = torch.zeros((), dtype=nll.dtype, device=nll.device)
+        s_nll = self.s_nll.clamp(-cfg.s_clamp, cfg.s_clamp)
+        s_mse = self.s_mse.clamp(-cfg.s_clamp, cfg.s_clamp)
+        if cfg.uncertainty_weighting:
+            total = (0.5 * torch.exp(-s_nll) * (nll - cfg.nll_floor) + 0.5 * torch.exp(-s_mse) * mse
+                     + 0.5 * (s_nll + s_mse))
+        else:
+            total = nll + mse
+        total = total + cfg.ce_weight * ce
+        return LossTerms(total, nll.detach(), mse.detach(), ce.detach(), s_nll.detach(), s_mse.detach())
+
+
+def loss_config_for(model_cfg) -> LossConfig:
+    """A LossConfig whose NLL floor matches the model's σ_min/out_scale and ρ_max."""
+    return LossConfig(nll_floor=nll_lower_bound(model_cfg.sigma_min * model_cfg.out_scale, model_cfg.rho_max))

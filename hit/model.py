@@ -1,0 +1,561 @@
+"""HiT (S): the behavior-aware trajectory predictor of the paper, in one file.
+
+Paper: ``../shared/paper/hit-paper.tex`` ("Towards Human-Like Trajectory Prediction
+for Autonomous Driving: A Behavior-Centric Approach"). Section numbers below refer
+to it: §4.2 behavior-aware module (behavior encoder, eq. for ``O_beh``), §4.3 and
+Appendix E interaction-aware module (GRU encoder, positional encoding, interaction
+encoder with the dynamically gated FFN -> ``O_int``), §4.4 multimodal decoder,
+Appendix A multimodal probabilistic maneuver prediction (3 lateral x 3 longitudinal
+maneuvers, a bivariate Gaussian per future step), §5.1 "HiT (S)" = 64 hidden units.
+
+Data flow for one batch of ``B`` windows (``T`` = 16 history steps at 5 Hz,
+``N`` = 25 nodes: node 0 is the target, 1..24 its neighbours, ``F`` = 25 future
+steps, ``M`` = 9 maneuver modes, ``d`` = 64)::
+
+    hist, polar, hist_mask ──► node features (B,T,N,12) ──► GRU per agent ──► O_tok (B,N,d)
+                                   PE(ρ, θ at t0) (B,N,d) ──► O_pos = O_tok + PE
+          target query × neighbour keys/values (masked MHA) ──► F' ──► gated FFN ──► MLP ──► O_int (B,d)
+    bie, bfe (B,T,N,3+3) ──► node MLP ──► X (B,N,d) ──► hypergraph conv on H (B,N,3) ──► O_beh (B,d)
+    GN(φ_beh(O_beh) ⊙ φ_int(O_int)) = z (B,d) ──► lateral / longitudinal softmax (B,3)+(B,3)
+    [z ; one-hot(mode)] repeated 25x ──► decoder GRU ──► (B,M,F,5): μx, μy, σx, σy, ρ
+
+Inputs (all ``float32`` unless stated; frame = the windows' road frame: x lateral
+to the driver's right, y along travel, origin at the target's position at t0 =
+history index T-1; see ``hit/data/windows.py``):
+
+* ``hist (B,T,N,6)``: x, y [m], vx, vy [m/s], ax, ay [m/s²].
+* ``hist_mask (B,T,N) bool``: node observed at that history step.
+* ``node_mask (B,N) bool``: node exists in the window (observed at t0); node 0 always.
+* ``polar (B,T,N,4)``: ρ [m], θ [rad], speed [m/s], acceleration [m/s²] of each
+  node relative to the target (featurizer, paper §4.2.2 polar frame).
+* ``bie (B,T,N,3)``, ``bfe (B,T,N,3)``: behavior intensity / fluctuation estimates
+  (paper eq. BIE / BFE), one channel per centrality (degree, closeness, eigenvector).
+* ``H (B,N,3)``: hyperedge incidence (low / medium / high aggressiveness) built by
+  the featurizer from the fuzzy aggressiveness scores ``S`` (paper §4.2.5).
+
+``model_inputs(windows, features)`` is the single place that turns numpy windows
+and featurizer output into this dict.
+
+Choices where the paper is ambiguous or inconsistent (each is tested or stated):
+
+1. **Node features for the GRU** (App. E says only "historical observations X").
+   Per step and node we feed the Cartesian state (x, y, vx, vy, ax, ay), the polar
+   state (ρ, sin θ, cos θ, speed, accel) and a presence bit, 12 numbers, scaled by
+   fixed constants (``pos_scale``, ``vel_scale``, ``acc_scale``). θ enters as sin/cos
+   so the wrap at ±π is not a jump. Absent steps are zeroed with ``torch.where`` (so
+   NaN/garbage in absent slots cannot leak) and the presence bit says so.
+2. **Positional encoding** (App. E, eq. PE). The printed equation applies sin/cos to
+   the GRU tokens themselves, while the text says it injects "the spatial insights
+   of the polar coordinate system" to weigh neighbours by position. We encode each
+   node's polar position at t0: d/2 channels of sinusoids of ρ and d/2 of θ, with
+   frequencies 1/10000^(2κ/(d/2)) (wavelengths 2π ... 10000·2π as the text says).
+   It is indexed by geometry, never by slot order, so the model is invariant to
+   permuting neighbours (tested).
+3. **Attention shapes** (App. E's W^Q ∈ R^{1×1}, W^K ∈ R^{n×n}, F̄ ∈ R^{d×(n+1)} do
+   not compose). We use standard multi-head attention with ``n_heads`` = 4 heads of
+   d_k = 16 and, as in App. E's head equation, add the positional term to queries and
+   keys only: Q = W_q·O_pos[target], K = W_k·O_pos[j], V = W_v·O_tok[j]. The target is
+   itself one of the keys (App. E's O_pos ∈ R^{(n+1)×d}): this keeps the softmax
+   defined when no neighbour is present (frequent on the US-101 extract). Absent
+   nodes get a large negative logit, so their weight is exactly 0 (tested).
+4. **Gated FFN** (App. E): F̄ = W_2·max(0, g ⊙ (W_1·F' + b_1)) + b_2 with
+   g = σ(W_g [F' ; O_pos[target]] + b_g), all d×d; we add transformer residuals and
+   LayerNorm around attention and FFN (the paper calls the encoder "transformer-based";
+   the residual carries the target's own history token into O_int, which matters
+   when neighbours are missing). O_int = MLP(F̄) for the target only: the decoder
+   predicts the target.
+5. **Behavior encoder** (§4.2.6). X̄ stacks {I^t, F^t} over all T history steps, so the
+   node MLP sees (T·6) numbers per node: v̂_i = φ_MLP(I_i, F_i). One hypergraph
+   convolution O = D_v^{-1/2} H W D_e^{-1} H^T D_v^{-1/2} X Θ, W = diag(exp(w)) with w
+   initialised to 0 (W = identity, as the paper says; the exp keeps edge weights and
+   hence D_v positive). Zero node degree (absent nodes, H row 0) and zero edge degree
+   (an empty aggressiveness level) give 0 instead of inf. O_beh is the target's row.
+   Note: with a hard one-hot H (each node in exactly one hyperedge) W cancels out of
+   the normalised operator; it only matters for soft or overlapping incidence.
+   The paper's "frame-by-frame pyramid feature maps" are not specified further; we
+   do not build a pyramid.
+6. **Decoder** (§4.4, App. A). The printed composition MLP(softmax(MLP(GRU(GN(...)))))
+   mixes the maneuver classifier into the trajectory path; we follow CS-LSTM, which
+   App. A's hierarchy describes: the maneuver heads (lateral: keep/left/right,
+   longitudinal: keep/brake/accelerate, two softmaxes, P(mode) = P(lat)·P(lon), mode
+   index = 3·lat + lon as in the windows) read the fused vector z; the trajectory
+   GRU runs once per mode on [z ; one-hot lat ; one-hot lon] repeated over the 25
+   future steps. All 9 modes are always decoded; which one is reported is decided
+   outside ``forward`` from the *predicted* probabilities only (``most_likely``).
+7. **Output parameterisation** (not in the paper). μ = constant-velocity anchor
+   (target position and velocity at t0 from ``hist``, times the step time) +
+   ``out_scale``·raw, so an untrained model predicts constant velocity and training
+   learns the deviation; switch off with ``cv_anchor=False``. σ = out_scale·(softplus
+   + ``sigma_min``), ρ = ``rho_max``·tanh, so the NLL stays finite (|ρ| < 1, σ > 0).
+   We predict in the windows' Cartesian road frame; the paper's loss is written for
+   polar (ρ, θ) targets but evaluates RMSE in metres, which is what we optimise.
+
+ONNX: ``forward`` has no data-dependent Python control flow; GRUs are single
+``nn.GRU`` modules (``batch_first``) that issue 4 may unroll into MatMul ops;
+masking uses ``torch.where``/``masked_fill`` with finite constants.
+
+Parameter count of HiT (S) with the defaults (``python -m hit.model`` prints it;
+paper: 102.4K, allowed ±15 % = 87.0K-117.8K)::
+
+    behavior encoder     node MLP 96->64->64 10,368 + Θ 4,160 + W 3          14,531
+    interaction module   embed 12->32 416, GRU 32->64 18,816, MHA 16,640,
+                         LayerNorms 256, gate 8,256, FFN 8,320, MLP 4,160    56,864
+    multimodal decoder   φ_beh 4,160, φ_int 4,160, GN 128, heads 390,
+                         GRU 70->64 26,112, output 325                       35,275
+    total                                                                   106,670
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as Fn
+
+from hit.errors import ConfigError, ModelLoadError
+
+N_LAT = 3  # keep, left, right
+N_LON = 3  # keep, brake, accelerate
+N_MODES = N_LAT * N_LON
+NODE_FEATURES = 12  # x y vx vy ax ay, ρ sinθ cosθ speed accel, present
+BEH_CHANNELS = 6  # 3 BIE + 3 BFE
+N_HYPEREDGES = 3  # low / medium / high aggressiveness
+_NEG = -1.0e9  # logit of a masked key (finite: exact zero after softmax, ONNX/int8 friendly)
+
+INPUT_NAMES = ("hist", "hist_mask", "node_mask", "polar", "bie", "bfe", "H")
+
+
+@dataclass(frozen=True)
+class HiTConfig:
+    """Every shape and constant of the model; stored in every checkpoint.
+
+    Units: ``dt`` seconds; ``pos_scale``/``out_scale``/``sigma_min`` metres,
+    ``vel_scale`` m/s, ``acc_scale`` m/s².
+    """
+
+    hist_steps: int = 16  # T: 3 s at 5 Hz, incl. t0
+    fut_steps: int = 25  # F: 0.2 ... 5.0 s
+    n_nodes: int = 25  # N: target + 24 neighbours
+    dt: float = 0.2
+    d_model: int = 64  # "HiT (S)": 64 hidden units
+    d_embed: int = 32  # per-step input embedding of the GRU encoder
+    n_heads: int = 4
+    enc_layers: int = 1  # GRU stack depth in the interaction module
+    group_norm_groups: int = 8
+    use_behavior: bool = True  # False = the "-BA" ablation (no behavior module)
+    cv_anchor: bool = True  # predict the deviation from constant velocity (choice 7)
+    pos_scale: float = 10.0
+    vel_scale: float = 10.0
+    acc_scale: float = 3.0
+    out_scale: float = 1.0
+    sigma_min: float = 0.01
+    rho_max: float = 0.99
+    leaky_slope: float = 0.1
+
+    def __post_init__(self):
+        if self.d_model % self.n_heads:
+            raise ConfigError(f"HiTConfig: d_model={self.d_model} is not divisible by n_heads={self.n_heads}")
+        if self.d_model % 4:
+            raise ConfigError(f"HiTConfig: d_model={self.d_model} must be a multiple of 4 (ρ/θ sin/cos encoding)")
+        if self.d_model % self.group_norm_groups:
+            raise ConfigError(
+                f"HiTConfig: d_model={self.d_model} is not divisible by group_norm_groups={self.group_norm_groups}")
+        for name in ("hist_steps", "fut_steps", "n_nodes", "d_embed", "enc_layers"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"HiTConfig: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("dt", "pos_scale", "vel_scale", "acc_scale", "out_scale", "sigma_min"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"HiTConfig: {name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.rho_max < 1:
+            raise ConfigError(f"HiTConfig: rho_max must be in (0, 1), got {self.rho_max}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "HiTConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"HiTConfig: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+class HiTOutput(NamedTuple):
+    """What every predictor in ``hit`` returns (HiT, -BA, V-LSTM).
+
+    traj:        (B, M, F, 5) float32: μx, μy [m], σx, σy [m] (> 0), ρ (|ρ| < 1) per
+                 mode and future step, windows' road frame (origin = target at t0).
+    lat_logits:  (B, 3) lateral maneuver logits (keep, left, right), or None.
+    lon_logits:  (B, 3) longitudinal logits (keep, brake, accelerate), or None.
+    mode_logp:   (B, M) log P(mode), mode = 3·lat + lon; logsumexp over M is 0.
+    """
+
+    traj: torch.Tensor
+    lat_logits: torch.Tensor | None
+    lon_logits: torch.Tensor | None
+    mode_logp: torch.Tensor
+
+
+def most_likely(out: HiTOutput) -> torch.Tensor:
+    """The trajectory of the most probable *predicted* mode: (B, F, 5).
+
+    Never uses ground-truth maneuvers (issue 8: feeding them at test time inflates
+    results).
+    """
+    idx = out.mode_logp.argmax(dim=1)  # (B,)
+    return out.traj[torch.arange(out.traj.shape[0]), idx]
+
+
+def sinusoidal_encoding(value: torch.Tensor, channels: int) -> torch.Tensor:
+    """Vaswani sin/cos encoding of a scalar per element (App. E, eq. PE).
+
+    value: (...) float (metres or radians); returns (..., channels) with channel
+    2κ = sin(value·ω_κ), 2κ+1 = cos(value·ω_κ), ω_κ = 10000^(-2κ/channels),
+    i.e. wavelengths from 2π to ~10000·2π in a geometric progression.
+    """
+    kappa = torch.arange(channels // 2, dtype=value.dtype, device=value.device)
+    omega = torch.exp(-math.log(10000.0) * 2.0 * kappa / channels)  # (channels/2,)
+    arg = value.unsqueeze(-1) * omega  # (..., channels/2)
+    return torch.stack([torch.sin(arg), torch.cos(arg)], dim=-1).flatten(-2)
+
+
+class HypergraphConv(nn.Module):
+    """One HGNN convolution (§4.2.6): D_v^{-1/2} H W D_e^{-1} H^T D_v^{-1/2} X Θ.
+
+    X: (B, N, d_in); H: (B, N, E) non-negative incidence (rows of absent nodes 0);
+    returns (B, N, d_out). W = diag(exp(log_w)), log_w initialised to 0 (W = I).
+    Nodes with zero degree and hyperedges with zero degree contribute and receive 0.
+    """
+
+    def __init__(self, d_in: int, d_out: int, n_edges: int = N_HYPEREDGES):
+        super().__init__()
+        self.log_w = nn.Parameter(torch.zeros(n_edges))  # W_hyp = diag(exp(log_w))
+        self.theta = nn.Linear(d_in, d_out)  # Θ
+
+    def forward(self, X: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+        w = torch.exp(self.log_w)  # (E,)
+        d_v = (H * w).sum(dim=-1)  # (B,N) weighted vertex degree
+        d_e = H.sum(dim=1)  # (B,E) edge degree
+        dv_isqrt = torch.where(d_v > 0, torch.rsqrt(d_v.clamp_min(1e-12)), torch.zeros_like(d_v))
+        de_inv = torch.where(d_e > 0, 1.0 / d_e.clamp_min(1e-12), torch.zeros_like(d_e))
+        Xn = dv_isqrt.unsqueeze(-1) * X  # D_v^{-1/2} X          (B,N,d)
+        E_feat = torch.matmul(H.transpose(1, 2), Xn)  # H^T ...   (B,E,d)
+        E_feat = (w * de_inv).unsqueeze(-1) * E_feat  # W D_e^{-1} (B,E,d)
+        out = dv_isqrt.unsqueeze(-1) * torch.matmul(H, E_feat)  # (B,N,d)
+        return self.theta(out)
+
+
+class BehaviorEncoder(nn.Module):
+    """Behavior encoder (§4.2.6): node MLP on stacked BIE/BFE, then hypergraph conv -> O_beh.
+
+    beh: (B, T, N, 6) normalised BIE|BFE, zero where absent; H: (B, N, 3) masked.
+    Returns O_beh (B, d) for the target (node 0).
+    """
+
+    def __init__(self, cfg: HiTConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.node_mlp = nn.Sequential(
+            nn.Linear(cfg.hist_steps * BEH_CHANNELS, d), nn.LeakyReLU(cfg.leaky_slope),
+            nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope),
+        )
+        self.hconv = HypergraphConv(d, d)
+
+    def forward(self, beh: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+        B, T, N, C = beh.shape
+        X_bar = beh.permute(0, 2, 1, 3).reshape(B, N, T * C)  # X̄: {I^t, F^t} over t   (B,N,T·6)
+        X = self.node_mlp(X_bar)  # v̂_i = φ_MLP(I_i, F_i)                                (B,N,d)
+        O = self.hconv(X, H)  # (B,N,d)
+        return O[:, 0]  # O_beh of the target                                              (B,d)
+
+
+class InteractionModule(nn.Module):
+    """Interaction-aware module (§4.3, App. E): GRU encoder, PE, masked MHA, gated FFN, MLP -> O_int.
+
+    x: (B, T, N, 12) node features (zero where absent); rho0, theta0: (B, N) polar
+    position at t0; key_mask: (B, N) bool (node 0 True). Returns O_int (B, d).
+    """
+
+    def __init__(self, cfg: HiTConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.d, self.h = d, cfg.n_heads
+        self.embed = nn.Linear(NODE_FEATURES, cfg.d_embed)
+        self.act = nn.LeakyReLU(cfg.leaky_slope)
+        self.gru = nn.GRU(cfg.d_embed, d, num_layers=cfg.enc_layers, batch_first=True)
+        self.W_q = nn.Linear(d, d)
+        self.W_k = nn.Linear(d, d)
+        self.W_v = nn.Linear(d, d)
+        self.W_o = nn.Linear(d, d)  # W̄^O
+        self.norm_att = nn.LayerNorm(d)
+        self.W_g = nn.Linear(2 * d, d)  # gate on [F' ; O_pos]
+        self.W_1 = nn.Linear(d, d)
+        self.W_2 = nn.Linear(d, d)
+        self.norm_ffn = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope))
+
+    def forward(self, x, rho0, theta0, key_mask):
+        B, T, N, _ = x.shape
+        d, h = self.d, self.h
+        dk = d // h
+        e = self.act(self.embed(x))  # (B,T,N,E)
+        e = e.permute(0, 2, 1, 3).reshape(B * N, T, -1)  # (B·N,T,E)
+        _, h_n = self.gru(e)  # (layers,B·N,d)
+        O_tok = h_n[-1].reshape(B, N, d)  # one token per agent
+        PE = torch.cat([sinusoidal_encoding(rho0, d // 2), sinusoidal_encoding(theta0, d // 2)], dim=-1)  # (B,N,d)
+        O_pos = O_tok + PE
+        q = self.W_q(O_pos[:, :1]).reshape(B, 1, h, dk).transpose(1, 2)  # (B,h,1,dk)
+        k = self.W_k(O_pos).reshape(B, N, h, dk).transpose(1, 2)  # (B,h,N,dk)
+        v = self.W_v(O_tok).reshape(B, N, h, dk).transpose(1, 2)  # (B,h,N,dk)
+        logits = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(dk)  # (B,h,1,N)
+        logits = logits.masked_fill(~key_mask[:, None, None, :], _NEG)
+        att = torch.softmax(logits, dim=-1)
+        heads = torch.matmul(att, v).transpose(1, 2).reshape(B, d)  # Concat(head_1..h) (B,d)
+        F_prime = self.norm_att(O_tok[:, 0] + self.W_o(heads))  # F̄'  (B,d)
+        g = torch.sigmoid(self.W_g(torch.cat([F_prime, O_pos[:, 0]], dim=-1)))  # (B,d)
+        F_bar = self.norm_ffn(F_prime + self.W_2(torch.relu(g * self.W_1(F_prime))))  # F̄ (B,d)
+        return self.mlp(F_bar)  # O_int (B,d)
+
+
+class MultimodalDecoder(nn.Module):
+    """Multimodal decoder (§4.4, App. A): fuse, GroupNorm, maneuver softmaxes, GRU per mode.
+
+    O_beh (B, d) or None (-BA), O_int (B, d), anchor (B, F, 2) metres.
+    Returns HiTOutput with traj (B, 9, F, 5).
+    """
+
+    def __init__(self, cfg: HiTConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.phi_beh = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope)) if cfg.use_behavior else None
+        self.phi_int = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope))
+        self.gn = nn.GroupNorm(cfg.group_norm_groups, d)
+        self.lat_head = nn.Linear(d, N_LAT)
+        self.lon_head = nn.Linear(d, N_LON)
+        self.gru = nn.GRU(d + N_LAT + N_LON, d, batch_first=True)
+        self.out = nn.Linear(d, 5)
+        # one-hot [lat ; lon] of mode m = 3·lat + lon: (M, 6)
+        onehot = torch.zeros(N_MODES, N_LAT + N_LON)
+        for m in range(N_MODES):
+            onehot[m, m // N_LON] = 1.0
+            onehot[m, N_LAT + m % N_LON] = 1.0
+        self.register_buffer("mode_onehot", onehot, persistent=False)
+
+    def forward(self, O_beh, O_int, anchor) -> HiTOutput:
+        cfg = self.cfg
+        B = O_int.shape[0]
+        fused = self.phi_int(O_int)
+        if self.phi_beh is not None:  # static (config), not data-dependent
+            fused = self.phi_beh(O_beh) * fused  # φ(O_beh) ⊙ φ(O_int)
+        z = self.gn(fused)  # (B,d)
+        lat_logits, lon_logits = self.lat_head(z), self.lon_head(z)  # (B,3) each
+        mode_logp = (Fn.log_softmax(lat_logits, -1)[:, :, None]
+                     + Fn.log_softmax(lon_logits, -1)[:, None, :]).reshape(B, N_MODES)  # (B,M)
+        zm = torch.cat([z[:, None, :].expand(B, N_MODES, -1),
+                        self.mode_onehot[None].expand(B, -1, -1)], dim=-1)  # (B,M,d+6)
+        seq = zm.reshape(B * N_MODES, 1, -1).expand(-1, cfg.fut_steps, -1)  # (B·M,F,d+6)
+        y, _ = self.gru(seq)  # (B·M,F,d)
+        raw = self.out(y).reshape(B, N_MODES, cfg.fut_steps, 5)
+        traj = gaussian_params(raw, anchor[:, None], cfg)
+        return HiTOutput(traj, lat_logits, lon_logits, mode_logp)
+
+
+def gaussian_params(raw: torch.Tensor, anchor: torch.Tensor, cfg: HiTConfig) -> torch.Tensor:
+    """Raw decoder output (..., F, 5) -> μx, μy, σx, σy, ρ (..., F, 5) (choice 7).
+
+    anchor: broadcastable to (..., F, 2), metres (0 when ``cv_anchor`` is off).
+    """
+    mu = anchor + cfg.out_scale * raw[..., 0:2]
+    sigma = cfg.out_scale * (Fn.softplus(raw[..., 2:4]) + cfg.sigma_min)
+    rho = cfg.rho_max * torch.tanh(raw[..., 4:5])
+    return torch.cat([mu, sigma, rho], dim=-1)
+
+
+def cv_anchor(hist: torch.Tensor, cfg: HiTConfig) -> torch.Tensor:
+    """Constant-velocity path of the target from its state at t0: (B, F, 2) metres.
+
+    hist: (B, T, N, 6). p(t_k) = p0 + v0·k·dt, k = 1..F. Zeros if ``cfg.cv_anchor`` is False.
+    """
+    t = cfg.dt * torch.arange(1, cfg.fut_steps + 1, dtype=hist.dtype, device=hist.device)  # (F,)
+    p0, v0 = hist[:, -1, 0, 0:2], hist[:, -1, 0, 2:4]  # (B,2)
+    path = p0[:, None, :] + v0[:, None, :] * t[None, :, None]
+    return path if cfg.cv_anchor else torch.zeros_like(path)
+
+
+def node_features(hist, polar, step_mask, cfg: HiTConfig) -> torch.Tensor:
+    """Per step and node GRU input (choice 1): (B, T, N, 12), zero where ``step_mask`` is False."""
+    s_p, s_v, s_a = cfg.pos_scale, cfg.vel_scale, cfg.acc_scale
+    theta = polar[..., 1:2]
+    x = torch.cat([
+        hist[..., 0:2] / s_p, hist[..., 2:4] / s_v, hist[..., 4:6] / s_a,
+        polar[..., 0:1] / s_p, torch.sin(theta), torch.cos(theta), polar[..., 2:3] / s_v, polar[..., 3:4] / s_a,
+        torch.ones_like(theta),
+    ], dim=-1)
+    return torch.where(step_mask.unsqueeze(-1), x, torch.zeros_like(x))
+
+
+class HiT(nn.Module):
+    """HiT (S) (§4): behavior encoder + interaction module + multimodal decoder.
+
+    ``forward(hist, hist_mask, node_mask, polar, bie, bfe, H) -> HiTOutput``; shapes
+    in the module docstring. The buffers ``beh_mean``/``beh_std`` (6,) standardise
+    BIE|BFE; ``train`` fits them on the training split (``set_behavior_stats``).
+    """
+
+    def __init__(self, cfg: HiTConfig = HiTConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.behavior = BehaviorEncoder(cfg) if cfg.use_behavior else None
+        self.interaction = InteractionModule(cfg)
+        self.decoder = MultimodalDecoder(cfg)
+        self.register_buffer("beh_mean", torch.zeros(BEH_CHANNELS))
+        self.register_buffer("beh_std", torch.ones(BEH_CHANNELS))
+
+    def set_behavior_stats(self, mean, std) -> None:
+        """Per-channel mean/std (6,) of BIE|BFE over present nodes of the training data."""
+        mean = torch.as_tensor(np.asarray(mean, dtype=np.float32))
+        std = torch.as_tensor(np.asarray(std, dtype=np.float32))
+        if mean.shape != (BEH_CHANNELS,) or std.shape != (BEH_CHANNELS,) or not bool((std > 0).all()):
+            raise ConfigError(f"behavior stats must be two (6,) arrays with std > 0, got {mean.shape}, {std.shape}")
+        self.beh_mean.copy_(mean)
+        self.beh_std.copy_(std)
+
+    def forward(self, hist, hist_mask, node_mask, polar, bie, bfe, H) -> HiTOutput:
+        cfg = self.cfg
+        # node 0 (the target) always exists; absent nodes never count, whatever their slots hold
+        node_mask = torch.cat([torch.ones_like(node_mask[:, :1]), node_mask[:, 1:]], dim=1)  # (B,N)
+        step_mask = hist_mask & node_mask[:, None, :]  # (B,T,N)
+        x = node_features(hist, polar, step_mask, cfg)  # (B,T,N,12)
+        last = step_mask[:, -1]  # (B,N)
+        rho0 = torch.where(last, polar[:, -1, :, 0], torch.zeros_like(polar[:, -1, :, 0]))
+        theta0 = torch.where(last, polar[:, -1, :, 1], torch.zeros_like(polar[:, -1, :, 1]))
+        O_int = self.interaction(x, rho0, theta0, node_mask)  # (B,d)
+        O_beh = None
+        if self.behavior is not None:  # static (config), not data-dependent
+            beh = (torch.cat([bie, bfe], dim=-1) - self.beh_mean) / self.beh_std  # (B,T,N,6)
+            beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh))
+            Hm = torch.where(node_mask.unsqueeze(-1), H, torch.zeros_like(H))  # (B,N,3)
+            O_beh = self.behavior(beh, Hm)  # (B,d)
+        anchor = cv_anchor(torch.where(step_mask.unsqueeze(-1), hist, torch.zeros_like(hist)), cfg)  # (B,F,2)
+        return self.decoder(O_beh, O_int, anchor)
+
+
+# ---------------------------------------------------------------- inputs and bookkeeping
+
+def model_inputs(windows: Mapping[str, np.ndarray], features: Mapping[str, np.ndarray] | None,
+                 device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Numpy windows + featurizer output -> the keyword tensors of ``HiT.forward``.
+
+    windows: mapping (or object with attributes) holding ``hist (W,T,N,6) float32`` and
+    ``hist_mask (W,T,N) bool``. features: mapping with ``polar (W,T,N,4)``,
+    ``bie (W,T,N,3)``, ``bfe (W,T,N,3)``, ``H (W,N,3)``, or None (only allowed for
+    models that ignore them, e.g. V-LSTM: zeros are passed). ``node_mask`` = observed at t0.
+    Returns float32/bool tensors on ``device``.
+    """
+    def get(src, name):
+        val = src[name] if isinstance(src, Mapping) else getattr(src, name)
+        return np.asarray(val)
+
+    hist = get(windows, "hist").astype(np.float32, copy=False)
+    hist_mask = get(windows, "hist_mask").astype(bool, copy=False)
+    if hist.ndim != 4 or hist.shape[-1] != 6 or hist_mask.shape != hist.shape[:3]:
+        raise ConfigError(f"model_inputs: need hist (W,T,N,6) and hist_mask (W,T,N), got {hist.shape}, "
+                          f"{hist_mask.shape}")
+    W, T, N, _ = hist.shape
+    want = {"polar": (W, T, N, 4), "bie": (W, T, N, 3), "bfe": (W, T, N, 3), "H": (W, N, N_HYPEREDGES)}
+    feats = {}
+    for name, shape in want.items():
+        if features is None:
+            feats[name] = np.zeros(shape, np.float32)
+            continue
+        arr = get(features, name).astype(np.float32, copy=False)
+        if arr.shape != shape:
+            raise ConfigError(f"model_inputs: feature {name!r} has shape {arr.shape}, expected {shape}")
+        feats[name] = arr
+    out = {
+        "hist": torch.from_numpy(np.ascontiguousarray(hist)),
+        "hist_mask": torch.from_numpy(np.ascontiguousarray(hist_mask)),
+        "node_mask": torch.from_numpy(np.ascontiguousarray(hist_mask[:, -1, :])),
+        **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in feats.items()},
+    }
+    return {k: v.to(device) for k, v in out.items()}
+
+
+def parameter_breakdown(model: nn.Module) -> dict[str, int]:
+    """Trainable parameters per top-level child module, plus ``"total"``."""
+    out = {name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+           for name, child in model.named_children()}
+    out["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return out
+
+
+MODEL_KINDS = ("hit", "vlstm")
+
+
+def build_model(kind: str, config: Mapping[str, Any] | None = None) -> nn.Module:
+    """Construct a predictor by kind ("hit" incl. -BA via ``use_behavior``, or "vlstm")."""
+    config = dict(config or {})
+    if kind == "hit":
+        return HiT(HiTConfig.from_dict(config))
+    if kind == "vlstm":
+        from hit.baselines import VLSTM, VLSTMConfig  # lazy: baselines imports this module
+        return VLSTM(VLSTMConfig.from_dict(config))
+    raise ConfigError(f"unknown model kind {kind!r}; choose from {MODEL_KINDS}")
+
+
+def model_kind(model: nn.Module) -> str:
+    if isinstance(model, HiT):
+        return "hit"
+    from hit.baselines import VLSTM
+    if isinstance(model, VLSTM):
+        return "vlstm"
+    raise ConfigError(f"no checkpoint kind for {type(model).__name__}")
+
+
+CHECKPOINT_FORMAT = 1
+
+
+def save_checkpoint(path, model: nn.Module, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``{"format", "kind", "config", "state_dict", "extra"}`` with ``torch.save``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": CHECKPOINT_FORMAT, "kind": model_kind(model), "config": asdict(model.cfg),
+               "state_dict": model.state_dict(), "extra": dict(extra or {})}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path, map_location="cpu") -> tuple[nn.Module, dict[str, Any]]:
+    """Rebuild the model stored by ``save_checkpoint``; returns (model in eval mode, payload)."""
+    path = Path(path)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError as exc:
+        raise ModelLoadError(f"{path}: checkpoint not found") from exc
+    except Exception as exc:  # torch raises several types for corrupt files
+        raise ModelLoadError(f"{path}: cannot read checkpoint ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ModelLoadError(f"{path}: not a hit-edge checkpoint of format {CHECKPOINT_FORMAT}")
+    try:
+        model = build_model(payload["kind"], payload["config"])
+        model.load_state_dict(payload["state_dict"])
+    except (ConfigError, RuntimeError, KeyError) as exc:
+        raise ModelLoadError(f"{path}: checkpoint does not match the model code ({exc})") from exc
+    model.eval()
+    return model, payload
+
+
+def _main() -> None:  # pragma: no cover - `python -m hit.model`
+    for name, cfg in (("HiT (S)", HiTConfig()), ("HiT (S) -BA", HiTConfig(use_behavior=False))):
+        b = parameter_breakdown(HiT(cfg))
+        parts = ", ".join(f"{k} {v:,}" for k, v in b.items() if k != "total")
+        print(f"{name}: {b['total']:,} parameters ({parts}); paper HiT (S): 102.4K")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _main()

@@ -1,0 +1,1 @@
+"""SUMO scenes with heterogeneous, labelled drivers (``hit-edge sim``). numpy-only; needs the ``sim`` extra."""

@@ -1,0 +1,97 @@
+"""A scene = layout + demand + drivers, written as the SUMO route file.
+
+Demand: for every route of the layout, departures form a Poisson process with the
+route's rate (veh/h, ``Layout.route_flows`` times ``SceneConfig.demand_scale``),
+drawn with the scene's ``numpy.random.Generator`` as exponential gaps. Vehicles are
+numbered ``v000000, v000001, ...`` in departure order and each gets its own vType
+``t<vehicle id>`` (see ``hit.sim.drivers``). Vehicles depart on the lane with the most
+free space (``departLane="free"``) at the highest safe speed (``departSpeed="max"``);
+insertion that cannot happen within ``max_depart_delay`` is skipped by SUMO and counted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hit.errors import ConfigError
+from hit.sim.drivers import Driver, DriverConfig, draw_driver, vtype_xml
+from hit.sim.network import Layout, NetworkConfig
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Everything that defines one scene; same config -> same output bytes."""
+
+    layout: str = "us101"
+    seed: int = 1
+    minutes: float = 10.0              # recorded (observed) time, after the warm-up
+    warmup_s: float = 60.0             # simulated before recording starts, s
+    step_length: float = 0.1           # s (10 Hz FCD)
+    demand_scale: float = 1.0          # multiplies every route flow
+    lanechange_duration: float = 3.0   # s, lateral motion of a lane change (0 = SUMO's instant jump)
+    max_depart_delay: float = 20.0     # s a vehicle may wait for insertion before SUMO skips it
+    drivers: DriverConfig = field(default_factory=DriverConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def __post_init__(self):
+        # int and float spellings of the same value must give the same scene.json bytes
+        for name in ("minutes", "warmup_s", "step_length", "demand_scale", "lanechange_duration", "max_depart_delay"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "seed", int(self.seed))
+        if self.minutes <= 0:
+            raise ConfigError(f"SceneConfig.minutes must be > 0, got {self.minutes}")
+        if self.warmup_s < 0:
+            raise ConfigError(f"SceneConfig.warmup_s must be >= 0, got {self.warmup_s}")
+        if abs(self.step_length * 10 - 1) > 1e-12:
+            raise ConfigError(f"SceneConfig.step_length must be 0.1 s (10 Hz), got {self.step_length}")
+        if not 0 <= self.seed < 2**31:
+            raise ConfigError(f"SceneConfig.seed must be in [0, 2^31), got {self.seed}")
+        if self.demand_scale <= 0:
+            raise ConfigError(f"SceneConfig.demand_scale must be > 0, got {self.demand_scale}")
+
+    @property
+    def end_s(self) -> float:
+        """Simulation end time, s."""
+        return self.warmup_s + 60.0 * self.minutes
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    vid: str
+    route: str
+    depart: float  # s, a multiple of the step length
+    driver: Driver
+
+
+def draw_vehicles(layout: Layout, cfg: SceneConfig, rng: np.random.Generator) -> list[Vehicle]:
+    """Departures of all routes up to ``cfg.end_s`` with their drivers, sorted by (depart, route)."""
+    pending: list[tuple[float, str]] = []
+    for route in sorted(layout.route_flows):
+        rate = layout.route_flows[route] * cfg.demand_scale / 3600.0  # veh/s
+        if rate <= 0:
+            continue
+        t = 0.0
+        while True:
+            t += float(rng.exponential(1.0 / rate))
+            if t >= cfg.end_s:
+                break
+            pending.append((round(t, 1), route))
+    pending.sort()
+    return [Vehicle(f"v{i:06d}", route, depart, draw_driver(rng, cfg.drivers))
+            for i, (depart, route) in enumerate(pending)]
+
+
+def write_routes(layout: Layout, vehicles: list[Vehicle], path: Path) -> Path:
+    """The SUMO route file: routes, one vType per vehicle, vehicles in departure order."""
+    lines = ["<routes>"]
+    for rid in sorted(layout.routes):
+        lines.append(f'    <route id="{rid}" edges="{" ".join(layout.routes[rid])}"/>')
+    for v in vehicles:
+        lines.append(vtype_xml(f"t{v.vid}", v.driver))
+        lines.append(f'    <vehicle id="{v.vid}" type="t{v.vid}" route="{v.route}" depart="{v.depart:.1f}" '
+                     f'departLane="free" departSpeed="max"/>')
+    lines.append("</routes>")
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,232 @@
+"""NGSIM loaders on the real shared files and on small hand-written native files."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from hit.data.loaders import load, load_ngsim_native, load_ngsim_us101_extract
+from hit.errors import DataFormatError
+from hit.schema import ObjectClass
+
+FT = 0.3048
+NATIVE_HEADER = ("Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_length,"
+                 "v_Width,v_Class,v_Vel,v_Acc,Lane_ID,O_Zone,D_Zone,Int_ID,Section_ID,Direction,Movement,"
+                 "Preceding,Following,Space_Headway,Time_Headway,Location")
+
+
+@pytest.fixture(scope="module")
+def us101(us101_path):
+    return load_ngsim_us101_extract(us101_path)
+
+
+def _csv_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_us101_extract_counts(us101, us101_path):
+    tracks, report = us101
+    assert tracks.n_tracks() == 240
+    assert len(tracks) == 112_603
+    assert report.rows_read == 112_603 and report.rows_kept == 112_603
+    assert report.rows_skipped == 0, report.summary()
+    assert report.split_tracks == 0
+    # independent reference: the csv module
+    rows = _csv_rows(us101_path)
+    assert sorted({int(r["Vehicle_ID"]) for r in rows}) == tracks.track_ids().tolist()
+    assert tracks.sources == ("us101-0750-extract",)
+
+
+def test_us101_extract_values(us101, us101_path):
+    tracks, _ = us101
+    rows = _csv_rows(us101_path)
+    for r in (rows[0], rows[5000], rows[-1]):
+        vid, t = int(r["Vehicle_ID"]), int(r["Global_Time"]) / 1000.0
+        i = np.nonzero((tracks.track_id == vid) & (tracks.t == t))[0]
+        assert i.size == 1
+        i = int(i[0])
+        assert tracks.x[i] == float(r["local_x(m)"]) and tracks.y[i] == float(r["local_y(m)"])
+        assert np.hypot(tracks.vx[i], tracks.vy[i]) == pytest.approx(float(r["v_Vel(m)"]), abs=1e-9)
+        along = tracks.ax[i] * np.cos(tracks.heading[i]) + tracks.ay[i] * np.sin(tracks.heading[i])
+        assert along == pytest.approx(float(r["v_Acc(m)"]), abs=1e-9)
+        assert tracks.lane[i] == -1 and np.isnan(tracks.length[i]) and tracks.cls[i] == ObjectClass.UNKNOWN
+    # sorted by (track, t); 10 Hz everywhere; driving towards +y
+    same = np.diff(tracks.track_id) == 0
+    assert np.all(np.diff(tracks.track_id) >= 0) and np.all(np.diff(tracks.t)[same] > 0)
+    assert np.allclose(np.diff(tracks.t)[same], 0.1, atol=1e-6)
+    assert np.median(tracks.vy) > 5 and np.median(np.abs(tracks.vx)) < 0.5
+
+
+def test_peachtree_known_row_converts_exactly(peachtree_path):
+    # line 5 of the file, by hand:
+    # 352,3377,1156,1163368000,-4.178999999999999,11.177,...,15.0,6.5,2,33.96,10.82,1,...
+    with open(peachtree_path) as f:
+        line5 = f.read().splitlines()[4].split(",")
+    assert line5[:6] == ["352", "3377", "1156", "1163368000", "-4.178999999999999", "11.177"]
+    assert line5[8:14] == ["15.0", "6.5", "2", "33.96", "10.82", "1"]
+    tracks, report = load_ngsim_native(peachtree_path, position="front")
+    # scaled clock: start_s = 1163368000 - 100 * 3377 = 1163030300 s; t = start_s + 337.7 s
+    i = np.nonzero((tracks.track_id == 352) & (tracks.t == 1163030637.7))[0]
+    assert i.size == 1
+    i = int(i[0])
+    assert tracks.x[i] == -4.178999999999999 * 0.3048
+    assert tracks.y[i] == 11.177 * 0.3048
+    assert tracks.length[i] == 15.0 * 0.3048 == pytest.approx(4.572, abs=1e-12)
+    assert tracks.width[i] == 6.5 * 0.3048 == pytest.approx(1.9812, abs=1e-12)
+    assert np.hypot(tracks.vx[i], tracks.vy[i]) == pytest.approx(33.96 * 0.3048, rel=1e-12)
+    u = np.array([np.cos(tracks.heading[i]), np.sin(tracks.heading[i])])
+    assert tracks.ax[i] * u[0] + tracks.ay[i] * u[1] == pytest.approx(10.82 * 0.3048, rel=1e-12)
+    assert tracks.cls[i] == ObjectClass.CAR and tracks.lane[i] == 1
+    assert tracks.vy[i] < 0  # Direction 4, southbound: towards -y in Peachtree's frame
+    # default: centre = front - length/2 along the direction of travel
+    centre, _ = load_ngsim_native(peachtree_path)
+    j = int(np.nonzero((centre.track_id == 352) & (centre.t == 1163030637.7))[0][0])
+    front = np.array([tracks.x[i], tracks.y[i]])
+    assert np.allclose(np.array([centre.x[j], centre.y[j]]), front - 0.5 * 4.572 * u, atol=1e-12)
+    assert any("scaled form" in n for n in report.notes)
+
+
+def test_peachtree_reused_ids_split(peachtree_path):
+    tracks, report = load_ngsim_native(peachtree_path)
+    rows = _csv_rows(peachtree_path)
+    n_ids = len({r["Vehicle_ID"] for r in rows})
+    assert report.rows_read == 5000 and report.rows_kept == 5000 and report.rows_skipped == 0
+    assert tracks.n_tracks() == n_ids + report.split_tracks
+    # Vehicle 70 appears in both recordings (Total_Frames 628 and 775, same scaled Global_Time):
+    # two tracks 3.25 h apart, the reuse has id 70 + 1_000_000
+    assert {70, 1_000_070} <= set(tracks.track_ids().tolist())
+    t70 = tracks.t[tracks.track_id == 70]
+    t70b = tracks.t[tracks.track_id == 1_000_070]
+    assert abs(t70.mean() - t70b.mean()) > 3 * 3600
+    assert np.all(tracks.track_ids() % 1_000_000 <= max(int(r["Vehicle_ID"]) for r in rows))
+    # no (track, time) twice
+    key = np.stack([tracks.track_id, np.round(tracks.t * 10).astype(np.int64)])
+    assert np.unique(key, axis=1).shape[1] == len(tracks)
+
+
+def _cut_copy(src, dst, line_no, frac=0.5):
+    data = src.read_bytes()
+    lines = data.split(b"\n")
+    start = sum(len(s) + 1 for s in lines[: line_no - 1])
+    dst.write_bytes(data[: start + int(len(lines[line_no - 1]) * frac)])
+
+
+def test_truncated_us101_copy_names_the_line(us101_path, tmp_path):
+    n_lines = us101_path.read_bytes().count(b"\n")
+    bad = tmp_path / "us101-truncated.csv"
+    _cut_copy(us101_path, bad, n_lines)  # last data line cut in half
+    with pytest.raises(DataFormatError) as err:
+        load(bad)
+    assert err.value.line == n_lines
+    assert "fields" in err.value.reason and "truncated" in err.value.reason
+    assert str(bad) in str(err.value) and f"line {n_lines}" in str(err.value)
+
+
+@pytest.mark.parametrize("garble, expect", [
+    (lambda s: s.replace(b",", b"", 1), "fields"),             # a lost separator
+    (lambda s: s.replace(b",13.662,", b",1a#62,"), "expected a number"),  # text in a number
+    (lambda s: s[:10] + b"\xff\xfe\x00" + s[13:], "not UTF-8"),  # binary garbage
+    (lambda s: s[:10] + b"\x00\x00" + s[12:], "NUL"),
+])
+def test_garbled_peachtree_copy_names_the_line(peachtree_path, tmp_path, garble, expect):
+    lines = peachtree_path.read_bytes().split(b"\n")
+    target = 777  # 1-based file line
+    lines[target - 1] = garble(lines[target - 1])
+    bad = tmp_path / "peachtree-garbled.csv"
+    bad.write_bytes(b"\n".join(lines))
+    with pytest.raises(DataFormatError) as err:
+        load(bad)
+    assert err.value.line == target, str(err.value)
+    assert expect in err.value.reason
+    if expect == "expected a number":
+        assert err.value.column is not None and "'" in err.value.reason
+
+
+def _native_row(vid, frame, gt, x, y, vel=30.0, acc=0.0, total=100, length="15.0", vclass="2", lane="2"):
+    return (f"{vid},{frame},{total},{gt},{x},{y},0,0,{length},6.0,{vclass},{vel},{acc},{lane},"
+            "0,0,0,0,2,1,0,0,0,0,test")
+
+
+def test_content_problems_are_counted_by_reason(tmp_path):
+    base = 1_118_846_980_000
+    rows = [_native_row(1, f, base + 100 * f, 10.0, 3.0 * f) for f in range(10)]
+    rows.insert(3, _native_row(1, 2, base + 200, 99.0, 99.0))      # line 5: duplicate of frame 2
+    rows.append(_native_row(2, 1, base + 100, "", 5.0))            # line 13: empty Local_X
+    rows.append(_native_row(2, 2, base + 200, 10.0, "nan"))        # line 14: NaN Local_Y
+    rows.append(_native_row(2, 3, base + 300, 10.0, 9.0, vel=""))  # line 15: empty v_Vel
+    rows.append(_native_row(1, 5, base + 500, 10.0, 15.0))         # line 16: duplicate, and late
+    rows.append(_native_row(1, 4, base + 450, 10.0, 13.5))         # line 17: out of order (t < 0.9 s)
+    rows.append("")                                                # line 18: blank
+    rows.append(_native_row(3, 1, base + 100, 10.0, 5.0, vclass="7"))
+    p = tmp_path / "native.csv"
+    p.write_text(NATIVE_HEADER + "\n" + "\n".join(rows) + "\n")
+
+    tracks, report = load(p, strict_order=True)
+    assert report.rows_read == 18  # data lines 2..19, the blank one included
+    assert report.skipped == {
+        "duplicate (Vehicle_ID, time)": 2,
+        "missing or NaN value in column 'Local_X'": 1,
+        "missing or NaN value in column 'Local_Y'": 1,
+        "missing or NaN value in column 'v_Vel'": 1,
+        "out of order (time goes back within the track)": 1,
+        "blank line": 1,
+    }
+    assert report.examples["duplicate (Vehicle_ID, time)"] == 5
+    assert report.examples["missing or NaN value in column 'Local_X'"] == 13
+    assert report.examples["out of order (time goes back within the track)"] == 17
+    assert report.rows_kept == len(tracks) == 18 - 7
+    # the first row in file order wins a duplicate
+    assert not np.any(tracks.x == 99.0 * FT)
+    assert report.flagged["v_Class not 1/2/3: class UNKNOWN"] == 1
+    assert tracks.cls[tracks.track_id == 3][0] == ObjectClass.UNKNOWN
+    assert "skipped 2 rows: duplicate" in report.summary()
+
+    # without strict order the late row is simply sorted in
+    tracks2, report2 = load(p)
+    assert "out of order (time goes back within the track)" not in report2.skipped
+    assert len(tracks2) == len(tracks) + 1
+    assert np.all(np.diff(tracks2.t[tracks2.track_id == 1]) > 0)
+
+
+def test_header_problems_are_fatal(tmp_path):
+    p = tmp_path / "short.csv"
+    p.write_text(NATIVE_HEADER.replace(",v_Vel", ",speed") + "\n" + _native_row(1, 1, 100, 1, 1) + "\n")
+    with pytest.raises(DataFormatError) as err:
+        load_ngsim_native(p)
+    assert err.value.line == 1 and "v_Vel" in err.value.reason
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    with pytest.raises(DataFormatError) as err:
+        load_ngsim_native(empty)
+    assert err.value.line == 1
+    frac = tmp_path / "frac.csv"
+    frac.write_text(NATIVE_HEADER + "\n" + _native_row("1.5", 1, 100, 1, 1) + "\n")
+    with pytest.raises(DataFormatError) as err:
+        load_ngsim_native(frac)
+    assert err.value.line == 2 and err.value.column == "Vehicle_ID" and "integer" in err.value.reason
+
+
+def test_stand_still_keeps_heading_and_lane_change_moves_x(tmp_path):
+    base = 1_118_846_980_000
+    rows = []
+    rng = np.random.default_rng(0)
+    # drive +y at 10 m/s (32.8 ft/s), stand still with position jitter (frames 20-39), move on
+    y = 0.0
+    for f in range(60):
+        moving = not (20 <= f < 40)
+        vel = 10.0 / FT if moving else 0.0
+        y += 1.0 / FT if moving else 0.0
+        jx, jy = (0.0, 0.0) if moving else rng.normal(0.0, 0.3, 2)
+        x = 12.0 + (0.02 * max(0, f - 45) ** 2 if f > 45 else 0.0)  # drifts right after frame 45
+        rows.append(_native_row(5, f, base + 100 * f, x + jx, y + jy, vel=vel))
+    p = tmp_path / "still.csv"
+    p.write_text(NATIVE_HEADER + "\n" + "\n".join(rows) + "\n")
+    tracks, _ = load_ngsim_native(p, position="front")
+    h = tracks.heading
+    assert np.allclose(h[:17], np.pi / 2, atol=1e-12)
+    assert abs(h[19] - np.pi / 2) < 0.1
+    assert np.all(h[20:40] == h[19])                  # held through the stop despite the jitter
+    assert np.all(tracks.vx[50:] > 0)                 # moving to the right: x grows
+    assert np.all(h[50:] < np.pi / 2)
