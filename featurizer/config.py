@@ -36,8 +36,8 @@ P_SIG = 2           # 4 values: σ_ρ [m], σ_θ [rad], σ_v [m/s], σ_a [m/s²]
 P_EPS = 6           # ε of the dynamic degree centrality
 P_GAM = 7           # 4 values: γ1 [1/m], γ2 [1/rad], γ3 [s/m], γ4 [s²/m] (closeness weights)
 P_ETA = 11          # 4 values: η1 [1/m²], η2 [1/rad²], η3 [s²/m²], η4 [s⁴/m²] (closeness distance)
-P_EIG_TOL = 15      # max-abs change of the eigenvector between iterations that counts as converged
-P_EIG_ITERS = 16    # power-iteration budget (stored as float, used as int)
+P_EIG_TOL = 15      # relative Collatz-Wielandt bracket (max-min of (Āx)_i/x_i, over max) that counts as converged
+P_EIG_ITERS = 16    # inverse-iteration budget per component (stored as float, used as int)
 P_VEPS = 17         # m/s, speed floor in the tangential acceleration a = v·a / max(|v|, v_eps)
 P_CLOSE_EPS = 18    # floor of the closeness denominator
 P_Q = 19            # q of the q-ROFS (q >= 1)
@@ -55,7 +55,8 @@ P_NORM_BIE = 32     # 3 values: BIE scale per criterion (D, C, E), BIE_norm = mi
 P_NORM_BFE = 35     # 3 values: BFE scale per criterion
 P_BP_BIE = 38       # 5 values: L_end, M_start, M_peak, M_end, H_start of the BIE sets
 P_BP_BFE = 43       # 5 values: same for BFE
-N_PARAMS = 48
+P_EIG_WMIN = 48     # ā below this is no edge for the eigenvector centrality
+N_PARAMS = 49
 
 
 @dataclass(frozen=True)
@@ -75,8 +76,9 @@ class FeaturizerConfig:
     epsilon: float = 0.5                 # ε, dynamic degree
     gamma: tuple[float, float, float, float] = (0.05, 0.5, 0.2, 0.3)     # γ1..γ4
     eta: tuple[float, float, float, float] = (0.01, 4.0, 1.0 / 9.0, 1.0 / 2.25)  # η1..η4 = 1/σ²
-    eig_tol: float = 1e-11
-    eig_max_iter: int = 400
+    eig_tol: float = 1e-12
+    eig_max_iter: int = 30
+    eig_min_weight: float = 1e-3
     v_eps: float = 0.5                   # m/s
     closeness_eps: float = 1e-9
     q: float = 3.0
@@ -108,7 +110,7 @@ class FeaturizerConfig:
             bad("hist_steps", "need >= 3 steps for the second difference (BFE)")
         if self.max_neighbors < 1:
             bad("max_neighbors", "need >= 1")
-        for name in ("dt", "dgg_radius", "epsilon", "eig_tol", "v_eps", "closeness_eps", "beta"):
+        for name in ("dt", "dgg_radius", "epsilon", "eig_tol", "eig_min_weight", "v_eps", "closeness_eps", "beta"):
             if not getattr(self, name) > 0:
                 bad(name, "must be > 0")
         for name in ("sigma", "gamma", "eta"):
@@ -245,6 +247,7 @@ def pack_params(cfg: FeaturizerConfig, calib: Calibration) -> np.ndarray:
     p[P_ETA:P_ETA + 4] = cfg.eta
     p[P_EIG_TOL] = cfg.eig_tol
     p[P_EIG_ITERS] = cfg.eig_max_iter
+    p[P_EIG_WMIN] = cfg.eig_min_weight
     p[P_VEPS] = cfg.v_eps
     p[P_CLOSE_EPS] = cfg.closeness_eps
     p[P_Q] = cfg.q

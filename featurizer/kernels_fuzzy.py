@@ -85,6 +85,20 @@ def rule_out(a, b):
 
 
 @njit(cache=True)
+def infer_rules_mu(mu_i, mu_f, mu_out):
+    """Hot path of :func:`infer_rules`: memberships only (the non-memberships of the output are
+    (1 - μ^q)^(1/q) of these, since ν is decreasing in μ; the tests check that)."""
+    for c in range(3):
+        mu_out[c] = 0.0
+    for a in range(3):
+        for b in range(3):
+            c = rule_out(a, b)
+            fire = min(mu_i[a], mu_f[b])
+            if fire > mu_out[c]:
+                mu_out[c] = fire
+
+
+@njit(cache=True)
 def infer_rules(mu_i, mu_f, q, mu_out, nu_out):
     """Max-Min inference of Table 3 on q-ROF pairs. mu_i, mu_f (3,) memberships of BIE / BFE in
     L, M, H; writes mu_out, nu_out (3,) for the output sets L, M, H."""
@@ -105,25 +119,41 @@ def infer_rules(mu_i, mu_f, q, mu_out, nu_out):
 
 
 @njit(cache=True)
+def _pow(a, e):
+    """a ** e for a >= 0, with the common exponents 1, 2, 3 done by multiplication."""
+    if e == 1.0:
+        return a
+    if e == 2.0:
+        return a * a
+    if e == 3.0:
+        return a * a * a
+    if a == 0.0:
+        return 0.0 if e > 0.0 else 1.0
+    return math.exp(e * math.log(a))
+
+
+@njit(cache=True)
 def _scalar_mult_mu(mq, lam):
     """Einstein scalar multiple on the q-th-power scale: ((1+m)^λ - (1-m)^λ) / ((1+m)^λ + (1-m)^λ)."""
-    a = (1.0 + mq) ** lam
-    b = (1.0 - mq) ** lam
+    a = _pow(1.0 + mq, lam)
+    b = _pow(1.0 - mq, lam)
     return (a - b) / (a + b)
 
 
 @njit(cache=True)
 def _power_mu(t, e):
     """Einstein power of a membership (q-th-power scale): 2 t^e / ((2 - t)^e + t^e)."""
-    te = t ** e
-    return 2.0 * te / ((2.0 - t) ** e + te)
+    if e == 1.0:
+        return t
+    te = _pow(t, e)
+    return 2.0 * te / (_pow(2.0 - t, e) + te)
 
 
 @njit(cache=True)
 def _scalar_mult_nu(nq, lam):
     """Einstein scalar multiple of a non-membership: 2 n^λ / ((2 - n)^λ + n^λ)."""
-    nl = nq ** lam
-    return 2.0 * nl / ((2.0 - nq) ** lam + nl)
+    nl = _pow(nq, lam)
+    return 2.0 * nl / (_pow(2.0 - nq, lam) + nl)
 
 
 @njit(cache=True)
@@ -147,7 +177,7 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
         g = math.exp(-beta * tau[i]) / gsum
         lam_b = m * g * p[P_WBIE]
         lam_f = m * g * p[P_WBFE]
-        mq = z[i] ** q
+        mq = _pow(z[i], q)
         nq = 1.0 - mq
         if nq < 0.0:
             nq = 0.0
@@ -155,8 +185,8 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
         xf[i] = _power_mu(_scalar_mult_mu(mq, lam_f), h)
         gb = _scalar_mult_nu(nq, lam_b)
         gf = _scalar_mult_nu(nq, lam_f)
-        yb[i] = _scalar_mult_mu(gb, o)      # Einstein power of a non-membership has the T form
-        yf[i] = _scalar_mult_mu(gf, h)
+        yb[i] = gb if o == 1.0 else _scalar_mult_mu(gb, o)   # Einstein power of a ν: T form
+        yf[i] = gf if h == 1.0 else _scalar_mult_mu(gf, h)
     inv_n = 1.0 / (m * (m - 1))
     la = 0.0
     lb = 0.0
@@ -200,8 +230,8 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
     pw = 1.0 / (o + h)
     mu_q = _power_mu(s, pw) if s > 0.0 else 0.0
     nu_q = _scalar_mult_mu(g, pw)
-    mu = mu_q ** (1.0 / q) if mu_q > 0.0 else 0.0
-    nu = nu_q ** (1.0 / q) if nu_q > 0.0 else 0.0
+    mu = _pow(mu_q, 1.0 / q)
+    nu = _pow(nu_q, 1.0 / q)
     return min(mu, 1.0), min(nu, 1.0)
 
 
@@ -266,7 +296,7 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
             if d2:
                 membership3(ri, p, P_BP_BIE, mi)
                 membership3(rf, p, P_BP_BFE, mf)
-                infer_rules(mi, mf, q, mo, no)
+                infer_rules_mu(mi, mf, mo)
                 z = step_aggressiveness(mo, p)
                 zstep[t, i] = z
                 zb[m] = z

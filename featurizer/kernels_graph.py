@@ -22,12 +22,15 @@ Choices where the paper is ambiguous (reasons in docs/featurizer.md):
   the literal formula so the tests can show the identity.
 * Closeness (eq. 12): |N_i| / Σ_{j∈N_i} w̄_ij d̄_ij; 0 for isolated nodes; denominator floored.
 * Eigenvector (eq. 13 as printed sums distances; we use what its text describes): the Perron
-  vector of Ā (DGG-restricted weights) by power iteration on Ā + I, per connected component,
-  each component's vector scaled to Euclidean norm sqrt(|c| / n_present) (a connected graph
-  gives the usual unit-norm vector, as networkx). Isolated nodes get 0. Start: the previous
-  step's value (warm start; positive), else 1. Stop when max |x_k+1 - x_k| < tol (the kept
-  vector is x_k, so an unchanged graph reproduces the previous value exactly) or after the
-  iteration budget; the caller counts non-converged solves.
+  vector of Ā (DGG-restricted weights), per connected component, each component's vector scaled
+  to Euclidean norm sqrt(|c| / n_present) (a connected graph gives the usual unit-norm vector, as
+  networkx). Isolated nodes get 0. Solver: inverse iteration shifted by the Collatz-Wielandt
+  upper bound (always >= λ1, so it cannot lock onto another eigenvector), started from the
+  previous step's value (warm) or 1; converged when the Collatz-Wielandt bracket
+  (max - min of (Āx)_i / x_i) is <= eig_tol relative, else stopped at eig_max_iter and counted.
+  Plain power iteration needed > 1000 iterations on lane-like (path) graphs. Edges with
+  ā < eig_min_weight count as absent for this centrality only: the Perron vector of a nearly
+  reducible matrix is ill-conditioned (spectral gap ~ the tiny weight) and does not converge.
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ import math
 import numpy as np
 from numba import njit
 
-from featurizer.config import (P_CLOSE_EPS, P_EIG_ITERS, P_EIG_TOL, P_EPS, P_ETA, P_GAM, P_R,
+from featurizer.config import (P_CLOSE_EPS, P_EIG_ITERS, P_EIG_TOL, P_EIG_WMIN, P_EPS, P_ETA, P_GAM, P_R,
                                P_SIG, P_VEPS)
 
 
@@ -70,19 +73,18 @@ def polar_step(state, present, p, polar):
 
 @njit(cache=True)
 def wrapped_angle_diff(a, b):
-    """|a - b| wrapped to [0, π] (radians)."""
-    d = abs(a - b) % (2.0 * math.pi)
+    """|a - b| wrapped to [0, π] (radians; exact for a, b in [-π, π])."""
+    d = abs(a - b)
+    if d > 2.0 * math.pi:
+        d = d % (2.0 * math.pi)
     if d > math.pi:
         d = 2.0 * math.pi - d
     return d
 
 
 @njit(cache=True)
-def pair_terms(state, polar, i, j, p):
-    """For nodes i, j: (dist m, ā kernel weight, w̄ closeness weight, d̄ closeness distance)."""
-    dx = state[i, 0] - state[j, 0]
-    dy = state[i, 1] - state[j, 1]
-    dist = math.sqrt(dx * dx + dy * dy)
+def pair_weights(state, polar, i, j, p):
+    """For nodes i, j: (ā kernel weight, w̄ closeness weight, d̄ closeness distance)."""
     drho = polar[i, 0] - polar[j, 0]
     dth = wrapped_angle_diff(polar[i, 1], polar[j, 1])
     dv = polar[i, 2] - polar[j, 2]
@@ -101,7 +103,7 @@ def pair_terms(state, polar, i, j, p):
     day = state[i, 5] - state[j, 5]
     dbar = math.sqrt(p[P_ETA] * drho * drho + p[P_ETA + 1] * dth * dth
                      + p[P_ETA + 2] * (dvx * dvx + dvy * dvy) + p[P_ETA + 3] * (dax * dax + day * day))
-    return dist, abar, wbar, dbar
+    return abar, wbar, dbar
 
 
 @njit(cache=True)
@@ -132,8 +134,8 @@ def cholesky_solve(m, b, n, x):
 
 
 @njit(cache=True)
-def components(ab, n, comp, stack):
-    """Connected components of the weighted adjacency ab[:n, :n] (edge if > 0).
+def components(ab, n, comp, stack, wmin):
+    """Connected components of the weighted adjacency ab[:n, :n] (edge if >= wmin > 0).
     comp[:n] <- component label 0..nc-1 (labels in order of the smallest member); returns nc."""
     for a in range(n):
         comp[a] = -1
@@ -149,7 +151,7 @@ def components(ab, n, comp, stack):
             top -= 1
             u = stack[top]
             for v in range(n):
-                if ab[u, v] > 0.0 and comp[v] < 0:
+                if ab[u, v] >= wmin and comp[v] < 0:
                     comp[v] = nc
                     stack[top] = v
                     top += 1
@@ -158,52 +160,90 @@ def components(ab, n, comp, stack):
 
 
 @njit(cache=True)
-def perron_power(ab, n, comp, nc, x, y, csize, cnorm, tol, max_iter):
-    """Per-component Perron vector of ab[:n, :n] by power iteration on ab + I.
+def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
+    """Perron vector of the irreducible block ab[members, members] (nc_sz >= 2 nodes).
 
-    x[:n] holds a positive start and receives the result; each component scaled to Euclidean
-    norm sqrt(|c| / n); components of size 1 set to 0. Returns (iterations, converged)."""
-    for c in range(nc):
-        csize[c] = 0.0
-    for a in range(n):
-        csize[comp[a]] += 1.0
-    # normalise the start
-    for c in range(nc):
-        cnorm[c] = 0.0
-    for a in range(n):
-        cnorm[comp[a]] += x[a] * x[a]
-    for a in range(n):
-        c = comp[a]
-        x[a] = x[a] * math.sqrt(csize[c] / n) / math.sqrt(cnorm[c]) if csize[c] > 1.0 else 0.0
+    Shifted inverse iteration: with x > 0 the Collatz-Wielandt bounds lo = min (Ax)_i / x_i and
+    hi = max (Ax)_i / x_i bracket λ1; solving (σI - A) z = x with σ = hi (1 + 1e-10) > λ1 keeps
+    z > 0 and converges to the Perron vector (the eigenvalue nearest σ is λ1), fast as hi -> λ1.
+    xl (>= nc_sz,) holds a positive start and receives the unit-norm result. Stops when
+    hi - lo <= tol * hi. Returns (iterations, converged). fac (N, N), yl, zl scratch.
+    """
+    s = 0.0
+    for k in range(nc_sz):
+        if not xl[k] > 0.0:
+            xl[k] = 1.0
+        s += xl[k] * xl[k]
+    s = math.sqrt(s)
+    for k in range(nc_sz):
+        xl[k] /= s
     it = 0
-    converged = False
-    while it < max_iter:
-        for a in range(n):
-            s = x[a]
-            for b in range(n):
-                s += ab[a, b] * x[b]
-            y[a] = s
-        for c in range(nc):
-            cnorm[c] = 0.0
-        for a in range(n):
-            cnorm[comp[a]] += y[a] * y[a]
-        delta = 0.0
-        for a in range(n):
-            c = comp[a]
-            if csize[c] > 1.0:
-                y[a] = y[a] * math.sqrt(csize[c] / n) / math.sqrt(cnorm[c])
-            else:
-                y[a] = 0.0
-            dd = abs(y[a] - x[a])
-            if dd > delta:
-                delta = dd
+    while True:
+        lo = math.inf
+        hi = 0.0
+        for k in range(nc_sz):
+            acc = 0.0
+            u = members[k]
+            for l in range(nc_sz):
+                w = ab[u, members[l]]
+                if w >= wmin:
+                    acc += w * xl[l]
+            r = acc / xl[k]
+            if r < lo:
+                lo = r
+            if r > hi:
+                hi = r
+        if hi - lo <= tol * hi:
+            return it, True
+        if it >= max_iter:
+            return it, False
+        sigma = hi * (1.0 + 1e-10) + 1e-300
+        for k in range(nc_sz):
+            u = members[k]
+            for l in range(nc_sz):
+                w = ab[u, members[l]]
+                fac[k, l] = -w if w >= wmin else 0.0
+            fac[k, k] = sigma
+        cholesky_solve(fac, xl, nc_sz, zl)
+        s = 0.0
+        for k in range(nc_sz):
+            v = zl[k]
+            if not v > 0.0:
+                v = 1e-300
+            yl[k] = v
+            s += v * v
+        s = math.sqrt(s)
+        for k in range(nc_sz):
+            xl[k] = yl[k] / s
         it += 1
-        if delta < tol:
-            converged = True
-            break
+
+
+@njit(cache=True)
+def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, tol, max_iter, wmin):
+    """Eigenvector centrality of the compact weighted graph ab[:n, :n] with components comp.
+
+    x[:n]: positive start (warm) in, result out: per component the Perron vector scaled to norm
+    sqrt(|c| / n); isolated nodes 0. Returns (total iterations, all converged)."""
+    total = 0
+    ok = True
+    for c in range(nc):
+        sz = 0
         for a in range(n):
-            x[a] = y[a]
-    return it, converged
+            if comp[a] == c:
+                members[sz] = a
+                sz += 1
+        if sz < 2:
+            x[members[0]] = 0.0
+            continue
+        for k in range(sz):
+            xl[k] = x[members[k]]
+        it, conv = perron_component(ab, members, sz, xl, yl, zl, fac, tol, max_iter, wmin)
+        total += it
+        ok = ok and conv
+        scale = math.sqrt(sz / n)
+        for k in range(sz):
+            x[members[k]] = xl[k] * scale
+    return total, ok
 
 
 @njit(cache=True)
@@ -233,10 +273,10 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
     deg = vec[0:n_nodes]
     cden = vec[n_nodes:2 * n_nodes]
     x = vec[2 * n_nodes:3 * n_nodes]
-    y = vec[3 * n_nodes:4 * n_nodes]
-    csize = vec[4 * n_nodes:5 * n_nodes]
-    cnorm = vec[5 * n_nodes:6 * n_nodes]
-    r = p[P_R]
+    xl = vec[3 * n_nodes:4 * n_nodes]
+    yl = vec[4 * n_nodes:5 * n_nodes]
+    zl = vec[5 * n_nodes:6 * n_nodes]
+    r2 = p[P_R] * p[P_R]
     for a in range(n):
         deg[a] = 0.0
         cden[a] = 0.0
@@ -247,8 +287,10 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
         i = idx[a]
         for b in range(a + 1, n):
             j = idx[b]
-            dist, abar, wbar, dbar = pair_terms(state, polar, i, j, p)
-            if dist <= r:
+            dx = state[i, 0] - state[j, 0]
+            dy = state[i, 1] - state[j, 1]
+            if dx * dx + dy * dy <= r2:
+                abar, wbar, dbar = pair_weights(state, polar, i, j, p)
                 n_edges += 1
                 ab[a, b] = abar
                 ab[b, a] = abar
@@ -273,11 +315,13 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
     if n_edges == 0:
         return 0, True
     # eigenvector centrality
-    nc = components(ab, n, comp, stack)
+    wmin = p[P_EIG_WMIN]
+    nc = components(ab, n, comp, stack, wmin)
     for a in range(n):
         w = warm[idx[a]]
         x[a] = w if w > 0.0 else 1.0
-    it, conv = perron_power(ab, n, comp, nc, x, y, csize, cnorm, p[P_EIG_TOL], int(p[P_EIG_ITERS]))
+    it, conv = eigen_centrality(ab, n, comp, nc, x, stack, xl, yl, zl, mc, p[P_EIG_TOL],
+                                int(p[P_EIG_ITERS]), wmin)
     for a in range(n):
         cent[idx[a], 2] = x[a]
     return it, conv

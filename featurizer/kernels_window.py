@@ -132,8 +132,8 @@ def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres
 
     pos: ring index of this frame (frame_no % T); slots (M,) int64 object slots of this frame;
     states (M, 6) float64 road frame. Ring state (updated in place): obj_state (C, T, 6) float64,
-    obj_pres (C, T) bool, jring (C, C, T, 3) float64 centralities of object b in target a's graph,
-    jpres (C, C, T) bool. Outputs per target (leading axis M): node_slots (M, N) int64 (-1 absent),
+    obj_pres (C, T) bool, jring (C, T, C, 3) float64: [a, t, b] = centralities of object b in
+    target a's graph at ring step t; jpres (C, T, C) bool. Outputs per target (leading axis M): node_slots (M, N) int64 (-1 absent),
     n_shed (M,) int32, polar_out / cent_out / bie / ... as in featurize_batch, eig_fail (M,) int32.
     Only the newest step's graph is solved; older centralities come from jring.
     """
@@ -142,6 +142,9 @@ def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres
     n_nodes = node_slots.shape[1]
     cap = obj_state.shape[0]
     for c in range(cap):
+        if obj_pres[c, pos]:
+            for b in range(cap):
+                jpres[c, pos, b] = False
         obj_pres[c, pos] = False
     for k in range(m_obj):
         s = slots[k]
@@ -175,28 +178,28 @@ def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres
                 present[a] = s >= 0
                 for f in range(6):
                     state[a, f] = obj_state[s, pos, f] if s >= 0 else 0.0
-                warm[a] = jring[tgt, s, prev, 2] if (s >= 0 and jpres[tgt, s, prev]) else 0.0
+                warm[a] = jring[tgt, prev, s, 2] if (s >= 0 and jpres[tgt, prev, s]) else 0.0
             _it, conv = graph_step(state, present, p, warm, polar, cent_t, idx, ab, mc, vec, comp, stack)
             eig_fail[k] = 0 if conv else 1
             for c in range(cap):
-                jpres[tgt, c, pos] = False
+                jpres[tgt, pos, c] = False
             for a in range(n_nodes):
                 s = node_slots[k, a]
                 if s >= 0:
-                    jpres[tgt, s, pos] = True
+                    jpres[tgt, pos, s] = True
                     for f in range(3):
-                        jring[tgt, s, pos, f] = cent_t[a, f]
+                        jring[tgt, pos, s, f] = cent_t[a, f]
             # the window: centralities from the ring, polar features recomputed from states
             for t in range(n_t):
                 r = (pos - (n_t - 1 - t)) % n_t
                 back_ok = (n_t - 1 - t) <= frame_no
                 for a in range(n_nodes):
                     s = node_slots[k, a]
-                    ok = s >= 0 and back_ok and obj_pres[s, r] and jpres[tgt, s, r]
+                    ok = s >= 0 and back_ok and obj_pres[s, r] and jpres[tgt, r, s]
                     pres[t, a] = ok
                     present[a] = s >= 0 and back_ok and obj_pres[s, r]
                     for f in range(3):
-                        cent[t, a, f] = jring[tgt, s, r, f] if ok else 0.0
+                        cent[t, a, f] = jring[tgt, r, s, f] if ok else 0.0
                         cent_out[k, t, a, f] = cent[t, a, f]
                     for f in range(6):
                         state[a, f] = obj_state[s, r, f] if present[a] else 0.0

@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("hit.sim.cli", "generate SUMO highway scenes with heterogeneous, labelled drivers"),
     "data": ("hit.data.cli", "inspect datasets: `hit-edge data stats PATH...`"),
     "demo": ("hit.demo", "the main job on its embedded default (see README)"),
+    "train": ("hit.train", "train HiT (S), its -BA ablation or V-LSTM on windows files"),
+    "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE/minADE, NLL, maneuver accuracy of checkpoints and CV/CA"),
 }
 
 

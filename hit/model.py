@@ -73,7 +73,10 @@ Choices where the paper is ambiguous or inconsistent (each is tested or stated):
    Note: with a hard one-hot H (each node in exactly one hyperedge) W cancels out of
    the normalised operator; it only matters for soft or overlapping incidence.
    The paper's "frame-by-frame pyramid feature maps" are not specified further; we
-   do not build a pyramid.
+   do not build a pyramid. BIE/BFE are the featurizer's raw values (not its [0, 1]
+   clipped ``bie_n``/``bfe_n``, which saturate on real data: the closeness channel's
+   median is 1.0 on US-101); they are heavy-tailed, so the model takes log1p and
+   standardises per channel with statistics fitted on the training split.
 6. **Decoder** (§4.4, App. A). The printed composition MLP(softmax(MLP(GRU(GN(...)))))
    mixes the maneuver classifier into the trajectory path; we follow CS-LSTM, which
    App. A's hierarchy describes: the maneuver heads (lateral: keep/left/right,
@@ -401,8 +404,9 @@ class HiT(nn.Module):
     """HiT (S) (§4): behavior encoder + interaction module + multimodal decoder.
 
     ``forward(hist, hist_mask, node_mask, polar, bie, bfe, H) -> HiTOutput``; shapes
-    in the module docstring. The buffers ``beh_mean``/``beh_std`` (6,) standardise
-    BIE|BFE; ``train`` fits them on the training split (``set_behavior_stats``).
+    in the module docstring. BIE|BFE enter as log1p(raw) standardised by the buffers
+    ``beh_mean``/``beh_std`` (6,); ``hit.train`` fits them on the training split
+    (``set_behavior_stats`` / ``behavior_stats``).
     """
 
     def __init__(self, cfg: HiTConfig = HiTConfig()):
@@ -415,7 +419,7 @@ class HiT(nn.Module):
         self.register_buffer("beh_std", torch.ones(BEH_CHANNELS))
 
     def set_behavior_stats(self, mean, std) -> None:
-        """Per-channel mean/std (6,) of BIE|BFE over present nodes of the training data."""
+        """Per-channel mean/std (6,) of log1p(BIE|BFE) over present nodes of the training data."""
         mean = torch.as_tensor(np.asarray(mean, dtype=np.float32))
         std = torch.as_tensor(np.asarray(std, dtype=np.float32))
         if mean.shape != (BEH_CHANNELS,) or std.shape != (BEH_CHANNELS,) or not bool((std > 0).all()):
@@ -435,7 +439,9 @@ class HiT(nn.Module):
         O_int = self.interaction(x, rho0, theta0, node_mask)  # (B,d)
         O_beh = None
         if self.behavior is not None:  # static (config), not data-dependent
-            beh = (torch.cat([bie, bfe], dim=-1) - self.beh_mean) / self.beh_std  # (B,T,N,6)
+            beh = torch.cat([bie, bfe], dim=-1)  # (B,T,N,6), raw |dJ/dt|, |d²J/dt²| >= 0
+            beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh)).clamp_min(0.0)
+            beh = (torch.log1p(beh) - self.beh_mean) / self.beh_std  # heavy tails -> log1p, then standardise
             beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh))
             Hm = torch.where(node_mask.unsqueeze(-1), H, torch.zeros_like(H))  # (B,N,3)
             O_beh = self.behavior(beh, Hm)  # (B,d)
@@ -450,9 +456,11 @@ def model_inputs(windows: Mapping[str, np.ndarray], features: Mapping[str, np.nd
     """Numpy windows + featurizer output -> the keyword tensors of ``HiT.forward``.
 
     windows: mapping (or object with attributes) holding ``hist (W,T,N,6) float32`` and
-    ``hist_mask (W,T,N) bool``. features: mapping with ``polar (W,T,N,4)``,
-    ``bie (W,T,N,3)``, ``bfe (W,T,N,3)``, ``H (W,N,3)``, or None (only allowed for
-    models that ignore them, e.g. V-LSTM: zeros are passed). ``node_mask`` = observed at t0.
+    ``hist_mask (W,T,N) bool`` (a ``hit.data.windows.Windows`` works). features: a
+    ``featurizer.api.Features`` (from ``featurize_windows(hist, hist_mask)``) or a mapping
+    with ``polar (W,T,N,4)``, ``bie (W,T,N,3)``, ``bfe (W,T,N,3)`` (raw, not ``bie_n``),
+    ``H (W,N,3)``; or None for models that ignore them (V-LSTM): zeros are passed.
+    ``node_mask`` = observed at t0.
     Returns float32/bool tensors on ``device``.
     """
     def get(src, name):
@@ -482,6 +490,18 @@ def model_inputs(windows: Mapping[str, np.ndarray], features: Mapping[str, np.nd
         **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in feats.items()},
     }
     return {k: v.to(device) for k, v in out.items()}
+
+
+def behavior_stats(bie: np.ndarray, bfe: np.ndarray, hist_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std (6,) of log1p(BIE|BFE) over present (window, step, node) entries.
+
+    bie, bfe: (W, T, N, 3); hist_mask: (W, T, N) bool. std is floored at 1e-3.
+    """
+    m = np.asarray(hist_mask, bool)
+    vals = np.log1p(np.maximum(np.concatenate([np.asarray(bie)[m], np.asarray(bfe)[m]], axis=-1), 0.0))
+    if vals.shape[0] == 0:
+        return np.zeros(BEH_CHANNELS, np.float32), np.ones(BEH_CHANNELS, np.float32)
+    return vals.mean(0).astype(np.float32), np.maximum(vals.std(0), 1e-3).astype(np.float32)
 
 
 def parameter_breakdown(model: nn.Module) -> dict[str, int]:

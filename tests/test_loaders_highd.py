@@ -106,42 +106,35 @@ def test_highd_bbox_to_centre_by_hand(tmp_path):
 
 
 def test_highd_content_problems_counted(tmp_path):
-    truth = _truth()
-    ghost = dict(truth[0], id=99)  # rows of a track missing from tracksMeta
-
-    def mess(rows):
-        rows = list(rows)
-        rows.insert(10, rows[8])           # line 12: duplicate frame of id 7
-        rows.insert(20, rows[3])           # line 22: frame 4 again, after frame 18: out of order... a duplicate
-        rows.insert(25, rows[2].replace(",7,", ",7,", 1))  # also a duplicate
-        return rows
-
-    path = write_highd(tmp_path, truth, shuffle_rows=mess)
-    # add rows for id 99 without meta, and one with an empty x
-    text = path.read_text().splitlines()
-    extra = text[5].split(",")
-    extra[1] = "99"
-    late = text[30].split(",")
-    late[0] = "2"  # id 7 at frame 2 appearing at the end: out of order (and not a duplicate: frame 2 is new)
-    nan_row = text[6].split(",")
-    nan_row[2] = ""
-    nan_row[0] = "41"
-    path.write_text("\n".join(text + [",".join(extra), ",".join(nan_row)]) + "\n")
+    path = write_highd(tmp_path, _truth())
+    lines = path.read_text().splitlines()  # lines[0] = header, lines[k] = file line k + 1
+    ghost = lines[5].split(",")
+    ghost[1] = "99"                       # an id missing from tracksMeta
+    nan_row = lines[6].split(",")
+    nan_row[0], nan_row[2] = "41", ""     # frame 41 of id 7 with an empty x
+    moved = lines.pop(3)                  # frame 3 of id 7, moved to the end: time goes back
+    out = lines + [lines[9], ",".join(ghost), ",".join(nan_row), moved]
+    path.write_text("\n".join(out) + "\n")
+    n = len(lines)
     tracks, report = load_highd(path)
-    assert report.skipped["duplicate (id, time)"] == 3
-    assert report.skipped["id not in tracksMeta"] == 1
-    assert report.skipped["missing or NaN value in column 'x'"] == 1
-    assert report.examples["duplicate (id, time)"] == 12
-    assert report.examples["missing or NaN value in column 'x'"] == len(text) + 2
-    # an out-of-order frame (time goes back within a track in file order)
-    lines = path.read_text().splitlines()
-    moved = lines.pop(3)  # frame 2 of id 7 moves to the end
-    path.write_text("\n".join(lines + [moved]) + "\n")
-    tracks, report = load_highd(path)
-    assert report.skipped["out of order (time goes back within the track)"] == 1
-    assert report.examples["out of order (time goes back within the track)"] == len(lines) + 1
+    assert report.skipped == {
+        "duplicate (id, time)": 1,
+        "id not in tracksMeta": 1,
+        "missing or NaN value in column 'x'": 1,
+        "out of order (time goes back within the track)": 1,
+    }
+    assert report.examples == {
+        "duplicate (id, time)": n + 1,
+        "id not in tracksMeta": n + 2,
+        "missing or NaN value in column 'x'": n + 3,
+        "out of order (time goes back within the track)": n + 4,
+    }
+    assert report.rows_read == len(out) - 1 and report.rows_kept == len(tracks) == len(out) - 1 - 4
+    assert 3 / FRAME_RATE not in tracks.t[tracks.track_id == 7].tolist()
+    # without strict order the moved row is sorted back in
     tracks2, report2 = load_highd(path, strict_order=False)
     assert len(tracks2) == len(tracks) + 1
+    assert "out of order (time goes back within the track)" not in report2.skipped
 
 
 def test_highd_missing_meta_is_fatal(tmp_path):

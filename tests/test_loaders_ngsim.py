@@ -230,3 +230,16 @@ def test_stand_still_keeps_heading_and_lane_change_moves_x(tmp_path):
     assert np.all(h[20:40] == h[19])                  # held through the stop despite the jitter
     assert np.all(tracks.vx[50:] > 0)                 # moving to the right: x grows
     assert np.all(h[50:] < np.pi / 2)
+
+
+def test_cut_inside_the_last_field_is_flagged(peachtree_path, tmp_path):
+    data = peachtree_path.read_bytes()
+    cut = tmp_path / "peachtree-cut.csv"
+    cut.write_bytes(data[:-4])  # "...,peachtree\n" -> "...,peach": all fields still there
+    tracks, report = load(cut)
+    n_lines = data.count(b"\n")
+    assert len(tracks) == 5000 and report.rows_skipped == 0
+    key = "last line has no line end (file cut inside its last field?)"
+    assert report.flagged[key] == 1 and report.flag_examples[key] == n_lines
+    full, full_report = load(peachtree_path)
+    assert key not in full_report.flagged

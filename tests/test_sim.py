@@ -148,6 +148,19 @@ def test_us101_vehicles_change_lanes_merge_and_brake(scenes):
     assert (tr.ay < -1.5).any()
 
 
+def test_drawn_parameters_reach_sumo_aggressive_cars_drive_faster(scenes):
+    """Per-vehicle vTypes take effect: aggressive cars (higher speedFactor, shorter tau) are faster."""
+    tr = load_tracks(scenes / "a" / "tracks.npz")
+    rows = {int(r["track_id"]): r for r in _drivers(scenes / "a" / "drivers.csv")}
+    speed = np.hypot(tr.vx, tr.vy)
+    by_label: dict[str, list[float]] = {n: [] for n in drv.DRIVER_TYPES}
+    for _, tid, sl in tr.track_slices():
+        if rows[tid]["vehicle_class"] == "car" and sl.stop - sl.start >= 50:
+            by_label[rows[tid]["label"]].append(float(speed[sl].mean()))
+    assert min(len(v) for v in by_label.values()) >= 5
+    assert np.mean(by_label["aggressive"]) > np.mean(by_label["calm"]) + 1.0
+
+
 @pytest.mark.parametrize("scene", ["a", "ld"])
 def test_timestamps_are_exact_10hz(scenes, scene):
     tr = load_tracks(scenes / scene / "tracks.npz")

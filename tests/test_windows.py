@@ -279,11 +279,15 @@ def reference_windows(tr: Tracks, cfg: WindowConfig):
     out = []
     drops = {DROP_GAP_HIST: 0, DROP_GAP_FUT: 0}
     origin = tr.t.min()
-    rows = {}                                                # tid -> {slot: row}
+    rows = {}                                                # tid -> {slot: row}, closest row wins
+    best = {}
     for r in range(len(tr)):
         k = int(round((tr.t[r] - origin) / cfg.dt))
-        if abs(tr.t[r] - origin - k * cfg.dt) <= cfg.time_tol + 1e-9:
-            rows.setdefault(int(tr.track_id[r]), {})[k] = r
+        res = abs(tr.t[r] - origin - k * cfg.dt)
+        key = (int(tr.track_id[r]), k)
+        if res <= cfg.time_tol + 1e-9 and res < best.get(key, np.inf):
+            best[key] = res
+            rows.setdefault(key[0], {})[k] = r
     H, F, K = cfg.hist_steps, cfg.fut_steps, cfg.max_neighbors
     lc = int(round(cfg.lane_change_window / cfg.dt))
     for tid, slots in rows.items():
@@ -344,12 +348,12 @@ def reference_windows(tr: Tracks, cfg: WindowConfig):
     return out, drops
 
 
-def random_scene(seed=0, n=40, seconds=30.0):
+def random_scene(seed=0, n=40, seconds=30.0, hz=10):
     rng = np.random.default_rng(seed)
     parts = []
     for i in range(n):
-        start = rng.uniform(0, seconds / 2)
-        t = t10(rng.uniform(6.0, seconds - start), start=round(start, 1))
+        start = round(rng.uniform(0, seconds / 2) * hz) / hz   # one frame clock, as in highD
+        t = start + np.arange(int(rng.uniform(6.0, seconds - start) * hz)) / hz
         keep = rng.random(t.shape) > 0.01                    # occasional missing frames
         t = t[keep]
         v = rng.uniform(5, 25)
@@ -372,9 +376,13 @@ def random_scene(seed=0, n=40, seconds=30.0):
     return build(parts)
 
 
-@pytest.mark.parametrize("cfg", [WindowConfig(), WindowConfig(max_neighbors=3, stride=2)])
-def test_matches_slow_reference(cfg):
-    tr = random_scene()
+@pytest.mark.parametrize("cfg,hz", [
+    (WindowConfig(), 10),
+    (WindowConfig(max_neighbors=3, stride=2), 10),
+    (WindowConfig(max_neighbors=5, stride=3, region_along=15.0, region_lateral=4.0), 25),
+])
+def test_matches_slow_reference(cfg, hz):
+    tr = random_scene(hz=hz)
     w = make_windows(tr, cfg, progress=False)
     ref, drops = reference_windows(tr, cfg)
     assert len(w) == len(ref) > 100
@@ -391,6 +399,7 @@ def test_matches_slow_reference(cfg):
     assert len(set(w.maneuver.tolist())) >= 4
     if cfg.max_neighbors == 3:
         assert w.n_shed.max() > 0
+    assert (w.lat > 0).any() and (w.lon > 0).any()
 
 
 # --------------------------------------------------------------------------------------
@@ -492,3 +501,11 @@ def test_non_finite_rows_become_gaps():
     assert w.counts["rows with non-finite state (treated as absent)"] == 1
     assert w.drops[DROP_GAP_HIST] == 16 and w.drops[DROP_GAP_FUT] == 25
     assert np.isfinite(w.hist).all() and np.isfinite(w.fut).all()
+
+
+def test_track_off_the_grid_phase_is_counted():
+    t = t10(20.0)
+    tr = build([track(1, t, 0.0, t), track(2, np.arange(500) / 25.0 + 0.02, 3.0, t10(50.0)[:500])])
+    w = make_windows(tr, CFG, progress=False)                # track 2's 25 Hz clock is 0.02 s off
+    assert w.counts["tracks with no row on the dt grid"] == 1
+    assert set(w.node_ids[:, 0].tolist()) == {1}

@@ -41,7 +41,7 @@ class Summary:
 
 
 def summarize(path, tracks: Tracks, report: LoadReport | None, w: Windows, dt: float = 0.2,
-              time_tol: float = 0.02) -> Summary:
+              time_tol: float = 0.01) -> Summary:
     """Summary of one loaded file and its windows."""
     steps = source_steps(tracks, dt, time_tol)
     return Summary(
@@ -114,10 +114,11 @@ def format_text(d: dict) -> str:
         d["path"],
         f"  rows          {d['rows']:,} kept of {d['rows_read']:,} read; skipped rows: {reasons(d['skipped_rows'])}",
         f"  tracks        {d['tracks']:,} (source step {steps}; irregular-step tracks "
-        f"{c.get('irregular-step tracks', 0)}, step not dividing dt {c.get('tracks whose step does not divide dt', 0)})",
+        f"{c.get('irregular-step tracks', 0)}, step not dividing dt {c.get('tracks whose step does not divide dt', 0)}, "
+        f"no row on the dt grid {c.get('tracks with no row on the dt grid', 0)})",
         f"  windows       {d['windows']:,} (" + " / ".join(f"{k} {v:,}" for k, v in d["splits"].items()) + ")",
-        f"  dropped       {reasons(d['dropped_windows'])}; segments shorter than a window "
-        f"{c.get('segments shorter than a window', 0):,}",
+        f"  dropped       {reasons(d['dropped_windows'])}; segments without a window start "
+        f"{c.get('segments without a window start', 0):,}",
         f"  neighbours    per window mean {nb['mean']:.2f}, median {nb['median']:g}, max {nb['max']}; "
         f"shed {d['shed']['total']:,} (in {d['shed']['windows']:,} windows)",
     ]

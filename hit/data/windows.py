@@ -8,7 +8,9 @@ Time grid
     Sources differ in rate (NGSIM and our SUMO 10 Hz, highD 25 Hz), so nothing assumes
     10 Hz: each recording gets its own grid ``origin + k * dt`` (origin = its earliest
     timestamp) and a row is *on the grid* at slot ``k`` when ``|t - origin - k dt| <=
-    cfg.time_tol`` (0.02 s). At 10 Hz that is every 2nd row, at 25 Hz every 5th.
+    cfg.time_tol`` (0.01 s, below half a 25 Hz step so one row per slot; the closest
+    wins, the earlier on a tie). At 10 Hz that is every 2nd row, at 25 Hz every 5th. Tracks
+    whose clock phase never meets the grid are counted (``"tracks with no row on the dt grid"``).
     A source whose step does not divide ``dt`` (e.g. 13 Hz radar) mostly misses the
     grid; ``source_steps`` reports the per-track step and such tracks
     (``counts["tracks whose step does not divide dt"]``) so it is not silent.
@@ -22,7 +24,7 @@ Candidates and drops
     A candidate with a missing grid sample in the target's history is dropped as
     ``"gap in target history"``, else one with a missing future sample as
     ``"gap in target future"``; both are counted in ``Windows.drops``.
-    Segments too short for any window are counted in ``counts``. Rows with a non-finite
+    Segments too short for any window (at the stride) are counted in ``counts``. Rows with a non-finite
     x, y, vx, vy, ax or ay (loaders should not produce them) are treated as absent and
     counted, so they turn into gaps rather than NaNs in ``hist``.
 
@@ -37,11 +39,12 @@ Neighbours
 Maneuvers: ``hit.data.maneuvers``; splits: ``hit.data.split``.
 
 Everything is vectorised per recording (one Python loop over grid times for the
-neighbour search, none over windows).
+neighbour search, none over windows). Size: ``hist`` is 9.6 kB per window (float32,
+16 x 25 x 6), so 10 simulated SUMO minutes of the us101 scene at stride 1 (~150k
+windows) take ~1.5 GB; measured ~5 s to build on this machine. Use ``stride`` to thin.
 """
 from __future__ import annotations
 
-import io
 import json
 import zipfile
 from collections import Counter
@@ -75,7 +78,7 @@ class WindowConfig:
     fut_steps: int = 25              # 0.2 ... 5.0 s
     max_neighbors: int = 24          # K; node set = target + K neighbours -> N = K + 1
     stride: int = 1                  # grid steps between window start times (1 = 0.2 s)
-    time_tol: float = 0.02           # s, timestamp matching tolerance to a grid slot
+    time_tol: float = 0.01           # s, timestamp matching tolerance to a grid slot (< half a 25 Hz step)
     region_along: float = 27.432     # m, |dy| bound (90 ft, CS-LSTM grid)
     region_lanes: int = 1            # lanes either side of the target's lane (lanes known)
     region_lateral: float = 6.0      # m, |dx| bound where a lane is unknown
@@ -269,13 +272,14 @@ def save_windows(path, w: Windows) -> Path:
     members["sources"] = np.array(w.sources, dtype=np.str_)
     members["meta"] = np.array(json.dumps({"drops": w.drops, "counts": w.counts}, sort_keys=True), dtype=np.str_)
     members["format_version"] = np.array(WINDOWS_FORMAT_VERSION, dtype=np.int32)
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    # streamed member by member (no in-memory copy of hist); level 1: hist is mostly zeros
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         for name, arr in members.items():
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.asarray(arr), allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
-            zf.writestr(info, buf.getvalue())
+            info._compresslevel = 1  # ZipFile.open(ZipInfo) reads the level from here (public in 3.13)
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asarray(arr), allow_pickle=False)
     return path
 
 
@@ -300,7 +304,7 @@ def load_windows(path) -> Windows:
 
 # ----------------------------------------------------------------------------------------
 # source steps
-def source_steps(tracks: Tracks, dt: float = 0.2, tol: float = 0.02) -> dict:
+def source_steps(tracks: Tracks, dt: float = 0.2, tol: float = 0.01) -> dict:
     """Inferred sampling step per source, from each track's median timestamp difference.
 
     Returns ``{"per_source": {name: median step s}, "irregular tracks": int,
@@ -481,10 +485,11 @@ def _recording_windows(tr: Tracks, src: int, cfg: WindowConfig, progress: bool) 
     grid = _build_grid(t, tid, finite, cfg)
     counts["tracks"] += int(np.unique(tid).shape[0])
     counts["segments"] += int(grid.seg_first.shape[0])
+    counts["tracks with no row on the dt grid"] += int(np.unique(tid).shape[0] - np.unique(grid.seg_tid).shape[0])
     counts["rows on the dt grid"] += int(grid.on_row.shape[0])
     counts["rows sharing a grid slot"] += grid.duplicates
     seg, slot, n_short = _candidates(grid, cfg)
-    counts["segments shorter than a window"] += n_short
+    counts["segments without a window start"] += n_short
     counts["candidate windows"] += int(seg.shape[0])
 
     h, f = cfg.hist_steps, cfg.fut_steps

@@ -15,16 +15,17 @@ Every vehicle gets its own SUMO ``vType``. The draw, for one vehicle, with a
    ``speedFactor`` capped at 0.95, vehicle maxSpeed 25 m/s, length 12 m, width 2.5 m.
    Cars: length ~ N(4.6, 0.3) clipped to [3.8, 5.5] m, width 1.8 m.
 
-Which parameters SUMO 1.28 honours (read from ``MSCFModel_IDM.cpp`` /
-``MSLCM_LC2013.cpp``): IDM uses ``accel``, ``decel``, ``tau`` (desired time headway),
+Which parameters SUMO honours. IDM (read from SUMO's ``src/microsim/cfmodels/MSCFModel_IDM.cpp``;
+the model is unchanged in 1.28) uses ``accel``, ``decel``, ``tau`` (desired time headway),
 ``delta`` (free-road exponent, default 4), ``stepping`` (internal IDM sub-step,
 default 0.25 s, which at our 0.1 s step means one iteration), ``minGap`` and
 ``emergencyDecel``. IDM does **not** use ``sigma`` (driver imperfection is a Krauss
 feature; IDM has no dawdling). We still draw ``sigma`` and write it into the vType
 so the record is complete, but it has no effect on the motion and gets weight 0
-in the aggressiveness score. LC2013 uses ``lcStrategic``, ``lcCooperative``,
-``lcSpeedGain``, ``lcKeepRight``, ``lcAssertive`` (>1 accepts smaller gaps),
-among others; we draw the last four.
+in the aggressiveness score; ``delta`` is drawn (heterogeneous free-road approach)
+but not scored either. LC2013 (SUMO vType documentation) uses ``lcStrategic``,
+``lcCooperative``, ``lcSpeedGain``, ``lcKeepRight``, ``lcAssertive`` (>1 accepts
+smaller gaps), among others; we draw the last four and leave ``lcStrategic`` at 1.
 
 Aggressiveness (``aggressiveness()``) is a weighted mean of normalised parameters,
 each mapped to [0, 1] over its bounds so that 1 is the aggressive end::
@@ -32,7 +33,10 @@ each mapped to [0, 1] over its bounds so that 1 is the aggressive end::
     n(p)      = (p - lo) / (hi - lo)            for accel, decel, speedFactor,
                                                 lcAssertive, lcSpeedGain
     n(p)      = 1 - (p - lo) / (hi - lo)        for tau, minGap, lcCooperative, lcKeepRight
-    aggr      = sum_k w_k n(p_k) / sum_k w_k    with w in ``AGGRESSIVENESS_WEIGHTS``
+    aggr      = sum_k w_k n(p_k) / sum_k w_k    with w in ``AGGRESSIVENESS_WEIGHTS``:
+    accel 0.15, decel 0.05, tau 0.20, minGap 0.10, speedFactor 0.15,
+    lcAssertive 0.15, lcSpeedGain 0.10, lcCooperative 0.05, lcKeepRight 0.05
+    (n is clipped to [0, 1], so the score is in [0, 1] for any input).
 
 The score is computed from the values SUMO gets (after truck scaling), so it describes
 the motion a vehicle can show: a truck driver drawn "aggressive" scores lower than an

@@ -16,10 +16,17 @@ Layouts (lengths in metres):
            Ventura on-ramp / Cahuenga off-ramp auxiliary lane of NGSIM US-101.
            Ramp traffic must change left inside the section, exiting mainline
            traffic must change right into the auxiliary lane. Upstream lead-in
-           600 m, downstream lead-out 300 m at a lower speed limit (the
-           downstream bottleneck that makes the section congested).
+           600 m, downstream lead-out 300 m at a lower speed limit (17 m/s, the
+           downstream bottleneck that, with the weaving, makes the section
+           congested: mean speed ~15 m/s with stop-and-go waves at the defaults).
+           Demand: 900 veh/h per mainline lane (10 % of it exits), 550 veh/h on
+           the on-ramp (15 % of it leaves again at the off-ramp).
 ``lanedrop`` 3 lanes, the rightmost lane ends at x = 320 (3 -> 2); observed
-           x in [0, 640]; lead-in 500 m.
+           x in [0, 640]; lead-in 600 m, lead-out 300 m; 1100 veh/h per lane,
+           above the capacity of two lanes, so a queue forms at the drop.
+
+Only the lanes of the observed edges (and the internal junction lanes between them)
+are recorded; ``observed_x`` is the SUMO x range kept after conversion.
 """
 from __future__ import annotations
 
@@ -35,7 +42,7 @@ LANE_WIDTH = 3.7  # m, 12 ft freeway lanes
 
 @dataclass(frozen=True)
 class Layout:
-    """A road layout: edges, the observed section and the routes with their demand share."""
+    """A road layout: nodes, edges, connections, the observed section, routes and their demand."""
 
     name: str
     observed_edges: tuple[str, ...]      # FCD is recorded on these edges only

@@ -46,12 +46,24 @@ class SumoRun:
 
 
 def sumo_binary(name: str = "sumo") -> str:
-    """Path of a SUMO binary: the venv's ``bin`` next to this interpreter, else $SUMO_HOME/bin, else PATH."""
+    """Path of a SUMO binary (``sumo``, ``netconvert``).
+
+    Looked up in order: the ``eclipse-sumo`` wheel (``sumo.SUMO_HOME/bin``, the real
+    binaries), ``$SUMO_HOME/bin``, the interpreter's ``bin`` (the wheel's Python
+    wrappers), then PATH. Raises ``SimulationError`` when none exists.
+    """
     import sys
 
-    candidates = [Path(sys.executable).parent / name]
+    candidates = []
+    try:
+        import sumo  # the eclipse-sumo wheel  # noqa: PLC0415
+
+        candidates.append(Path(sumo.SUMO_HOME) / "bin" / name)
+    except (ImportError, AttributeError):
+        pass
     if os.environ.get("SUMO_HOME"):
         candidates.append(Path(os.environ["SUMO_HOME"]) / "bin" / name)
+    candidates.append(Path(sys.executable).parent / name)
     for c in candidates:
         if c.is_file() and os.access(c, os.X_OK):
             return str(c)

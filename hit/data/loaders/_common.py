@@ -79,7 +79,8 @@ def drop_nonfinite(cols: dict[str, np.ndarray], required: list[str], line: np.nd
     for name in required:
         bad = keep & ~np.isfinite(cols[name])
         if bad.any():
-            report.skip(f"missing or NaN value in column {labels.get(name, name)!r}", int(bad.sum()), int(line[np.argmax(bad)]))
+            report.skip(f"missing or NaN value in column {labels.get(name, name)!r}", int(bad.sum()),
+                        int(line[np.argmax(bad)]))
             keep &= ~bad
     return keep
 
@@ -199,3 +200,10 @@ def make_tracks(source: str, **cols) -> Tracks:
             out[name] = np.full(n, defaults[name], dtype=dtype)
     out["heading"] = np.asarray(cols["heading"], np.float64) if "heading" in cols else np.arctan2(out["vy"], out["vx"])
     return Tracks(**out, sources=(source,)).sorted()
+
+
+def flag_unterminated(table, report: SourceLoadReport) -> None:
+    """Flag the last row of a CSV whose last line has no line end: a cut inside its last
+    field would look like a shorter number, so a person should look (kept, not skipped)."""
+    if table.last_line_unterminated and len(table):
+        report.flag("last line has no line end (file cut inside its last field?)", 1, int(table.line[-1]))

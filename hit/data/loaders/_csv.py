@@ -140,7 +140,8 @@ def read_csv(
         unterminated = False
         line_no = 2  # file line of the next raw line
         show = (size >= PROGRESS_MIN_BYTES) if progress is None else progress
-        with tqdm(total=size, unit="B", unit_scale=True, desc=f"read {path.name}", disable=not show, leave=False) as bar:
+        with tqdm(total=size, unit="B", unit_scale=True, desc=f"read {path.name}", disable=not show,
+                  leave=False) as bar:
             bar.update(len(head_raw))
             while True:
                 raw = list(islice(f, CHUNK_LINES))
@@ -245,7 +246,10 @@ class _BadCell(Exception):
 def _convert(cells: list[str], kind: str) -> np.ndarray:
     if kind == "str":
         return np.array([c.strip() for c in cells], dtype=np.str_) if cells else np.zeros(0, np.str_)
+    joined = "".join(cells)
     try:
+        if "_" in joined or not joined.isascii():  # float() and numpy accept '1_000' and non-ASCII digits
+            raise ValueError
         arr = np.array(cells, dtype=np.float64)
     except ValueError:
         arr = _convert_slow(cells)
@@ -267,10 +271,10 @@ def _convert_slow(cells: list[str]) -> np.ndarray:
         if not s:
             out[i] = np.nan
             continue
+        if "_" in s or not s.isascii():
+            raise _BadCell(i, f"expected a number, got {c!r}")
         try:
             out[i] = float(s)
         except ValueError:
             raise _BadCell(i, f"expected a number, got {c!r}") from None
-        if "_" in s:  # float() accepts '1_000'; a CSV number never has it
-            raise _BadCell(i, f"expected a number, got {c!r}")
     return out

@@ -38,8 +38,9 @@ def run_bounds(seg_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def chord_direction(x: np.ndarray, y: np.ndarray, seg_start: np.ndarray, track_start: np.ndarray,
                     k: int = 2, min_chord: float = 0.05,
                     fallback: tuple[float, float] = (0.0, 1.0),
-                    moving: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Unit direction of travel (ux, uy), each (R,) float64; see the module docstring.
+                    moving: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit direction of travel (ux, uy), each (R,) float64, and (R,) bool ``assumed``: rows
+    whose track never gives a direction, set to ``fallback``. See the module docstring.
 
     ``track_start`` (R,) bool marks the first row of each track (fill never crosses it).
     ``moving`` (R,) bool, optional: rows where the source says the object moves; other
@@ -48,7 +49,7 @@ def chord_direction(x: np.ndarray, y: np.ndarray, seg_start: np.ndarray, track_s
     """
     n = x.shape[0]
     if n == 0:
-        return np.zeros(0), np.zeros(0)
+        return np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
     first, last = run_bounds(seg_start)
     i = np.arange(n)
     lo = np.maximum(i - k, first)
@@ -65,7 +66,7 @@ def chord_direction(x: np.ndarray, y: np.ndarray, seg_start: np.ndarray, track_s
     missing = np.isnan(ux)
     ux[missing] = fallback[0]
     uy[missing] = fallback[1]
-    return ux, uy
+    return ux, uy, missing
 
 
 def _fill_within_tracks(ux, uy, valid, track_start):

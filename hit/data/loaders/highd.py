@@ -36,7 +36,7 @@ import numpy as np
 from hit.errors import DataFormatError
 from hit.schema import ObjectClass, Tracks
 
-from ._common import SourceLoadReport, clean_order, drop_nonfinite, make_tracks, source_name
+from ._common import SourceLoadReport, clean_order, drop_nonfinite, flag_unterminated, make_tracks, source_name
 from ._csv import read_csv
 
 TRACKS_COLUMNS = (
@@ -116,6 +116,7 @@ def load_highd(tracks_csv, *, name: str | None = None, strict_order: bool = True
     report.rows_read = len(table) + table.blank_lines
     if table.blank_lines:
         report.skip("blank line", table.blank_lines, table.first_blank_line)
+    flag_unterminated(table, report)
     line = table.line
     keep = drop_nonfinite(c, ["frame", "id", *numeric], line, report)
 

@@ -13,11 +13,12 @@ acceleration ``v_Acc`` along the path. We form the vectors as in
 never across a time gap), velocity = v_Vel * direction, acceleration = v_Acc *
 direction + the normal (lane-change / cornering) part of the velocity vector
 differentiated over +-2 samples. On the US-101 extract that normal part has median
-0.13 m/s^2 and 90th percentile 0.92 m/s^2 (NGSIM's jitter; a +-1 sample scheme gives
-1.24). Below 0.5 m/s the direction is held from the previous moving row. Reason:
-the source's speed and along-path acceleration are smoothed by NGSIM and more reliable
-than differentiated positions, but they carry no direction; only the part the source
-lacks is differentiated. Heading = atan2(vy, vx), held through stand-still.
+0.13 m/s^2 and 90th percentile 0.92 m/s^2 (NGSIM's jitter; a +-2 sample chord with a
++-1 sample difference gives 1.24). Below 0.5 m/s the direction is held from the previous moving row (else the
+next); a track that never moves measurably gets +y, flagged in the report. Reason:
+the issue asks for the source's values where present: v_Vel and v_Acc are the data
+set's own speed and acceleration (what NGSIM-based work uses), but carry no direction;
+only the part the source lacks is differentiated. Heading = atan2(vy, vx), held through stand-still.
 
 Position reference. NGSIM Local_X/Local_Y are the *front centre* of the vehicle. The
 native loader moves them to the centre (``position="centre"``, default: centre = front
@@ -54,8 +55,8 @@ from hit.errors import ConfigError, DataFormatError
 from hit.schema import ObjectClass, Tracks
 
 from . import _kinematics as kin
-from ._common import (SourceLoadReport, clean_order, drop_nonfinite, make_tracks, segment_starts, source_name,
-                      split_tracks)
+from ._common import (SourceLoadReport, clean_order, drop_nonfinite, flag_unterminated, make_tracks, segment_starts,
+                      source_name, split_tracks)
 from ._csv import read_csv
 
 FT = 0.3048  # metres per foot, exact
@@ -162,8 +163,7 @@ def _finish(raw, required, names, table, report, source, *, clock, split_gap_s, 
     report.rows_read = len(table) + table.blank_lines
     if table.blank_lines:
         report.skip("blank line", table.blank_lines, table.first_blank_line)
-    if table.last_line_unterminated:
-        report.notes.append("the last line has no line end (a cut inside its last field would go unnoticed)")
+    flag_unterminated(table, report)
     line = table.line
     keep = drop_nonfinite(raw, required, line, report, labels=names)
     sel = np.nonzero(keep)[0]
@@ -194,7 +194,11 @@ def _finish(raw, required, names, table, report, source, *, clock, split_gap_s, 
 
     seg = segment_starts(track_id, t, FRAME_DT)
     track_start = segment_starts(track_id, t, np.inf)
-    ux, uy = kin.chord_direction(r["x"], r["y"], seg, track_start, k=CHORD_K, moving=r["speed"] >= MOVING_SPEED)
+    ux, uy, assumed = kin.chord_direction(r["x"], r["y"], seg, track_start, k=CHORD_K,
+                                          moving=r["speed"] >= MOVING_SPEED)
+    if assumed.any():
+        report.flag("direction of travel unknown (the track never moves measurably): +y assumed",
+                    int(assumed.sum()), int(line[assumed].min()))
     x, y = r["x"], r["y"]
     if to_centre:
         half = 0.5 * np.where(np.isfinite(r["length"]), r["length"], 0.0)

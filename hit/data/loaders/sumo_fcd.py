@@ -43,7 +43,6 @@ from __future__ import annotations
 import gzip
 import re
 import zlib
-from array import array
 from pathlib import Path
 from xml.parsers import expat
 
@@ -90,13 +89,10 @@ def load_sumo_fcd(path, road_axis: str = "x", lengths: dict[str, float] | None =
     classes = classes or {}
 
     n = len(rows["time"])
-    report.rows_read = n
-    line = np.frombuffer(rows["line"], dtype=np.int64).copy() if n else np.zeros(0, np.int64)
-    col = {k: (np.frombuffer(rows[k], dtype=np.float64).copy() if n else np.zeros(0))
-           for k in ("time", "x", "y", "angle", "speed", "acceleration", "length", "width")}
-    vidx = np.frombuffer(rows["vid"], dtype=np.int64).copy() if n else np.zeros(0, np.int64)
-    tidx = np.frombuffer(rows["type"], dtype=np.int64).copy() if n else np.zeros(0, np.int64)
-    lane = np.frombuffer(rows["lane"], dtype=np.int64).copy() if n else np.zeros(0, np.int64)
+    report.rows_read = n + sum(v for k, v in report.skipped.items() if k.endswith("(not a vehicle)"))
+    line = rows["line"]
+    col = {k: rows[k] for k in ("time", *FLOAT_ATTRS)}
+    vidx, tidx, lane = rows["vid"], rows["type"], rows["lane"]
     type_names = rows["type_names"]
 
     # lengths / widths by type where the FCD has none
@@ -188,42 +184,111 @@ def _frame_dt(tid: np.ndarray, t: np.ndarray) -> float:
     return float(np.median(d)) if d.size else 0.1
 
 
+FLOAT_ATTRS = ("x", "y", "angle", "speed", "acceleration", "length", "width")
+CHUNK_ROWS = 200_000
+
+
+class _Columns:
+    """Per-row attribute strings of the current chunk, converted to numbers every CHUNK_ROWS rows."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.raw = {k: [] for k in (*FLOAT_ATTRS, "time", "id", "type", "lane", "line")}
+        self.parts = {k: [] for k in (*FLOAT_ATTRS, "time", "vid", "type", "lane", "line")}
+        self.vid_index: dict[str, int] = {}
+        self.type_index: dict[str, int] = {}
+        self.lane_cache: dict[str, int] = {}
+
+    def __len__(self) -> int:
+        return len(self.raw["line"])
+
+    def flush(self) -> None:
+        raw = self.raw
+        if not raw["line"]:
+            return
+        line = np.array(raw["line"], dtype=np.int64)
+        for k in FLOAT_ATTRS:
+            self.parts[k].append(self._floats(raw[k], line, k))
+        self.parts["time"].append(np.array(raw["time"], dtype=np.float64))
+        vi, ti, lc = self.vid_index, self.type_index, self.lane_cache
+        self.parts["vid"].append(np.array([vi.setdefault(v, len(vi)) for v in raw["id"]], dtype=np.int64))
+        self.parts["type"].append(np.array([ti.setdefault(v, len(ti)) for v in raw["type"]], dtype=np.int64))
+        self.parts["lane"].append(np.array([lc[v] if v in lc else lc.setdefault(v, _lane_index(v))
+                                            for v in raw["lane"]], dtype=np.int64))
+        self.parts["line"].append(line)
+        for v in raw.values():
+            v.clear()
+
+    def _floats(self, cells: list, line: np.ndarray, name: str) -> np.ndarray:
+        try:
+            return np.array(cells, dtype=np.float64)
+        except (ValueError, TypeError):
+            pass
+        for i, c in enumerate(cells):  # find the first bad one, for the message
+            try:
+                float(c)
+            except (ValueError, TypeError):
+                reason = f"expected a number, got {c!r}"
+                raise DataFormatError(self.path, reason, line=int(line[i]), column=name) from None
+        return np.array([float(c) for c in cells], dtype=np.float64)
+
+    def result(self) -> dict:
+        self.flush()
+        out = {}
+        for k, parts in self.parts.items():
+            dtype = np.float64 if k in FLOAT_ATTRS or k == "time" else np.int64
+            out[k] = np.concatenate(parts) if parts else np.zeros(0, dtype)
+        out["vid_names"] = list(self.vid_index)
+        out["type_names"] = list(self.type_index)
+        return out
+
+
+def _lane_index(lane: str) -> int:
+    """'edge_2' -> 2, ':junction_0_1' -> 1, '' or no number -> -1."""
+    idx = lane.rpartition("_")[2]
+    return int(idx) if idx.isdigit() else -1
+
+
 def _parse(path: Path, report: SourceLoadReport, progress: bool | None) -> dict:
-    """Stream the FCD file into flat arrays (array.array) plus id/type name tables."""
-    out = {"time": array("d"), "x": array("d"), "y": array("d"), "angle": array("d"), "speed": array("d"),
-           "acceleration": array("d"), "length": array("d"), "width": array("d"),
-           "vid": array("q"), "type": array("q"), "lane": array("q"), "line": array("q")}
-    vid_index: dict[str, int] = {}
-    type_index: dict[str, int] = {}
-    lane_cache: dict[str, int] = {}
-    state = {"time": np.nan, "root": None, "depth": 0, "in_timestep": False}
-    nan = float("nan")
+    """Stream the FCD file into flat arrays plus the id / type name tables (first-appearance order)."""
+    cols = _Columns(path)
+    raw = cols.raw
+    ap = {k: v.append for k, v in raw.items()}
+    ap_x, ap_y, ap_angle, ap_speed = ap["x"], ap["y"], ap["angle"], ap["speed"]
+    ap_acc, ap_len, ap_wid, ap_time = ap["acceleration"], ap["length"], ap["width"], ap["time"]
+    ap_id, ap_type, ap_lane, ap_line = ap["id"], ap["type"], ap["lane"], ap["line"]
+    state = {"time": 0.0, "root": None, "in_timestep": False}
     p = expat.ParserCreate()
-    p.buffer_text = True
 
     def fail(reason, column=None):
         raise DataFormatError(path, reason, line=p.CurrentLineNumber, column=column)
 
-    def num(attrs, key, required):
-        v = attrs.get(key)
-        if v is None:
-            if required:
-                fail(f"<vehicle> lacks attribute {key!r}", key)
-            return nan
-        try:
-            return float(v)
-        except ValueError:
-            fail(f"expected a number, got {v!r}", key)
-
-    def start(tag, attrs):
-        state["depth"] += 1
-        if state["root"] is None:
-            state["root"] = tag
-            if tag != "fcd-export":
-                fail(f"root element is <{tag}>, expected <fcd-export> (SUMO FCD output)")
-            return
-        if tag == "timestep":
-            tv = attrs.get("time")
+    def start(tag, a):
+        if tag == "vehicle":
+            if not state["in_timestep"]:
+                fail("<vehicle> outside a <timestep>")
+            vid = a.get("id")
+            if vid is None:
+                fail("<vehicle> lacks attribute 'id'", "id")
+            for k in REQUIRED[1:]:
+                if k not in a:
+                    fail(f"<vehicle> lacks attribute {k!r}", k)
+            ap_time(state["time"])
+            ap_x(a["x"])
+            ap_y(a["y"])
+            ap_angle(a["angle"])
+            ap_speed(a["speed"])
+            ap_acc(a.get("acceleration", "nan"))
+            ap_len(a.get("length", "nan"))
+            ap_wid(a.get("width", "nan"))
+            ap_id(vid)
+            ap_type(a.get("type", ""))
+            ap_lane(a.get("lane", ""))
+            ap_line(p.CurrentLineNumber)
+            if len(raw["line"]) >= CHUNK_ROWS:
+                cols.flush()
+        elif tag == "timestep":
+            tv = a.get("time")
             if tv is None:
                 fail("<timestep> lacks attribute 'time'", "time")
             try:
@@ -231,44 +296,14 @@ def _parse(path: Path, report: SourceLoadReport, progress: bool | None) -> dict:
             except ValueError:
                 fail(f"expected a number, got {tv!r}", "time")
             state["in_timestep"] = True
-        elif tag == "vehicle":
-            if not state["in_timestep"]:
-                fail("<vehicle> outside a <timestep>")
-            vid = attrs.get("id")
-            if vid is None:
-                fail("<vehicle> lacks attribute 'id'", "id")
-            out["time"].append(state["time"])
-            out["x"].append(num(attrs, "x", True))
-            out["y"].append(num(attrs, "y", True))
-            out["angle"].append(num(attrs, "angle", True))
-            out["speed"].append(num(attrs, "speed", True))
-            out["acceleration"].append(num(attrs, "acceleration", False))
-            out["length"].append(num(attrs, "length", False))
-            out["width"].append(num(attrs, "width", False))
-            i = vid_index.get(vid)
-            if i is None:
-                i = vid_index[vid] = len(vid_index)
-            out["vid"].append(i)
-            tn = attrs.get("type", "")
-            j = type_index.get(tn)
-            if j is None:
-                j = type_index[tn] = len(type_index)
-            out["type"].append(j)
-            ln = attrs.get("lane")
-            if ln is None:
-                out["lane"].append(-1)
-            else:
-                k = lane_cache.get(ln)
-                if k is None:
-                    idx = ln.rpartition("_")[2]
-                    k = lane_cache[ln] = int(idx) if idx.isdigit() else -1
-                out["lane"].append(k)
-            out["line"].append(p.CurrentLineNumber)
+        elif state["root"] is None:
+            state["root"] = tag
+            if tag != "fcd-export":
+                fail(f"root element is <{tag}>, expected <fcd-export> (SUMO FCD output)")
         elif tag in ("person", "container"):
             report.skip(f"<{tag}> element (not a vehicle)", 1, p.CurrentLineNumber)
 
     def end(tag):
-        state["depth"] -= 1
         if tag == "timestep":
             state["in_timestep"] = False
 
@@ -284,27 +319,26 @@ def _parse(path: Path, report: SourceLoadReport, progress: bool | None) -> dict:
     try:
         with f, tqdm(total=size, unit="B", unit_scale=True, desc=f"read {path.name}", disable=not show,
                      leave=False) as bar:
-            raw = f.fileobj if gz else f
+            under = f.fileobj if gz else f
             last = 0
             while True:
                 block = f.read(1 << 20)
                 if not block:
                     break
                 p.Parse(block, False)
-                pos = raw.tell() if raw is not None else 0
+                pos = under.tell()
                 bar.update(max(0, pos - last))
                 last = pos
             p.Parse(b"", True)
     except expat.ExpatError as exc:
         reason = expat.ErrorString(exc.code)
-        hint = " (file truncated?)" if exc.code in (expat.errors.codes[expat.errors.XML_ERROR_NO_ELEMENTS],
-                                                   expat.errors.codes[expat.errors.XML_ERROR_UNCLOSED_TOKEN]) else ""
+        cut = {expat.errors.codes[expat.errors.XML_ERROR_NO_ELEMENTS],
+               expat.errors.codes[expat.errors.XML_ERROR_UNCLOSED_TOKEN]}
+        hint = " (file truncated?)" if exc.code in cut else ""
         raise DataFormatError(path, f"malformed XML: {reason}{hint} (column {exc.offset + 1})",
                               line=exc.lineno) from exc
     except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
         raise DataFormatError(path, f"broken gzip stream ({exc})") from exc
     if state["root"] is None:
         raise DataFormatError(path, "empty file, expected <fcd-export>", line=1)
-    out["vid_names"] = list(vid_index)
-    out["type_names"] = list(type_index)
-    return out
+    return cols.result()

@@ -1,0 +1,137 @@
+"""Streaming path: one new frame for all tracked objects -> the same features as the offline path.
+
+Per frame, every object is a target. Its node set is itself + the nearest K objects within
+``FeaturizerConfig.stream_region`` metres at this frame (ties by slot; the rest are counted in
+``n_shed``). Only the newest step's graph (polar, DGG, the three centralities) is solved; the
+centralities of the earlier T-1 steps come from a per-(target, object) ring buffer filled by
+earlier frames, and BIE/BFE, the fuzzy inference and the score are recomputed from that ring
+(they span the window by definition).
+
+Equivalence with the offline windows: a step's centralities depend on the node set chosen at
+that step. Offline windows choose the node set once, at t0. The two paths therefore agree
+exactly (≤ 1e-6, tested) whenever a target's node set is the same at every step of the window
+-- e.g. at most K neighbours within the region. When membership changes inside a window the
+streaming values of older steps are those computed with the node set of their own time (the
+only causal choice); documented in docs/featurizer.md.
+
+Budget: ``stream_capacity`` objects at once (more raises BudgetExceeded: the frame is not
+silently truncated). An object's slot is kept for T frames after it was last seen so windows
+that still contain it stay valid, then recycled (its rings cleared).
+
+The id -> slot mapping is a Python dict at the boundary (one lookup per object and frame); the
+rest runs in one njit call with preallocated state and outputs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from featurizer.api import Features, alloc_features
+from featurizer.config import Calibration, FeaturizerConfig, pack_params
+from featurizer.kernels_window import stream_frame
+from hit.errors import BudgetExceeded, DataFormatError
+
+
+@dataclass
+class StreamFrame:
+    """Features of one frame. ``features`` has a leading axis M (the frame's objects, in input
+    order); ``node_ids`` (M, N) int64 track ids of each target's nodes (-1 absent), node 0 = the
+    target; ``n_shed`` (M,) int32 neighbours past the K budget."""
+
+    ids: np.ndarray
+    node_ids: np.ndarray
+    features: Features
+
+
+class StreamingFeaturizer:
+    """Ring-buffered featurizer for a live track stream (frames at ``cfg.dt`` spacing)."""
+
+    def __init__(self, cfg: FeaturizerConfig | None = None, calib: Calibration | None = None,
+                 n_threads: int | None = None):
+        self.cfg = cfg or FeaturizerConfig()
+        self.calib = calib or Calibration.default()
+        self._p = pack_params(self.cfg, self.calib)
+        c, t, n = self.cfg.stream_capacity, self.cfg.hist_steps, self.cfg.n_nodes
+        self._obj_state = np.zeros((c, t, 6), np.float64)
+        self._obj_pres = np.zeros((c, t), np.bool_)
+        self._jring = np.zeros((c, t, c, 3), np.float64)
+        self._jpres = np.zeros((c, t, c), np.bool_)
+        self._out = alloc_features(c, t, n)
+        self._out.node_slots = np.full((c, n), -1, np.int64)
+        self._out.n_shed = np.zeros(c, np.int32)
+        self._slot_of: dict[int, int] = {}
+        self._id_of_slot = np.full(c, -1, np.int64)
+        self._last_seen = np.full(c, -(10 ** 9), np.int64)
+        self._free = list(range(c - 1, -1, -1))
+        self._slots_buf = np.zeros(c, np.int64)
+        self.frame_no = 0
+        threads = numba.get_num_threads() if n_threads is None else int(n_threads)
+        self._n_chunks = max(1, threads)
+
+    # ---- slots ---------------------------------------------------------------------------------
+    def _recycle(self):
+        stale = [i for i, s in self._slot_of.items()
+                 if self.frame_no - self._last_seen[s] >= self.cfg.hist_steps]
+        for i in stale:
+            s = self._slot_of.pop(i)
+            self._id_of_slot[s] = -1
+            self._free.append(s)
+
+    def _alloc(self, track_id: int) -> int:
+        if not self._free:
+            self._recycle()
+        if not self._free:
+            raise BudgetExceeded(
+                f"streaming featurizer: more than stream_capacity={self.cfg.stream_capacity} "
+                f"objects tracked within the last {self.cfg.hist_steps} frames (frame {self.frame_no}); "
+                "raise FeaturizerConfig.stream_capacity")
+        s = self._free.pop()
+        self._slot_of[track_id] = s
+        self._id_of_slot[s] = track_id
+        self._obj_pres[s, :] = False
+        self._jpres[s, :, :] = False
+        self._jpres[:, :, s] = False
+        return s
+
+    # ---- one frame -----------------------------------------------------------------------------
+    def step(self, ids, states) -> StreamFrame:
+        """Featurize one frame. ids (M,) int64 unique track ids; states (M, 6) float64 road frame
+        [x, y (m), vx, vy (m/s), ax, ay (m/s²)]. Returns views into preallocated buffers, valid
+        until the next call (copy to keep)."""
+        ids = np.asarray(ids)
+        states = np.asarray(states, dtype=np.float64)
+        m = ids.shape[0]
+        if ids.ndim != 1 or states.shape != (m, 6):
+            raise DataFormatError("frame", f"ids (M,) and states (M, 6) expected, got {ids.shape} and {states.shape}")
+        if m > self.cfg.stream_capacity:
+            raise BudgetExceeded(f"frame {self.frame_no}: {m} objects > stream_capacity={self.cfg.stream_capacity}")
+        if not np.isfinite(states).all():
+            raise DataFormatError("frame", f"frame {self.frame_no}: non-finite state values")
+        if len(np.unique(ids)) != m:
+            raise DataFormatError("frame", f"frame {self.frame_no}: duplicate track ids")
+        if self.frame_no % self.cfg.hist_steps == 0:
+            self._recycle()
+        slots = self._slots_buf[:m]
+        for k, i in enumerate(ids.tolist()):
+            s = self._slot_of.get(i)
+            if s is None:
+                s = self._alloc(i)
+            slots[k] = s
+            self._last_seen[s] = self.frame_no
+        states = np.ascontiguousarray(states)
+        o = self._out
+        pos = self.frame_no % self.cfg.hist_steps
+        stream_frame(pos, self.frame_no, slots, states, self._obj_state, self._obj_pres, self._jring,
+                     self._jpres, self._p, self.cfg.max_neighbors, self.cfg.stream_region,
+                     self._n_chunks, o.node_slots, o.n_shed, o.polar, o.cent, o.bie, o.bfe,
+                     o.bie_n, o.bfe_n, o.step_score, o.score, o.score_valid, o.H, o.eig_fail)
+        self.frame_no += 1
+        view = Features(polar=o.polar[:m], cent=o.cent[:m], bie=o.bie[:m], bfe=o.bfe[:m],
+                        bie_n=o.bie_n[:m], bfe_n=o.bfe_n[:m], step_score=o.step_score[:m],
+                        score=o.score[:m], score_valid=o.score_valid[:m], H=o.H[:m],
+                        eig_fail=o.eig_fail[:m], n_shed=o.n_shed[:m], node_slots=o.node_slots[:m])
+        ns = o.node_slots[:m]
+        node_ids = np.where(ns >= 0, self._id_of_slot[np.maximum(ns, 0)], -1)
+        return StreamFrame(ids=ids.astype(np.int64), node_ids=node_ids, features=view)

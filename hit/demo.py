@@ -1,0 +1,76 @@
+"""The main job on its embedded default (what ``make demo`` runs).
+
+Until the streaming runtime exists this is the best end-to-end path we have:
+
+1. simulate a short SUMO freeway scene with heterogeneous, labelled drivers;
+2. load the real NGSIM US-101 extract and the scene, cut paper-protocol windows
+   (3 s history, 5 s horizon, 5 Hz) and print their statistics;
+3. evaluate the constant-velocity and constant-acceleration baselines on both
+   (RMSE at 1-5 s, ADE, FDE; test split).
+
+Everything stays on this machine; nothing is downloaded.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from hit import metrics, paths
+from hit.baselines_kinematic import KINEMATIC_BASELINES
+from hit.data.cli import stats_main
+from hit.data.loaders import load
+from hit.data.windows import WindowConfig, make_windows
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"),
+                        help="where the simulated scene is written (default: %(default)s)")
+    parser.add_argument("--sim-minutes", type=float, default=2.0,
+                        help="simulated minutes of the SUMO scene (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=1, help="SUMO and driver seed (default: %(default)s)")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="real recording to evaluate on (default: the shared US-101 extract)")
+
+
+def baseline_table(path: Path, cfg: WindowConfig) -> list[str]:
+    """Markdown rows of the kinematic baselines on the test split of one file."""
+    tracks, _ = load(path)
+    w = make_windows(tracks, cfg, progress=False)
+    test = w.take(w.split == 2)
+    rows = []
+    for name, fn in KINEMATIC_BASELINES.items():
+        pred = fn(test.hist)
+        r = metrics.rmse_at(pred, test.fut)
+        cells = " | ".join(f"{r[h]:.2f}" for h in metrics.HORIZONS_S)
+        rows.append(f"| {path.name} | {name} | {len(test)} | {cells} | "
+                    f"{metrics.ade(pred, test.fut):.2f} | {metrics.fde(pred, test.fut):.2f} |")
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    from hit.sim.generate import generate_scene
+    from hit.sim.scenario import SceneConfig
+
+    t_start = time.perf_counter()
+    real = args.data or paths.us101_extract()
+    cfg = WindowConfig()
+
+    print(f"[1/3] simulating {args.sim_minutes:g} min of the us101 layout (seed {args.seed}) ...")
+    scene = generate_scene(SceneConfig(layout="us101", seed=args.seed, minutes=args.sim_minutes),
+                           out_dir=args.out / f"us101-seed{args.seed}")
+    print(f"      {scene.tracks_path}: {len(scene.tracks)} rows, {scene.tracks.n_tracks()} vehicles")
+
+    print("[2/3] windows (3 s history, 5 s horizon, 5 Hz):")
+    from hit.data.stats import format_text
+    for block in stats_main([real, scene.tracks_path], cfg)["files"]:
+        print(format_text(block))
+
+    print("[3/3] kinematic baselines on the test split (RMSE in m):")
+    print("| data | model | windows | 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for p in (real, scene.tracks_path):
+        for row in baseline_table(Path(p), cfg):
+            print(row)
+    print(f"demo finished in {time.perf_counter() - t_start:.1f} s")
+    return 0

@@ -1,0 +1,153 @@
+"""Evaluate trained predictors and the kinematic baselines on the same windows.
+
+  hit-edge eval WINDOWS.npz... [--split test] [--checkpoint NAME=PATH ...] [--out DIR]
+
+Every predictor sees the same windows (``--split`` of every file: test by default, or
+``all`` for a held-out recording such as an unseen SUMO seed). Metrics, all in metres
+unless stated:
+
+* RMSE at 1, 2, 3, 4, 5 s the CS-LSTM way: per horizon the square root of the mean
+  squared displacement over windows, of the **most likely predicted** mode (the
+  decoder never sees the ground-truth maneuver at test time).
+* ADE, FDE (most likely mode); minADE over all modes (= ADE for one-mode predictors).
+* NLL [nats per future point]: −log Σ_m P(m)·N(y_t | μ_m,t, Σ_m,t), per step (the
+  CS-LSTM test NLL with maneuvers), averaged over steps and windows; for 2-D points in
+  metres. Not defined for CV/CA.
+* maneuver accuracy: argmax of the predicted 9-class distribution = 3·lat + lon label;
+  also lateral and longitudinal accuracy separately.
+
+Constant velocity and constant acceleration (``hit.baselines_kinematic``) are always
+added unless ``--no-baselines``. Output: ``DIR/metrics.json`` and ``DIR/metrics.md``
+(a Markdown table), and the table on stdout.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hit.baselines_kinematic import KINEMATIC_BASELINES, KinematicConfig
+from hit.errors import ConfigError
+from hit.losses import bivariate_nll
+from hit.metrics import HORIZONS_S, ade, fde, min_ade, rmse_at
+from hit.model import HiT, load_checkpoint
+from hit.train import SPLIT_NAMES, WindowData, load_window_data, predict
+
+
+def mixture_nll(traj: np.ndarray, mode_logp: np.ndarray, fut: np.ndarray) -> float:
+    """Mean per-step GMM NLL: traj (W,M,F,5), mode_logp (W,M), fut (W,F,2) -> nats per point."""
+    t = torch.from_numpy(traj.astype(np.float64))
+    y = torch.from_numpy(fut.astype(np.float64))[:, None]  # (W,1,F,2)
+    logp = torch.from_numpy(mode_logp.astype(np.float64))[:, :, None]  # (W,M,1)
+    ll = torch.logsumexp(logp - bivariate_nll(t, y), dim=1)  # (W,F)
+    return float(-ll.mean())
+
+
+def trajectory_metrics(pred: np.ndarray, fut: np.ndarray, dt: float, modes: np.ndarray | None = None) -> dict:
+    """RMSE at 1..5 s, ADE, FDE, minADE for pred (W,F,2) [and all modes (W,M,F,2)] against fut (W,F,2)."""
+    rm = rmse_at(pred, fut, dt, HORIZONS_S)
+    out: dict[str, Any] = {f"rmse_{int(h)}s": v for h, v in rm.items()}
+    out["ade"] = ade(pred, fut)
+    out["fde"] = fde(pred, fut)
+    out["min_ade"] = min_ade(modes if modes is not None else pred[:, None], fut)
+    return out
+
+
+def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool = True, name: str = "") -> dict:
+    """All metrics of one torch predictor on ``data`` (most likely predicted mode)."""
+    t0 = time.perf_counter()
+    traj, logp, lat_logits, lon_logits = predict(model, data, batch_size, progress, desc=f"eval {name}")
+    best = logp.argmax(axis=1)  # predicted probabilities only
+    ml = traj[np.arange(len(traj)), best, :, :2]
+    out = trajectory_metrics(ml, data.fut, model.cfg.dt, traj[..., :2])
+    out["nll"] = mixture_nll(traj, logp, data.fut)
+    if lat_logits is not None:
+        out["maneuver_acc"] = float((best == 3 * data.lat + data.lon).mean())
+        out["lat_acc"] = float((lat_logits.argmax(1) == data.lat).mean())
+        out["lon_acc"] = float((lon_logits.argmax(1) == data.lon).mean())
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def evaluate(paths, split: str, checkpoints: dict[str, Path], baselines: bool = True, max_windows: int = 0,
+             seed: int = 0, threads: int = 2, progress: bool = True) -> dict[str, Any]:
+    """Metrics of every checkpoint (and CV/CA) on the same windows; returns the JSON-able report."""
+    if split not in (*SPLIT_NAMES, "all"):
+        raise ConfigError(f"--split {split!r}: choose from {(*SPLIT_NAMES, 'all')}")
+    torch.set_num_threads(threads)
+    models = {name: load_checkpoint(p) for name, p in checkpoints.items()}
+    needs_features = any(isinstance(m, HiT) and m.cfg.use_behavior for m, _ in models.values())
+    data = load_window_data(paths, SPLIT_NAMES.get(split), max_windows, seed, needs_features, threads, progress)
+    rows: dict[str, dict] = {}
+    if baselines:
+        kcfg = KinematicConfig(fut_steps=data.fut.shape[1])
+        for name, fn in KINEMATIC_BASELINES.items():
+            rows[name.upper()] = trajectory_metrics(fn(data.hist, kcfg), data.fut, kcfg.dt)
+    for name, (model, payload) in models.items():
+        rows[name] = model_metrics(model, data, progress=progress, name=name)
+        rows[name]["checkpoint"] = str(checkpoints[name])
+        rows[name]["parameters"] = sum(p.numel() for p in model.parameters())
+    counts = np.bincount(3 * data.lat + data.lon, minlength=9)
+    return {"windows": len(data), "split": split, "paths": [str(p) for p in paths],
+            "maneuver_counts": counts.tolist(), "torch": torch.__version__, "python": platform.python_version(),
+            "results": rows}
+
+
+def markdown(report: dict) -> str:
+    """The report as a Markdown table (RMSE 1-5 s, ADE, FDE, minADE, NLL, maneuver accuracy)."""
+    cols = [*(f"rmse_{int(h)}s" for h in HORIZONS_S), "ade", "fde", "min_ade", "nll", "maneuver_acc"]
+    heads = [*(f"RMSE {int(h)} s" for h in HORIZONS_S), "ADE", "FDE", "minADE", "NLL", "man. acc."]
+    lines = [f"{report['windows']:,} windows, split `{report['split']}` of "
+             + ", ".join(f"`{Path(p).name}`" for p in report["paths"]) + " (metres; NLL nats/point)", "",
+             "| predictor | " + " | ".join(heads) + " |", "|---" * (len(heads) + 1) + "|"]
+    for name, r in report["results"].items():
+        cells = []
+        for c in cols:
+            v = r.get(c)
+            cells.append("-" if v is None else (f"{100 * v:.1f} %" if c == "maneuver_acc" else f"{v:.2f}"))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _parse_checkpoints(items: list[str]) -> dict[str, Path]:
+    out: dict[str, Path] = {}
+    for it in items:
+        name, _, path = it.rpartition("=") if "=" in it else ("", "", it)
+        p = Path(path)
+        name = name or (p.parent.name if p.stem in ("best", "last") else p.stem)
+        if name in out:
+            raise ConfigError(f"--checkpoint name {name!r} given twice; use NAME=PATH")
+        out[name] = p
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("paths", nargs="+", type=Path, metavar="WINDOWS.npz", help="windows files (hit-edge data windows)")
+    parser.add_argument("--split", default="test", help="train | val | test | all (default %(default)s)")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
+                        help="a checkpoint from hit-edge train (repeatable); NAME defaults to its directory")
+    parser.add_argument("--no-baselines", action="store_true", help="skip constant velocity / acceleration")
+    parser.add_argument("--max-windows", type=int, default=0, help="seeded random subset, 0 = all")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the subset")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None, help="write metrics.json and metrics.md here")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    report = evaluate(args.paths, args.split, _parse_checkpoints(args.checkpoint), not args.no_baselines,
+                      args.max_windows, args.seed, args.threads, not args.no_progress)
+    md = markdown(report)
+    print(md, end="")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "metrics.json").write_text(json.dumps(report, indent=1) + "\n")
+        (args.out / "metrics.md").write_text(md)
+        print(f"wrote {args.out / 'metrics.json'} and {args.out / 'metrics.md'}")
+    return 0

@@ -1,0 +1,363 @@
+"""Train HiT (S), its -BA ablation or V-LSTM on paper-protocol windows (paper §5.1).
+
+  hit-edge train WINDOWS.npz... --out DIR [--model hit|hit-ba|vlstm] [--epochs 12] ...
+
+WINDOWS.npz are files written by ``hit-edge data windows`` (``hit.data.windows``).
+From every file the windows of split 0 train and split 1 validate; split 2 (test) is
+never read here. The behavior features are computed by the numba featurizer
+(``featurizer.api.featurize_windows``) in this process (nothing is cached on disk).
+
+Recipe (paper §5.1 "Training and Implementation Details", App. F): Adam, learning rate
+1e-3 annealed to 1e-5 by CosineAnnealingWarmRestarts (stepped per batch, restart every
+``--restart-epochs``), batch 128, gradient-norm clipping, loss = Kendall-weighted
+bivariate NLL + MSE + maneuver CE (``hit.losses``), a fixed seed. After every epoch the
+validation split is scored (RMSE at 1-5 s of the most likely *predicted* mode); the best
+epoch is kept as DIR/best.pt, the latest full state (model, optimiser, scheduler, loss
+weights, history) as DIR/last.pt, which ``--resume`` continues from. Training stops
+early after ``--patience`` epochs without improvement, or when ``--time-limit-min``
+is used up (the epoch is cut short, validated and saved; a resume starts the next one).
+
+Batches are trimmed to the largest number of nodes present in them (absent slots are
+trailing); the model's output does not depend on absent slots (tests/test_model.py),
+so this is exact and saves most of the cost on sparse data (US-101: ~2 nodes of 25).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hit.errors import ConfigError, DataFormatError, ModelLoadError
+from hit.losses import HiTLoss, LossTerms, loss_config_for
+from hit.model import (
+    HiT, behavior_stats, build_model, load_checkpoint, model_inputs, most_likely, save_checkpoint,
+)
+
+MODEL_CHOICES = {
+    "hit": ("hit", {}),
+    "hit-ba": ("hit", {"use_behavior": False}),
+    "vlstm": ("vlstm", {}),
+}
+SPLIT_NAMES = {"train": 0, "val": 1, "test": 2}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that decides a training run (stored in every checkpoint)."""
+
+    model: str = "hit"  # a MODEL_CHOICES key
+    epochs: int = 12  # paper: 12 on NGSIM/highD
+    batch_size: int = 128  # paper: 128
+    lr: float = 1e-3
+    lr_min: float = 1e-5
+    restart_epochs: int = 4  # CAWR T_0, epochs
+    grad_clip: float = 5.0  # max global gradient norm
+    seed: int = 0
+    patience: int = 3  # epochs without validation improvement before stopping
+    max_train_windows: int = 0  # 0 = all; else a seeded random subset
+    max_val_windows: int = 5000
+    threads: int = 2  # torch and numba threads
+    time_limit_min: float = 0.0  # 0 = none
+
+    def __post_init__(self):
+        if self.model not in MODEL_CHOICES:
+            raise ConfigError(f"TrainConfig.model={self.model!r}: choose from {sorted(MODEL_CHOICES)}")
+        for name in ("epochs", "batch_size", "restart_epochs", "threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.lr_min <= self.lr:
+            raise ConfigError(f"TrainConfig: need 0 < lr_min <= lr, got {self.lr_min}, {self.lr}")
+        if self.grad_clip <= 0 or self.patience < 1 or self.max_train_windows < 0 or self.max_val_windows < 0:
+            raise ConfigError(f"TrainConfig: bad grad_clip/patience/max_*_windows in {self}")
+
+
+# ------------------------------------------------------------------------------ data
+
+@dataclass
+class WindowData:
+    """Windows + featurizer outputs as numpy arrays, one row per window (W).
+
+    hist (W,T,N,6) float32, hist_mask (W,T,N) bool, fut (W,F,2) float32 m, lat/lon (W,) int64,
+    features: dict polar/bie/bfe/H (float32) or None (models that ignore them),
+    source (W,) str: the source file and recording of each window.
+    """
+
+    hist: np.ndarray
+    hist_mask: np.ndarray
+    fut: np.ndarray
+    lat: np.ndarray
+    lon: np.ndarray
+    features: dict[str, np.ndarray] | None
+    source: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.hist.shape[0])
+
+    def batch(self, idx: np.ndarray, trim: bool = True):
+        """(inputs dict for the model, fut, lat, lon) tensors of windows ``idx``; nodes trimmed to the present ones."""
+        n = self.hist.shape[2]
+        if trim:
+            present = self.hist_mask[idx].any(axis=1)  # (b,N)
+            cols = np.flatnonzero(present.any(axis=0))
+            n = int(cols[-1]) + 1 if cols.size else 1
+        win = {"hist": self.hist[idx, :, :n], "hist_mask": self.hist_mask[idx, :, :n]}
+        feats = None
+        if self.features is not None:
+            feats = {k: (v[idx, :n] if k == "H" else v[idx, :, :n]) for k, v in self.features.items()}
+        return (model_inputs(win, feats), torch.from_numpy(self.fut[idx]),
+                torch.from_numpy(self.lat[idx]), torch.from_numpy(self.lon[idx]))
+
+
+FEATURE_KEYS = ("polar", "bie", "bfe", "H")
+
+
+def featurize(hist: np.ndarray, hist_mask: np.ndarray, threads: int, chunk: int = 8192,
+              progress: bool = True) -> dict[str, np.ndarray]:
+    """Featurizer outputs the model reads (``FEATURE_KEYS``), computed in chunks to bound memory."""
+    from featurizer.api import featurize_windows  # numba; imported only when needed
+
+    W = hist.shape[0]
+    out: dict[str, np.ndarray] = {}
+    for s in tqdm(range(0, W, chunk), desc="featurize", unit="chunk", disable=not progress or W <= chunk):
+        f = featurize_windows(hist[s:s + chunk], hist_mask[s:s + chunk], n_threads=threads)
+        for k in FEATURE_KEYS:
+            v = getattr(f, k)
+            if k not in out:
+                out[k] = np.empty((W,) + v.shape[1:], np.float32)
+            out[k][s:s + chunk] = v
+    return out
+
+
+def load_window_data(paths, split: int | None, max_windows: int = 0, seed: int = 0, with_features: bool = True,
+                     threads: int = 2, progress: bool = True) -> WindowData:
+    """Windows of ``split`` (None = all) from every file, optionally a seeded subset, with features."""
+    from hit.data.windows import load_windows  # numpy only
+
+    parts = []
+    for p in paths:
+        w = load_windows(p)
+        sel = np.flatnonzero(w.split == split) if split is not None else np.arange(len(w))
+        names = np.array([f"{Path(p).name}:{s}" for s in w.sources])
+        parts.append((w.hist[sel], w.hist_mask[sel], w.fut[sel], w.lat[sel], w.lon[sel], names[w.source[sel]]))
+    if not parts:
+        raise ConfigError("no windows files given")
+    cols = [np.concatenate([p[i] for p in parts]) for i in range(6)]
+    if len(cols[0]) == 0:
+        raise DataFormatError(", ".join(map(str, paths)), f"no windows of split {split}")
+    if max_windows and len(cols[0]) > max_windows:
+        keep = np.sort(np.random.default_rng(seed).choice(len(cols[0]), max_windows, replace=False))
+        cols = [c[keep] for c in cols]
+    hist, mask, fut, lat, lon, source = cols
+    feats = featurize(hist, mask, threads, progress=progress) if with_features else None
+    return WindowData(hist, mask, fut, lat.astype(np.int64), lon.astype(np.int64), feats, source)
+
+
+# ------------------------------------------------------------------------------ scoring
+
+@torch.no_grad()
+def predict(model, data: WindowData, batch_size: int = 256, progress: bool = False, desc: str = "predict"):
+    """Run ``model`` over ``data``: (traj (W,M,F,5), mode_logp (W,M), lat_logits (W,3)|None, lon_logits|None) numpy."""
+    model.eval()
+    trajs, logps, lats, lons = [], [], [], []
+    for s in tqdm(range(0, len(data), batch_size), desc=desc, unit="batch", disable=not progress):
+        inp, _, _, _ = data.batch(np.arange(s, min(s + batch_size, len(data))))
+        out = model(**inp)
+        trajs.append(out.traj.numpy())
+        logps.append(out.mode_logp.numpy())
+        if out.lat_logits is not None:
+            lats.append(out.lat_logits.numpy())
+            lons.append(out.lon_logits.numpy())
+    cat = np.concatenate
+    return cat(trajs), cat(logps), (cat(lats) if lats else None), (cat(lons) if lons else None)
+
+
+@torch.no_grad()
+def validate(model, loss_fn: HiTLoss, data: WindowData, batch_size: int = 256) -> dict[str, float]:
+    """Mean loss terms and RMSE at 1..5 s (most likely predicted mode) on ``data``."""
+    from hit.metrics import rmse_at
+
+    model.eval()
+    sums: dict[str, float] = {}
+    preds = []
+    for s in range(0, len(data), batch_size):
+        idx = np.arange(s, min(s + batch_size, len(data)))
+        inp, fut, lat, lon = data.batch(idx)
+        out = model(**inp)
+        terms = loss_fn(out, fut, lat, lon)
+        for k, v in terms._asdict().items():
+            sums[k] = sums.get(k, 0.0) + float(v) * len(idx)
+        preds.append(most_likely(out)[..., :2].numpy())
+    res = {f"val_{k}": v / len(data) for k, v in sums.items()}
+    rmse = rmse_at(np.concatenate(preds), data.fut)
+    res.update({f"val_rmse_{int(h)}s": v for h, v in rmse.items()})
+    res["val_rmse_mean"] = float(np.mean(list(rmse.values())))
+    return res
+
+
+# ------------------------------------------------------------------------------ training
+
+def _make_model(cfg: TrainConfig):
+    kind, model_cfg = MODEL_CHOICES[cfg.model]
+    torch.manual_seed(cfg.seed)
+    return build_model(kind, model_cfg)
+
+
+def _schedule(opt, cfg: TrainConfig):
+    """CAWR in epoch units; ``step(epoch + fraction)`` after every batch."""
+    return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(opt, T_0=cfg.restart_epochs, eta_min=cfg.lr_min)
+
+
+def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress: bool = True,
+               log=print) -> dict[str, Any]:
+    """Train on split 0 of ``paths``, validate on split 1; write DIR/{last,best}.pt and history.json.
+
+    Returns ``{"history": [...per epoch...], "best": {...}, "wall_s": float, "stopped": str}``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    t_start = time.perf_counter()
+    model = _make_model(cfg)
+    needs_features = isinstance(model, HiT) and model.cfg.use_behavior
+    train = load_window_data(paths, SPLIT_NAMES["train"], cfg.max_train_windows, cfg.seed, needs_features,
+                             cfg.threads, progress)
+    val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, needs_features,
+                           cfg.threads, progress)
+    log(f"train: {len(train):,} windows, val: {len(val):,} windows, model {cfg.model}, "
+        f"{sum(p.numel() for p in model.parameters()):,} parameters")
+    if needs_features:
+        model.set_behavior_stats(*behavior_stats(train.features["bie"], train.features["bfe"], train.hist_mask))
+    loss_fn = HiTLoss(loss_config_for(model.cfg))
+    opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=cfg.lr)
+    steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
+    sched = _schedule(opt, cfg)
+    history: list[dict] = []
+    best = {"val_rmse_mean": float("inf"), "epoch": -1}
+    start_epoch, bad_epochs = 0, 0
+    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    if resume and last_path.exists():
+        start_epoch, history, best, bad_epochs = _restore(last_path, cfg, model, loss_fn, opt, sched)
+        log(f"resumed from {last_path} after epoch {start_epoch}")
+    stopped = "epochs"
+    for epoch in range(start_epoch, cfg.epochs):
+        if bad_epochs >= cfg.patience:
+            stopped = "early stop"
+            break
+        model.train()
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
+        torch.manual_seed(cfg.seed * 1000 + epoch)
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                   disable=not progress)
+        sums, seen, cut = {"total": 0.0, "nll": 0.0, "mse": 0.0, "ce": 0.0}, 0, False
+        t_epoch = time.perf_counter()
+        for i in bar:
+            idx = order[i * cfg.batch_size:(i + 1) * cfg.batch_size]
+            inp, fut, lat, lon = train.batch(idx)
+            terms: LossTerms = loss_fn(model(**inp), fut, lat, lon)
+            opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            torch.nn.utils.clip_grad_norm_(list(model.parameters()) + list(loss_fn.parameters()), cfg.grad_clip)
+            opt.step()
+            sched.step(epoch + (i + 1) / steps_per_epoch)
+            if not torch.isfinite(terms.total):
+                raise ConfigError(f"training diverged at epoch {epoch + 1}, batch {i}: loss {float(terms.total)}")
+            for k in sums:
+                sums[k] += float(getattr(terms, k).detach()) * len(idx)
+            seen += len(idx)
+            if i % 20 == 0:
+                bar.set_postfix(loss=f"{sums['total'] / seen:.3f}", mse=f"{sums['mse'] / seen:.2f}",
+                                lr=f"{sched.get_last_lr()[0]:.1e}")
+            if cfg.time_limit_min and time.perf_counter() - t_start > 60.0 * cfg.time_limit_min:
+                cut = True
+                break
+        bar.close()
+        row = {"epoch": epoch + 1, "batches": i + 1, "train_s": time.perf_counter() - t_epoch,
+               **{f"train_{k}": v / max(seen, 1) for k, v in sums.items()},
+               "lr": sched.get_last_lr()[0], **validate(model, loss_fn, val)}
+        history.append(row)
+        improved = row["val_rmse_mean"] < best["val_rmse_mean"]
+        if improved:
+            best = {"epoch": epoch + 1, **{k: v for k, v in row.items() if k.startswith("val_")}}
+            bad_epochs = 0
+            save_checkpoint(best_path, model, extra={"train_config": asdict(cfg), "best": best,
+                                                     "loss_state": loss_fn.state_dict()})
+        else:
+            bad_epochs += 1
+        save_checkpoint(last_path, model, extra={
+            "train_config": asdict(cfg), "epoch": epoch + 1, "history": history, "best": best,
+            "bad_epochs": bad_epochs, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+            "loss_state": loss_fn.state_dict()})
+        log(f"epoch {epoch + 1}: train loss {row['train_total']:.3f} | val RMSE 1-5 s "
+            + " ".join(f"{row[f'val_rmse_{h}s']:.2f}" for h in range(1, 6))
+            + f" m, val NLL {row['val_nll']:.2f}{' (best)' if improved else ''}")
+        if cut:
+            stopped = "time limit"
+            break
+        if bad_epochs >= cfg.patience:
+            stopped = "early stop"
+            break
+    wall = time.perf_counter() - t_start
+    result = {"history": history, "best": best, "wall_s": wall, "stopped": stopped, "train_config": asdict(cfg),
+              "train_windows": len(train), "val_windows": len(val), "paths": [str(p) for p in paths]}
+    (out_dir / "history.json").write_text(json.dumps(result, indent=1) + "\n")
+    log(f"done ({stopped}) in {wall / 60:.1f} min; best epoch {best['epoch']} "
+        f"val RMSE mean {best['val_rmse_mean']:.3f} m -> {best_path}")
+    return result
+
+
+def _restore(path, cfg: TrainConfig, model, loss_fn, opt, sched):
+    loaded, payload = load_checkpoint(path)
+    extra = payload["extra"]
+    old = extra.get("train_config", {})
+    same = {k: v for k, v in old.items() if k not in ("epochs", "time_limit_min", "patience", "threads")}
+    now = {k: v for k, v in asdict(cfg).items() if k in same}
+    if same != now:
+        raise ModelLoadError(f"{path}: cannot resume, training config differs: "
+                             + ", ".join(f"{k} {same[k]!r} -> {now[k]!r}" for k in same if same[k] != now[k]))
+    model.load_state_dict(loaded.state_dict())
+    loss_fn.load_state_dict(extra["loss_state"])
+    opt.load_state_dict(extra["optimizer"])
+    sched.load_state_dict(extra["scheduler"])
+    return int(extra["epoch"]), list(extra["history"]), dict(extra["best"]), int(extra["bad_epochs"])
+
+
+# ------------------------------------------------------------------------------ CLI
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = TrainConfig()
+    parser.add_argument("paths", nargs="+", type=Path, metavar="WINDOWS.npz",
+                        help="windows files (hit-edge data windows); split 0 trains, split 1 validates")
+    parser.add_argument("--out", type=Path, required=True, help="output directory (last.pt, best.pt, history.json)")
+    parser.add_argument("--model", choices=sorted(MODEL_CHOICES), default=d.model,
+                        help="hit = HiT (S); hit-ba = without the behavior module; vlstm = target-only LSTM")
+    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--lr", type=float, default=d.lr, help="initial learning rate (default %(default)s)")
+    parser.add_argument("--lr-min", type=float, default=d.lr_min, help="CAWR floor (default %(default)s)")
+    parser.add_argument("--restart-epochs", type=int, default=d.restart_epochs, help="CAWR period in epochs")
+    parser.add_argument("--clip", type=float, default=d.grad_clip, help="max gradient norm (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--patience", type=int, default=d.patience, help="early stop after N epochs w/o improvement")
+    parser.add_argument("--max-train-windows", type=int, default=d.max_train_windows, help="0 = all")
+    parser.add_argument("--max-val-windows", type=int, default=d.max_val_windows)
+    parser.add_argument("--threads", type=int, default=d.threads, help="torch + numba threads")
+    parser.add_argument("--time-limit-min", type=float, default=d.time_limit_min, help="wall-time budget, 0 = none")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                      lr_min=args.lr_min, restart_epochs=args.restart_epochs, grad_clip=args.clip, seed=args.seed,
+                      patience=args.patience, max_train_windows=args.max_train_windows,
+                      max_val_windows=args.max_val_windows, threads=args.threads, time_limit_min=args.time_limit_min)
+    train_main(cfg, args.paths, args.out, resume=args.resume, progress=not args.no_progress)
+    return 0
+
