@@ -29,6 +29,10 @@ CALIB_FORMAT = "hit-edge/featurizer-calibration"
 CALIB_FORMAT_VERSION = 1
 DEFAULT_CALIB_RESOURCE = "calib-v1.json"
 
+# numba fastmath flags for every kernel: reassociation/contraction/approximate functions, but NOT
+# 'nnan'/'ninf' -- the q-ROFWEBM relies on log(0) = -inf and the guards test for NaN.
+FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}   # a set: numba rejects frozenset
+
 # ---- layout of the flat float64 parameter vector handed to the kernels ---------------------
 P_DT = 0            # s, time between history steps
 P_R = 1             # m, DGG radius (eq. 8)

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 
+from featurizer.config import FASTMATH
 from numba import njit
 
 from featurizer.config import (P_BETA, P_BP_BFE, P_BP_BIE, P_DT, P_H, P_LITERAL, P_NORM_BFE,
@@ -39,7 +40,7 @@ from featurizer.config import (P_BETA, P_BP_BFE, P_BP_BIE, P_DT, P_H, P_LITERAL,
                                P_WBFE, P_WBIE)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def membership3(x, p, off, out):
     """Appendix-D Low/Medium/High memberships of x ∈ [0, 1] (clipped) with the 5 breakpoints
     p[off:off+5] = (L_end, M_start, M_peak, M_end, H_start); writes out[0:3]."""
@@ -67,7 +68,7 @@ def membership3(x, p, off, out):
         out[2] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def nonmembership(mu, q):
     """q-ROFS non-membership ν = (1 - μ^q)^(1/q)."""
     v = 1.0 - mu ** q
@@ -75,7 +76,7 @@ def nonmembership(mu, q):
 
 
 # Table 3: RULE_OUT[bie_level][bfe_level] -> output level (0 L, 1 M, 2 H)
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def rule_out(a, b):
     if a == 2:
         return 2
@@ -84,7 +85,7 @@ def rule_out(a, b):
     return 1 if b == 2 else 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def infer_rules_mu(mu_i, mu_f, mu_out):
     """Hot path of :func:`infer_rules`: memberships only (the non-memberships of the output are
     (1 - μ^q)^(1/q) of these, since ν is decreasing in μ; the tests check that)."""
@@ -98,7 +99,7 @@ def infer_rules_mu(mu_i, mu_f, mu_out):
                 mu_out[c] = fire
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def infer_rules(mu_i, mu_f, q, mu_out, nu_out):
     """Max-Min inference of Table 3 on q-ROF pairs. mu_i, mu_f (3,) memberships of BIE / BFE in
     L, M, H; writes mu_out, nu_out (3,) for the output sets L, M, H."""
@@ -118,7 +119,7 @@ def infer_rules(mu_i, mu_f, q, mu_out, nu_out):
                 nu_out[c] = fire_nu
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _pow(a, e):
     """a ** e for a >= 0, with the common exponents 1, 2, 3 done by multiplication."""
     if e == 1.0:
@@ -132,7 +133,7 @@ def _pow(a, e):
     return math.exp(e * math.log(a))
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _scalar_mult_mu(mq, lam):
     """Einstein scalar multiple on the q-th-power scale: ((1+m)^λ - (1-m)^λ) / ((1+m)^λ + (1-m)^λ)."""
     a = _pow(1.0 + mq, lam)
@@ -140,7 +141,7 @@ def _scalar_mult_mu(mq, lam):
     return (a - b) / (a + b)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _power_mu(t, e):
     """Einstein power of a membership (q-th-power scale): 2 t^e / ((2 - t)^e + t^e)."""
     if e == 1.0:
@@ -149,14 +150,7 @@ def _power_mu(t, e):
     return 2.0 * te / (_pow(2.0 - t, e) + te)
 
 
-@njit(cache=True)
-def _scalar_mult_nu(nq, lam):
-    """Einstein scalar multiple of a non-membership: 2 n^λ / ((2 - n)^λ + n^λ)."""
-    nl = _pow(nq, lam)
-    return 2.0 * nl / (_pow(2.0 - nq, lam) + nl)
-
-
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def webm(z, tau, m, p, xb, xf, yb, yf):
     """q-ROFWEBM of the m step pairs <z_i, (1 - z_i^q)^(1/q)> with time-decay weights.
 
@@ -175,18 +169,19 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
         gsum += math.exp(-beta * tau[i])
     for i in range(m):
         g = math.exp(-beta * tau[i]) / gsum
-        lam_b = m * g * p[P_WBIE]
-        lam_f = m * g * p[P_WBFE]
-        mq = _pow(z[i], q)
-        nq = 1.0 - mq
-        if nq < 0.0:
-            nq = 0.0
-        xb[i] = _power_mu(_scalar_mult_mu(mq, lam_b), o)
-        xf[i] = _power_mu(_scalar_mult_mu(mq, lam_f), h)
-        gb = _scalar_mult_nu(nq, lam_b)
-        gf = _scalar_mult_nu(nq, lam_f)
-        yb[i] = gb if o == 1.0 else _scalar_mult_mu(gb, o)   # Einstein power of a ν: T form
-        yf[i] = gf if h == 1.0 else _scalar_mult_mu(gf, h)
+        # Einstein scalar multiple λ·<μ, ν> on the q-th-power scale: with A = (1 + μ^q)^λ and
+        # B = (1 - μ^q)^λ, μ'^q = (A - B)/(A + B) = tanh(λ atanh μ^q) and, because ν^q = 1 - μ^q
+        # for our pairs, ν'^q = 2 B / (A + B) = 1 - μ'^q (the tests check both against the
+        # printed formulas).
+        at = math.atanh(min(_pow(z[i], q), 1.0))
+        tb = math.tanh(m * g * p[P_WBIE] * at)
+        tf = math.tanh(m * g * p[P_WBFE] * at)
+        xb[i] = _power_mu(tb, o)
+        xf[i] = _power_mu(tf, h)
+        gb = 1.0 - tb
+        gf = 1.0 - tf
+        yb[i] = gb if o == 1.0 else math.tanh(o * math.atanh(gb))   # Einstein power of a ν
+        yf[i] = gf if h == 1.0 else math.tanh(h * math.atanh(gf))
     inv_n = 1.0 / (m * (m - 1))
     la = 0.0
     lb = 0.0
@@ -235,7 +230,7 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
     return min(mu, 1.0), min(nu, 1.0)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def step_aggressiveness(mu_out, p):
     """Centre of the output sets weighted by memberships: z = Σ μ_c c_c / Σ μ_c (0 if all zero)."""
     num = 0.0
@@ -246,7 +241,7 @@ def step_aggressiveness(mu_out, p):
     return num / den if den > 0.0 else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work):
     """Criteria, fuzzy inference and score for one target's window.
 

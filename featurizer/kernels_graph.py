@@ -37,13 +37,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from featurizer.config import FASTMATH
 from numba import njit
 
 from featurizer.config import (P_CLOSE_EPS, P_EIG_ITERS, P_EIG_TOL, P_EIG_WMIN, P_EPS, P_ETA, P_GAM, P_R,
                                P_SIG, P_VEPS)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def polar_step(state, present, p, polar):
     """Polar features of one step. state (N, 6) float64 [x, y, vx, vy, ax, ay] (m, m/s, m/s²);
     present (N,) bool; writes polar (N, 4) float64 [ρ m, θ rad, v m/s, a m/s²]; zero where absent
@@ -71,7 +72,7 @@ def polar_step(state, present, p, polar):
         polar[i, 3] = (vx * state[i, 4] + vy * state[i, 5]) / max(sp, veps)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def wrapped_angle_diff(a, b):
     """|a - b| wrapped to [0, π] (radians; exact for a, b in [-π, π])."""
     d = abs(a - b)
@@ -82,7 +83,7 @@ def wrapped_angle_diff(a, b):
     return d
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def pair_weights(state, polar, i, j, p):
     """For nodes i, j: (ā kernel weight, w̄ closeness weight, d̄ closeness distance)."""
     drho = polar[i, 0] - polar[j, 0]
@@ -106,7 +107,7 @@ def pair_weights(state, polar, i, j, p):
     return abar, wbar, dbar
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def cholesky_solve(m, b, n, x):
     """Solve m[:n, :n] x = b[:n] for symmetric positive definite m (overwritten by its Cholesky
     factor, lower triangle). x (>= n,) float64 receives the solution."""
@@ -133,7 +134,7 @@ def cholesky_solve(m, b, n, x):
         x[i] = s / m[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def components(ab, n, comp, stack, wmin):
     """Connected components of the weighted adjacency ab[:n, :n] (edge if >= wmin > 0).
     comp[:n] <- component label 0..nc-1 (labels in order of the smallest member); returns nc."""
@@ -159,7 +160,7 @@ def components(ab, n, comp, stack, wmin):
     return nc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
     """Perron vector of the irreducible block ab[members, members] (nc_sz >= 2 nodes).
 
@@ -218,7 +219,7 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
         it += 1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, tol, max_iter, wmin):
     """Eigenvector centrality of the compact weighted graph ab[:n, :n] with components comp.
 
@@ -246,7 +247,7 @@ def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, tol, max_iter
     return total, ok
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, stack):
     """Polar features and centralities of one step of one target's node set.
 
@@ -327,7 +328,7 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
     return it, conv
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def degree_literal(x, ab, n, eps, out):
     """The paper's literal J_i = x_i + ε Σ_j ā_ij (x_i - x_j) for the compact system ab[:n, :n]
     (equals the classical degree when x solves (I + εL̄) x = d; kept to show that)."""

@@ -8,13 +8,14 @@ preallocated by the caller (``featurizer.api`` / ``featurizer.streaming``).
 from __future__ import annotations
 
 import numpy as np
+from featurizer.config import FASTMATH
 from numba import njit, prange
 
 from featurizer.kernels_fuzzy import window_scores
 from featurizer.kernels_graph import graph_step, polar_step
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _scratch(n_t, n_nodes):
     idx = np.zeros(n_nodes, np.int64)
     ab = np.zeros((n_nodes, n_nodes), np.float64)
@@ -32,7 +33,7 @@ def _scratch(n_t, n_nodes):
     return idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, cent, pres, work
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def featurize_one(hist, mask, p, sc, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
                   score, valid, hinc):
     """One window. hist (T, N, 6) float32, mask (T, N) bool. Outputs float32 except valid.
@@ -63,7 +64,7 @@ def featurize_one(hist, mask, p, sc, polar_out, cent_out, bie, bfe, bie_n, bfe_n
     return n_fail
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=FASTMATH)
 def featurize_batch(hist, mask, p, n_chunks, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
                     score, valid, hinc, eig_fail):
     """All windows. hist (W, T, N, 6) float32 C-contiguous; mask (W, T, N) bool. Outputs
@@ -84,7 +85,7 @@ def featurize_batch(hist, mask, p, n_chunks, polar_out, cent_out, bie, bfe, bie_
                                         hinc[w])
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _select_neighbors(k_tgt, states, m_obj, slots, region, k_max, nb_d, nb_slot, nb_k):
     """Nearest ``k_max`` objects to object k_tgt within ``region`` (m), ties by slot.
     Writes nb_k[:n] (frame indices), sorted by distance; returns (n kept, n shed)."""
@@ -124,7 +125,7 @@ def _select_neighbors(k_tgt, states, m_obj, slots, region, k_max, nb_d, nb_slot,
     return n, shed
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=FASTMATH)
 def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres, p, k_max, region,
                  n_chunks, node_slots, n_shed, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
                  score, valid, hinc, eig_fail):

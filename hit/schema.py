@@ -107,11 +107,12 @@ class Tracks:
 
     # -- construction -------------------------------------------------------
     @classmethod
-    def empty(cls, sources: tuple[str, ...] = ("unknown",)) -> "Tracks":
-        return cls(**{k: np.zeros(0, d) for k, d in COLUMNS.items()}, sources=sources)
+    def empty(klass, sources: tuple[str, ...] = ("unknown",)) -> "Tracks":
+        return klass(**{k: np.zeros(0, d) for k, d in COLUMNS.items()}, sources=sources)
 
     @classmethod
-    def from_columns(cls, sources: tuple[str, ...] = ("unknown",), **cols) -> "Tracks":
+    def from_columns(klass, sources: tuple[str, ...] = ("unknown",), **cols) -> "Tracks":
+        # (first parameter is not named ``cls``: that is a column name)
         """Build from the required columns ``track_id, t, x, y``; others get defaults.
 
         Defaults: vx, vy, ax, ay = 0; heading = atan2(vy, vx); length, width = NaN;
@@ -141,7 +142,7 @@ class Tracks:
             out["heading"] = np.asarray(cols["heading"], dtype=np.float64)
         else:
             out["heading"] = np.arctan2(out["vy"], out["vx"])
-        return cls(**out, sources=sources)
+        return klass(**out, sources=sources)
 
     # -- access -------------------------------------------------------------
     def __len__(self) -> int:

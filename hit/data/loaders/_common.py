@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hit.schema import COLUMNS, LoadReport, ObjectClass, Tracks
+from hit.schema import LoadReport, Tracks
 
 
 @dataclass
@@ -183,23 +183,9 @@ def segment_starts(track_id: np.ndarray, t: np.ndarray, frame_dt: float) -> np.n
 
 
 def make_tracks(source: str, **cols) -> Tracks:
-    """``Tracks`` (sorted) from per-row columns; absent ones get the schema defaults.
-
-    Same defaults as ``Tracks.from_columns`` (which cannot take a ``cls`` column: its
-    first parameter is named ``cls``): v, a = 0; heading = atan2(vy, vx); length,
-    width = NaN; cls = UNKNOWN; lane = -1; source = 0.
-    """
-    n = len(cols["track_id"])
-    defaults = {"vx": 0.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "length": np.nan, "width": np.nan,
-                "cls": int(ObjectClass.UNKNOWN), "lane": -1, "source": 0}
-    out = {}
-    for name, dtype in COLUMNS.items():
-        if name in cols:
-            out[name] = np.asarray(cols[name], dtype=dtype)
-        elif name != "heading":
-            out[name] = np.full(n, defaults[name], dtype=dtype)
-    out["heading"] = np.asarray(cols["heading"], np.float64) if "heading" in cols else np.arctan2(out["vy"], out["vx"])
-    return Tracks(**out, sources=(source,)).sorted()
+    """``Tracks`` (sorted) of one source from per-row columns; absent ones get the
+    schema defaults of ``Tracks.from_columns``."""
+    return Tracks.from_columns(sources=(source,), **cols).sorted()
 
 
 def flag_unterminated(table, report: SourceLoadReport) -> None:

@@ -1,0 +1,101 @@
+"""`hit-edge train` / `hit-edge eval` on a tiny synthetic windows file: checkpoints, resume, reports."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hit.data.windows import Windows, save_windows
+from hit.errors import ModelLoadError
+from hit.model import load_checkpoint
+from test_model_overfit import synthetic_batch
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def windows_file(tmp_path_factory):
+    inp, fut, lat, lon = synthetic_batch(B=96, seed=3)
+    W = len(lat)
+    node_ids = np.where(inp["hist_mask"].numpy().any(1), np.arange(inp["hist"].shape[2])[None], -1)
+    w = Windows(hist=inp["hist"].numpy(), hist_mask=inp["hist_mask"].numpy(), fut=fut.numpy(), lat=lat.numpy(),
+                lon=lon.numpy(), node_ids=node_ids, t0=np.arange(W) * 0.2, source=np.zeros(W),
+                split=np.arange(W) % 3, n_shed=np.zeros(W), sources=("synthetic",))
+    return save_windows(tmp_path_factory.mktemp("win") / "w.npz", w)
+
+
+def test_train_resume_and_eval(windows_file, tmp_path):
+    from hit.eval import evaluate, markdown
+    from hit.train import TrainConfig, train_main
+
+    cfg = TrainConfig(model="hit", epochs=1, batch_size=16, threads=1, max_val_windows=32)
+    res = train_main(cfg, [windows_file], tmp_path / "run", progress=False, log=lambda *_: None)
+    assert res["train_windows"] == 32 and res["val_windows"] == 32  # split 0 / 1 only
+    assert len(res["history"]) == 1 and res["stopped"] == "epochs"
+    model, payload = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert payload["extra"]["epoch"] == 1 and payload["extra"]["train_config"]["model"] == "hit"
+    assert float(model.beh_std.min()) > 0 and not torch.equal(model.beh_mean, torch.zeros(6))  # stats fitted
+    first = dict(model.state_dict())
+
+    # resume for one more epoch: continues after epoch 1, weights move on
+    cfg2 = TrainConfig(model="hit", epochs=2, batch_size=16, threads=1, max_val_windows=32)
+    res2 = train_main(cfg2, [windows_file], tmp_path / "run", resume=True, progress=False, log=lambda *_: None)
+    assert [h["epoch"] for h in res2["history"]] == [1, 2]
+    model2, payload2 = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert payload2["extra"]["epoch"] == 2
+    assert any(not torch.equal(first[k], v) for k, v in model2.state_dict().items())
+    with pytest.raises(ModelLoadError, match="batch_size"):
+        train_main(TrainConfig(model="hit", epochs=3, batch_size=8, threads=1), [windows_file], tmp_path / "run",
+                   resume=True, progress=False, log=lambda *_: None)
+
+    report = evaluate([windows_file], "test", {"hit": tmp_path / "run" / "best.pt"}, threads=1, progress=False)
+    assert report["windows"] == 32 and set(report["results"]) == {"CV", "CA", "hit"}
+    r = report["results"]["hit"]
+    assert {"rmse_1s", "rmse_5s", "ade", "fde", "min_ade", "nll", "maneuver_acc", "lat_acc"} <= set(r)
+    assert r["min_ade"] <= r["ade"] + 1e-9
+    md = markdown(report)
+    assert "| hit |" in md and "| CV |" in md
+    json.dumps(report)  # JSON-able
+
+
+def test_vlstm_and_ba_train(windows_file, tmp_path):
+    from hit.train import TrainConfig, train_main
+
+    for name in ("vlstm", "hit-ba"):
+        res = train_main(TrainConfig(model=name, epochs=1, batch_size=16, threads=1), [windows_file],
+                         tmp_path / name, progress=False, log=lambda *_: None)
+        assert np.isfinite(res["best"]["val_rmse_mean"])
+        model, payload = load_checkpoint(tmp_path / name / "best.pt")
+        assert payload["kind"] == ("vlstm" if name == "vlstm" else "hit")
+
+
+def test_eval_metrics_match_direct_computation(windows_file):
+    from hit.baselines_kinematic import constant_velocity
+    from hit.data.windows import load_windows
+    from hit.eval import evaluate, mixture_nll
+
+    w = load_windows(windows_file)
+    test = w.split == 2
+    report = evaluate([windows_file], "test", {}, threads=1, progress=False)
+    pred = constant_velocity(w.hist[test])
+    err2 = ((pred - w.fut[test]) ** 2).sum(-1)
+    for h in range(1, 6):
+        assert report["results"]["CV"][f"rmse_{h}s"] == pytest.approx(np.sqrt(err2[:, 5 * h - 1].mean()), rel=1e-6)
+    # mixture NLL of one certain mode equals that mode's mean NLL
+    traj = np.zeros((2, 1, 3, 5))
+    traj[..., 2:4] = 1.0
+    fut = np.ones((2, 3, 2))
+    assert mixture_nll(traj, np.zeros((2, 1)), fut) == pytest.approx(np.log(2 * np.pi) + 1.0)
+    # two equal modes: same NLL as one
+    assert mixture_nll(np.repeat(traj, 2, 1), np.log(np.full((2, 2), 0.5)), fut) == pytest.approx(np.log(2 * np.pi) + 1.0)
+
+
+def test_train_time_limit_stops_and_saves(windows_file, tmp_path):
+    from hit.train import TrainConfig, train_main
+
+    res = train_main(TrainConfig(model="vlstm", epochs=50, batch_size=4, threads=1, time_limit_min=1e-4),
+                     [windows_file], tmp_path / "t", progress=False, log=lambda *_: None)
+    assert res["stopped"] == "time limit" and len(res["history"]) == 1
+    assert (tmp_path / "t" / "best.pt").exists() and (tmp_path / "t" / "history.json").exists()
