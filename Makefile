@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench clean socat
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -19,8 +19,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/hit-edge demo
 
+## socat makes the pty pair of the cross-process slcan test (tests/test_transports_can.py).
+socat:
+	command -v socat >/dev/null || (apt-get update -qq && apt-get install -y -qq socat)
+
 ## The whole test suite (what CI runs).
-test: $(STAMP)
+test: $(STAMP) socat
 	$(BIN)/python -m pytest -q tests
 
 ## Benchmarks (speed targets live here, never in tests).

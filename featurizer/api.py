@@ -99,8 +99,8 @@ def check_windows(hist, hist_mask, cfg: FeaturizerConfig):
         raise DataFormatError("hist_mask", f"dtype {hist_mask.dtype}, expected bool")
     hist = np.ascontiguousarray(hist)
     hist_mask = np.ascontiguousarray(hist_mask)
-    bad = hist_mask & ~np.isfinite(hist).all(axis=-1)
-    if bad.any():
+    if not np.isfinite(hist[hist_mask]).all():          # only present entries matter
+        bad = hist_mask & ~np.isfinite(hist).all(axis=-1)
         wi, ti, ni = np.argwhere(bad)[0]
         raise DataFormatError("hist", f"non-finite value at window {wi}, step {ti}, node {ni} "
                                       f"({int(bad.sum())} present entries are non-finite)")
@@ -122,10 +122,16 @@ def featurize_windows(hist, hist_mask, cfg: FeaturizerConfig | None = None,
     if w == 0:
         return out
     p = pack_params(cfg, calib)
-    threads = numba.get_num_threads() if n_threads is None else int(n_threads)
-    if threads < 1:
-        raise ConfigError(f"n_threads={n_threads!r}: need >= 1")
+    prev = numba.get_num_threads()
+    threads = prev if n_threads is None else int(n_threads)
+    if not 1 <= threads <= numba.config.NUMBA_NUM_THREADS:
+        raise ConfigError(f"n_threads={n_threads!r}: need 1..{numba.config.NUMBA_NUM_THREADS}")
     n_chunks = max(1, min(w, 4 * threads))
-    featurize_batch(hist, hist_mask, p, n_chunks, out.polar, out.cent, out.bie, out.bfe, out.bie_n,
-                    out.bfe_n, out.step_score, out.score, out.score_valid, out.H, out.eig_fail)
+    numba.set_num_threads(threads)
+    try:
+        featurize_batch(hist, hist_mask, p, n_chunks, out.polar, out.cent, out.bie, out.bfe,
+                        out.bie_n, out.bfe_n, out.step_score, out.score, out.score_valid, out.H,
+                        out.eig_fail)
+    finally:
+        numba.set_num_threads(prev)
     return out

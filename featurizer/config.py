@@ -101,7 +101,9 @@ class FeaturizerConfig:
     score_mid_set: tuple[float, float, float] = (0.3, 0.5, 0.7)
     score_high_set: tuple[float, float, float] = (0.6, 0.8, 1.0)
     stream_capacity: int = 160           # streaming: max simultaneously tracked objects
-    stream_region: float = 60.0          # streaming: neighbour search radius, m
+    # streaming neighbour region, as hit.data.windows (lanes unknown): |dx| <= lateral, |dy| <= along
+    stream_region_lateral: float = 6.0   # m
+    stream_region_along: float = 27.432  # m (90 ft, CS-LSTM grid)
 
     @property
     def n_nodes(self) -> int:
@@ -192,7 +194,7 @@ class Calibration:
         return path
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "<dict>") -> "Calibration":
+    def from_dict(cls, d: dict, where: str = "<dict>") -> Calibration:
         if d.get("format") != CALIB_FORMAT:
             raise DataFormatError(where, f"not a featurizer calibration (format={d.get('format')!r})")
         if d.get("format_version") != CALIB_FORMAT_VERSION:
@@ -209,7 +211,7 @@ class Calibration:
             raise DataFormatError(where, str(exc)) from exc
 
     @classmethod
-    def load(cls, path) -> "Calibration":
+    def load(cls, path) -> Calibration:
         path = Path(path)
         try:
             d = json.loads(path.read_text())
@@ -218,7 +220,7 @@ class Calibration:
         return cls.from_dict(d, str(path))
 
     @classmethod
-    def default(cls) -> "Calibration":
+    def default(cls) -> Calibration:
         """The shipped default (featurizer/data/calib-v1.json; Appendix-D breakpoints)."""
         ref = resources.files("featurizer") / "data" / DEFAULT_CALIB_RESOURCE
         try:

@@ -32,22 +32,35 @@ from __future__ import annotations
 
 import math
 
-from featurizer.config import FASTMATH
 from numba import njit
 
-from featurizer.config import (P_BETA, P_BP_BFE, P_BP_BIE, P_DT, P_H, P_LITERAL, P_NORM_BFE,
-                               P_NORM_BIE, P_O, P_Q, P_REDUCE, P_S_HIGH, P_S_LOW, P_SCORE_C,
-                               P_WBFE, P_WBIE)
+from featurizer.config import (
+    FASTMATH,
+    P_BETA,
+    P_BP_BFE,
+    P_BP_BIE,
+    P_DT,
+    P_H,
+    P_LITERAL,
+    P_NORM_BFE,
+    P_NORM_BIE,
+    P_O,
+    P_Q,
+    P_REDUCE,
+    P_S_HIGH,
+    P_S_LOW,
+    P_SCORE_C,
+    P_WBFE,
+    P_WBIE,
+)
 
 
 @njit(cache=True, fastmath=FASTMATH)
 def membership3(x, p, off, out):
     """Appendix-D Low/Medium/High memberships of x ∈ [0, 1] (clipped) with the 5 breakpoints
     p[off:off+5] = (L_end, M_start, M_peak, M_end, H_start); writes out[0:3]."""
-    if x < 0.0:
-        x = 0.0
-    if x > 1.0:
-        x = 1.0
+    x = max(x, 0.0)
+    x = min(x, 1.0)
     l_end = p[off]
     m_s = p[off + 1]
     m_p = p[off + 2]
@@ -95,8 +108,7 @@ def infer_rules_mu(mu_i, mu_f, mu_out):
         for b in range(3):
             c = rule_out(a, b)
             fire = min(mu_i[a], mu_f[b])
-            if fire > mu_out[c]:
-                mu_out[c] = fire
+            mu_out[c] = max(mu_out[c], fire)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -113,10 +125,8 @@ def infer_rules(mu_i, mu_f, q, mu_out, nu_out):
             c = rule_out(a, b)
             fire_mu = min(mu_i[a], mu_f[b])
             fire_nu = max(nu_a, nu_b)
-            if fire_mu > mu_out[c]:
-                mu_out[c] = fire_mu
-            if fire_nu < nu_out[c]:
-                nu_out[c] = fire_nu
+            mu_out[c] = max(mu_out[c], fire_mu)
+            nu_out[c] = min(nu_out[c], fire_nu)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -253,7 +263,6 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
     n_t = cent.shape[0]
     n_nodes = cent.shape[1]
     dt = p[P_DT]
-    q = p[P_Q]
     use_max = p[P_REDUCE] > 0.5
     zb = work[0:n_t]
     taub = work[n_t:2 * n_t]
@@ -264,17 +273,45 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
     mi = work[6 * n_t:6 * n_t + 3]
     mf = work[6 * n_t + 3:6 * n_t + 6]
     mo = work[6 * n_t + 6:6 * n_t + 9]
-    no = work[6 * n_t + 9:6 * n_t + 12]
+    inv_dt = 1.0 / dt
+    inv_dt2 = inv_dt * inv_dt
     for i in range(n_nodes):
+        ever = False
+        for t in range(n_t):
+            if pres[t, i]:
+                ever = True
+                break
+        if not ever:                      # fast path: a node absent at every step
+            for t in range(n_t):
+                zstep[t, i] = 0.0
+                for k in range(3):
+                    bie[t, i, k] = 0.0
+                    bfe[t, i, k] = 0.0
+                    bie_n[t, i, k] = 0.0
+                    bfe_n[t, i, k] = 0.0
+            score[i] = 0.0
+            valid[i] = False
+            hinc[i, 0] = 0.0
+            hinc[i, 1] = 0.0
+            hinc[i, 2] = 0.0
+            continue
         m = 0
         for t in range(n_t):
             d1 = t >= 1 and pres[t, i] and pres[t - 1, i]
             d2 = d1 and t >= 2 and pres[t - 2, i]
+            zstep[t, i] = 0.0
+            if not d1:
+                for k in range(3):
+                    bie[t, i, k] = 0.0
+                    bfe[t, i, k] = 0.0
+                    bie_n[t, i, k] = 0.0
+                    bfe_n[t, i, k] = 0.0
+                continue
             ri = 0.0
             rf = 0.0
             for k in range(3):
-                vi = abs(cent[t, i, k] - cent[t - 1, i, k]) / dt if d1 else 0.0
-                vf = abs(cent[t, i, k] - 2.0 * cent[t - 1, i, k] + cent[t - 2, i, k]) / (dt * dt) if d2 else 0.0
+                vi = abs(cent[t, i, k] - cent[t - 1, i, k]) * inv_dt
+                vf = abs(cent[t, i, k] - 2.0 * cent[t - 1, i, k] + cent[t - 2, i, k]) * inv_dt2 if d2 else 0.0
                 ni = min(vi / p[P_NORM_BIE + k], 1.0)
                 nf = min(vf / p[P_NORM_BFE + k], 1.0)
                 bie[t, i, k] = vi
@@ -287,7 +324,6 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
                 else:
                     ri += ni / 3.0
                     rf += nf / 3.0
-            zstep[t, i] = 0.0
             if d2:
                 membership3(ri, p, P_BP_BIE, mi)
                 membership3(rf, p, P_BP_BFE, mf)
@@ -300,14 +336,10 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
         mu, _nu = webm(zb, taub, m, p, xb, xf, yb, yf)
         score[i] = mu
         valid[i] = m >= 1
-        present_now = False
-        for t in range(n_t):
-            if pres[t, i]:
-                present_now = True
         hinc[i, 0] = 0.0
         hinc[i, 1] = 0.0
         hinc[i, 2] = 0.0
-        if present_now:
+        if True:                          # present at some step (absent nodes took the fast path)
             if mu < p[P_S_LOW]:
                 hinc[i, 0] = 1.0
             elif mu < p[P_S_HIGH]:

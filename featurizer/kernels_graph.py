@@ -36,12 +36,21 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-from featurizer.config import FASTMATH
 from numba import njit
 
-from featurizer.config import (P_CLOSE_EPS, P_EIG_ITERS, P_EIG_TOL, P_EIG_WMIN, P_EPS, P_ETA, P_GAM, P_R,
-                               P_SIG, P_VEPS)
+from featurizer.config import (
+    FASTMATH,
+    P_CLOSE_EPS,
+    P_EIG_ITERS,
+    P_EIG_TOL,
+    P_EIG_WMIN,
+    P_EPS,
+    P_ETA,
+    P_GAM,
+    P_R,
+    P_SIG,
+    P_VEPS,
+)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -170,14 +179,30 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
     xl (>= nc_sz,) holds a positive start and receives the unit-norm result. Stops when
     hi - lo <= tol * hi. Returns (iterations, converged). fac (N, N), yl, zl scratch.
     """
+    # start: the warm values; entries without one (not > 0) get the largest warm value
+    xmax = 0.0
+    for k in range(nc_sz):
+        xmax = max(xmax, xl[k])
+    if xmax == 0.0:
+        xmax = 1.0
     s = 0.0
     for k in range(nc_sz):
         if not xl[k] > 0.0:
-            xl[k] = 1.0
+            xl[k] = xmax
         s += xl[k] * xl[k]
     s = math.sqrt(s)
     for k in range(nc_sz):
         xl[k] /= s
+    # Gershgorin (max row sum) is a second upper bound of λ1, useful while x is poor
+    rowmax = 0.0
+    for k in range(nc_sz):
+        acc = 0.0
+        u = members[k]
+        for l in range(nc_sz):
+            w = ab[u, members[l]]
+            if w >= wmin:
+                acc += w
+        rowmax = max(rowmax, acc)
     it = 0
     while True:
         lo = math.inf
@@ -190,15 +215,13 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
                 if w >= wmin:
                     acc += w * xl[l]
             r = acc / xl[k]
-            if r < lo:
-                lo = r
-            if r > hi:
-                hi = r
+            lo = min(lo, r)
+            hi = max(hi, r)
         if hi - lo <= tol * hi:
             return it, True
         if it >= max_iter:
             return it, False
-        sigma = hi * (1.0 + 1e-10) + 1e-300
+        sigma = min(hi, rowmax) * (1.0 + 1e-10) + 1e-300
         for k in range(nc_sz):
             u = members[k]
             for l in range(nc_sz):

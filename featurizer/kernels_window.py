@@ -8,9 +8,9 @@ preallocated by the caller (``featurizer.api`` / ``featurizer.streaming``).
 from __future__ import annotations
 
 import numpy as np
-from featurizer.config import FASTMATH
 from numba import njit, prange
 
+from featurizer.config import FASTMATH
 from featurizer.kernels_fuzzy import window_scores
 from featurizer.kernels_graph import graph_step, polar_step
 
@@ -48,8 +48,9 @@ def featurize_one(hist, mask, p, sc, polar_out, cent_out, bie, bfe, bie_n, bfe_n
         tgt = mask[t, 0]
         for i in range(n_nodes):
             pres[t, i] = mask[t, i] and tgt
-            for k in range(6):
-                state[i, k] = hist[t, i, k]
+            if mask[t, i]:
+                for k in range(6):
+                    state[i, k] = hist[t, i, k]
         _it, conv = graph_step(state, mask[t], p, warm, polar, cent_t, idx, ab, mc, vec, comp, stack)
         if not conv:
             n_fail += 1
@@ -86,8 +87,9 @@ def featurize_batch(hist, mask, p, n_chunks, polar_out, cent_out, bie, bfe, bie_
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def _select_neighbors(k_tgt, states, m_obj, slots, region, k_max, nb_d, nb_slot, nb_k):
-    """Nearest ``k_max`` objects to object k_tgt within ``region`` (m), ties by slot.
+def _select_neighbors(k_tgt, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d, nb_slot, nb_k):
+    """Nearest ``k_max`` (Euclidean) objects to object k_tgt inside the box |dx| <= reg_lat,
+    |dy| <= reg_along (m), ties by slot.
     Writes nb_k[:n] (frame indices), sorted by distance; returns (n kept, n shed)."""
     n = 0
     shed = 0
@@ -98,9 +100,9 @@ def _select_neighbors(k_tgt, states, m_obj, slots, region, k_max, nb_d, nb_slot,
             continue
         dx = states[k, 0] - x0
         dy = states[k, 1] - y0
-        d = np.sqrt(dx * dx + dy * dy)
-        if d > region:
+        if abs(dx) > reg_lat or abs(dy) > reg_along:
             continue
+        d = np.sqrt(dx * dx + dy * dy)
         s = slots[k]
         # insertion into the sorted top list
         pos = n
@@ -126,8 +128,8 @@ def _select_neighbors(k_tgt, states, m_obj, slots, region, k_max, nb_d, nb_slot,
 
 
 @njit(cache=True, parallel=True, fastmath=FASTMATH)
-def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres, p, k_max, region,
-                 n_chunks, node_slots, n_shed, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
+def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres, p, k_max, reg_lat,
+                 reg_along, n_chunks, node_slots, n_shed, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
                  score, valid, hinc, eig_fail):
     """One frame for all targets.
 
@@ -166,7 +168,8 @@ def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres
         present = np.zeros(n_nodes, np.bool_)
         for k in range(lo, hi):
             tgt = slots[k]
-            n_nb, shed = _select_neighbors(k, states, m_obj, slots, region, k_max, nb_d, nb_slot, nb_k)
+            n_nb, shed = _select_neighbors(k, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d,
+                                           nb_slot, nb_k)
             n_shed[k] = shed
             for a in range(n_nodes):
                 node_slots[k, a] = -1

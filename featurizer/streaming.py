@@ -1,8 +1,8 @@
 """Streaming path: one new frame for all tracked objects -> the same features as the offline path.
 
-Per frame, every object is a target. Its node set is itself + the nearest K objects within
-``FeaturizerConfig.stream_region`` metres at this frame (ties by slot; the rest are counted in
-``n_shed``). Only the newest step's graph (polar, DGG, the three centralities) is solved; the
+Per frame, every object is a target. Its node set is itself + the nearest K objects (Euclidean)
+inside the box |dx| <= ``stream_region_lateral``, |dy| <= ``stream_region_along`` at this frame
+(the windows' region when lanes are unknown; ties by slot; the rest are counted in ``n_shed``). Only the newest step's graph (polar, DGG, the three centralities) is solved; the
 centralities of the earlier T-1 steps come from a per-(target, object) ring buffer filled by
 earlier frames, and BIE/BFE, the fuzzy inference and the score are recomputed from that ring
 (they span the window by definition).
@@ -49,7 +49,10 @@ class StreamingFeaturizer:
     """Ring-buffered featurizer for a live track stream (frames at ``cfg.dt`` spacing)."""
 
     def __init__(self, cfg: FeaturizerConfig | None = None, calib: Calibration | None = None,
-                 n_threads: int | None = None):
+                 n_threads: int = 1):
+        """n_threads: numba threads per frame. Default 1: a frame is ~1 ms of work and on the
+        shared 2-core target the parallel region's wake-up/contention cost more than it saved
+        (measured: 24 objects 0.8 ms median with 1 thread, 8 ms with 2 under load)."""
         self.cfg = cfg or FeaturizerConfig()
         self.calib = calib or Calibration.default()
         self._p = pack_params(self.cfg, self.calib)
@@ -67,8 +70,8 @@ class StreamingFeaturizer:
         self._free = list(range(c - 1, -1, -1))
         self._slots_buf = np.zeros(c, np.int64)
         self.frame_no = 0
-        threads = numba.get_num_threads() if n_threads is None else int(n_threads)
-        self._n_chunks = max(1, threads)
+        self._threads = max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS))
+        self._n_chunks = self._threads
 
     # ---- slots ---------------------------------------------------------------------------------
     def _recycle(self):
@@ -123,10 +126,16 @@ class StreamingFeaturizer:
         states = np.ascontiguousarray(states)
         o = self._out
         pos = self.frame_no % self.cfg.hist_steps
-        stream_frame(pos, self.frame_no, slots, states, self._obj_state, self._obj_pres, self._jring,
-                     self._jpres, self._p, self.cfg.max_neighbors, self.cfg.stream_region,
-                     self._n_chunks, o.node_slots, o.n_shed, o.polar, o.cent, o.bie, o.bfe,
-                     o.bie_n, o.bfe_n, o.step_score, o.score, o.score_valid, o.H, o.eig_fail)
+        prev_threads = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            stream_frame(pos, self.frame_no, slots, states, self._obj_state, self._obj_pres,
+                         self._jring, self._jpres, self._p, self.cfg.max_neighbors,
+                         self.cfg.stream_region_lateral, self.cfg.stream_region_along, self._n_chunks, o.node_slots, o.n_shed, o.polar,
+                         o.cent, o.bie, o.bfe, o.bie_n, o.bfe_n, o.step_score, o.score,
+                         o.score_valid, o.H, o.eig_fail)
+        finally:
+            numba.set_num_threads(prev_threads)
         self.frame_no += 1
         view = Features(polar=o.polar[:m], cent=o.cent[:m], bie=o.bie[:m], bfe=o.bfe[:m],
                         bie_n=o.bie_n[:m], bfe_n=o.bfe_n[:m], step_score=o.step_score[:m],

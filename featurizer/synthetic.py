@@ -120,12 +120,13 @@ def make_scene(cfg: SceneConfig = SceneConfig(), enter_leave: bool = False) -> S
                  aggressiveness=aggr)
 
 
-def scene_windows(scene: Scene, n_t: int = 16, k_max: int = 24, region: float = 60.0):
+def scene_windows(scene: Scene, n_t: int = 16, k_max: int = 24, region_lateral: float = 6.0,
+                  region_along: float = 27.432):
     """Paper-protocol windows of every target at every frame with a full target history.
 
     Returns (hist (W, T, K+1, 6) float32, mask (W, T, K+1) bool, node_ids (W, K+1) int64,
-    t0_frame (W,) int64, n_shed (W,) int32): neighbours are the nearest ``k_max`` within
-    ``region`` m (Euclidean) at t0, nearest first, ties by vehicle index; positions translated so
+    t0_frame (W,) int64, n_shed (W,) int32): neighbours are the nearest ``k_max`` (Euclidean)
+    inside |dx| <= region_lateral, |dy| <= region_along at t0, nearest first, ties by index; positions translated so
     the target at t0 is the origin (no rotation), as ``hit.data.windows``.
     """
     f_n, v_n, _ = scene.states.shape
@@ -136,8 +137,10 @@ def scene_windows(scene: Scene, n_t: int = 16, k_max: int = 24, region: float = 
             if not scene.present[f - n_t + 1:f + 1, i].all():
                 continue
             p0 = scene.states[f, i, :2]
-            d = np.hypot(*(scene.states[f, :, :2] - p0).T)
-            cand = [j for j in range(v_n) if j != i and scene.present[f, j] and d[j] <= region]
+            rel = scene.states[f, :, :2] - p0
+            d = np.hypot(rel[:, 0], rel[:, 1])
+            inside = (np.abs(rel[:, 0]) <= region_lateral) & (np.abs(rel[:, 1]) <= region_along)
+            cand = [j for j in range(v_n) if j != i and scene.present[f, j] and inside[j]]
             cand.sort(key=lambda j: (d[j], j))
             keep = cand[:k_max]
             nodes = [i] + keep

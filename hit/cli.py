@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("hit.demo", "the main job on its embedded default (see README)"),
     "train": ("hit.train", "train HiT (S), its -BA ablation or V-LSTM on windows files"),
     "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE/minADE, NLL, maneuver accuracy of checkpoints and CV/CA"),
+    "calibrate": ("calibration.featurizer_calib", "fit featurizer constants: `hit-edge calibrate featurizer --data W.npz --out calib-vN.json`"),
 }
 
 

@@ -82,7 +82,7 @@ def evaluate(paths, split: str, checkpoints: dict[str, Path], baselines: bool = 
         raise ConfigError(f"--split {split!r}: choose from {(*SPLIT_NAMES, 'all')}")
     torch.set_num_threads(threads)
     models = {name: load_checkpoint(p) for name, p in checkpoints.items()}
-    needs_features = any(isinstance(m, HiT) and m.cfg.use_behavior for m, _ in models.values())
+    needs_features = any(isinstance(m, HiT) for m, _ in models.values())  # polar: featurizer
     data = load_window_data(paths, SPLIT_NAMES.get(split), max_windows, seed, needs_features, threads, progress)
     rows: dict[str, dict] = {}
     if baselines:

@@ -29,7 +29,8 @@ history index T-1; see ``hit/data/windows.py``):
 * ``polar (B,T,N,4)``: ρ [m], θ [rad], speed [m/s], acceleration [m/s²] of each
   node relative to the target (featurizer, paper §4.2.2 polar frame).
 * ``bie (B,T,N,3)``, ``bfe (B,T,N,3)``: behavior intensity / fluctuation estimates
-  (paper eq. BIE / BFE), one channel per centrality (degree, closeness, eigenvector).
+  (paper eq. BIE / BFE), one channel per centrality (degree, closeness, eigenvector);
+  the featurizer's raw ``bie``/``bfe`` (``featurizer.api.Features``), not ``bie_n``.
 * ``H (B,N,3)``: hyperedge incidence (low / medium / high aggressiveness) built by
   the featurizer from the fuzzy aggressiveness scores ``S`` (paper §4.2.5).
 
@@ -95,7 +96,9 @@ Choices where the paper is ambiguous or inconsistent (each is tested or stated):
 
 ONNX: ``forward`` has no data-dependent Python control flow; GRUs are single
 ``nn.GRU`` modules (``batch_first``) that issue 4 may unroll into MatMul ops;
-masking uses ``torch.where``/``masked_fill`` with finite constants.
+masking uses ``torch.where``/``masked_fill`` with finite constants. Checked once by hand:
+``torch.onnx.export(..., dynamo=False, opset_version=17)`` + onnxruntime reproduce the
+outputs to 8e-6 (not a test here; issue 4 owns export).
 
 Parameter count of HiT (S) with the defaults (``python -m hit.model`` prints it;
 paper: 102.4K, allowed ±15 % = 87.0K-117.8K)::
@@ -105,7 +108,13 @@ paper: 102.4K, allowed ±15 % = 87.0K-117.8K)::
                          LayerNorms 256, gate 8,256, FFN 8,320, MLP 4,160    56,864
     multimodal decoder   φ_beh 4,160, φ_int 4,160, GN 128, heads 390,
                          GRU 70->64 26,112, output 325                       35,275
-    total                                                                   106,670
+    total                                                                   106,670 (+4.2 %)
+    -BA (use_behavior=False): no behavior encoder, no φ_beh                  87,979
+    V-LSTM (hit.baselines): embed 256, LSTM 25,088 + 33,280, output 325      58,949
+
+Training cost (measured, 1 thread, batch 128, nodes trimmed to those present): ~750
+windows/s on US-101 (~2 nodes per window), ~540 windows/s on SUMO (~2.7 at t0);
+an untrimmed batch of 25 nodes costs ~200 windows/s.
 """
 from __future__ import annotations
 

@@ -225,7 +225,7 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
     torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
     model = _make_model(cfg)
-    needs_features = isinstance(model, HiT) and model.cfg.use_behavior
+    needs_features = isinstance(model, HiT)  # polar comes from the featurizer too
     train = load_window_data(paths, SPLIT_NAMES["train"], cfg.max_train_windows, cfg.seed, needs_features,
                              cfg.threads, progress)
     val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, needs_features,

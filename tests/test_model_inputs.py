@@ -112,3 +112,22 @@ def test_model_inputs_builds_forward_kwargs():
         model_inputs(windows, bad)
     with pytest.raises(ConfigError, match="hist"):
         model_inputs({"hist": windows["hist"][..., :4], "hist_mask": windows["hist_mask"]}, feats)
+
+
+def test_model_inputs_from_the_featurizer():
+    """featurizer.api.Features plugs into model_inputs; HiT runs on it; behavior stats are finite."""
+    from featurizer.api import featurize_windows
+    from hit.model import HiT, behavior_stats, model_inputs
+
+    torch.manual_seed(0)
+    _, windows, _ = _numpy_windows(B=4)
+    feats = featurize_windows(windows["hist"], windows["hist_mask"], n_threads=1)
+    got = model_inputs(windows, feats)
+    assert torch.equal(got["bie"], torch.from_numpy(feats.bie)) and torch.equal(got["H"], torch.from_numpy(feats.H))
+    mean, std = behavior_stats(feats.bie, feats.bfe, windows["hist_mask"])
+    assert mean.shape == (6,) and np.isfinite(mean).all() and (std > 0).all()
+    model = HiT().eval()
+    model.set_behavior_stats(mean, std)
+    with torch.no_grad():
+        out = model(**got)
+    assert torch.isfinite(out.traj).all()

@@ -61,6 +61,7 @@ def test_train_resume_and_eval(windows_file, tmp_path):
 
 
 def test_vlstm_and_ba_train(windows_file, tmp_path):
+    from hit.eval import evaluate
     from hit.train import TrainConfig, train_main
 
     for name in ("vlstm", "hit-ba"):
@@ -69,6 +70,11 @@ def test_vlstm_and_ba_train(windows_file, tmp_path):
         assert np.isfinite(res["best"]["val_rmse_mean"])
         model, payload = load_checkpoint(tmp_path / name / "best.pt")
         assert payload["kind"] == ("vlstm" if name == "vlstm" else "hit")
+        # eval sees the model exactly as training validated it (regression: -BA once trained on zero polar)
+        report = evaluate([windows_file], "val", {name: tmp_path / name / "best.pt"}, baselines=False, threads=1,
+                          progress=False)
+        for h in range(1, 6):
+            assert report["results"][name][f"rmse_{h}s"] == pytest.approx(res["best"][f"val_rmse_{h}s"], rel=1e-5)
 
 
 def test_eval_metrics_match_direct_computation(windows_file):

@@ -1,0 +1,498 @@
+"""CAN source for a Continental ARS408-21 object-list radar, decoded with its DBC (cantools),
+on any python-can interface (``virtual`` in-process, ``slcan`` over a serial/pty link,
+``socketcan`` on real hardware).
+
+Cycle protocol (the DBC's Obj_* messages, sensor id 0)
+------------------------------------------------------
+- ``0x60A Obj_0_Status`` (Obj_NofObjects = n, Obj_MeasCounter) opens a measurement cycle.
+- then per object ``0x60B Obj_1_General`` (id, DistLong/Lat, VrelLong/Lat, DynProp, RCS),
+  ``0x60C Obj_2_Quality`` (rms values, ProbOfExist) and ``0x60D Obj_3_Extended``
+  (ArelLong/Lat, Class, OrientationAngle, Length, Width). In the shipped log the radar sends
+  all n 0x60B, then all n 0x60C, then all n 0x60D (515 cycles, every one complete).
+
+**When an object has arrived, when a cycle is complete.** An object has *arrived* when its
+0x60B decoded (it carries the position and velocity; nothing can be predicted without it).
+A cycle is *complete* when n distinct object ids arrived. 0x60C / 0x60D are optional (the
+radar sends them only when configured with SendQuality / SendExtInfo): the decoder emits a
+complete cycle as soon as every object has its 0x60B and every *expected* 0x60C / 0x60D,
+and otherwise when the cycle is closed (the next 0x60A, ``cycle_timeout_s`` of bus silence,
+or the end of a log) -- then missing extended fields are filled as documented below and
+counted in ``stats``. 0x60C / 0x60D are expected when ``Ars408Config.require_quality /
+require_extended`` say so, else as RadarState ``0x201`` (SendQualityCfg / SendExtInfoCfg)
+reports, else as the last closed cycle showed, else (start-up) yes.
+
+**Dropped cycles** (counted in ``dropped`` by reason, never emitted): fewer distinct 0x60B
+than announced when the cycle closes ("incomplete"); a garbled cycle -- an object message
+with fewer data bytes than the DBC says or that cantools cannot decode, a repeated object
+id, more 0x60B than announced, a 0x60C / 0x60D whose id had no 0x60B. Object messages with
+no open cycle are dropped as messages. Other CAN ids are ignored and counted in
+``ignored_ids``.
+
+Axis mapping (radar -> ``hit.schema.Tracks``)
+---------------------------------------------
+The radar's frame is ISO 8855-like: DistLong forward, DistLat positive to the *left*. Our
+track frame has x lateral positive to the *right*, y forward (as NGSIM's Local_X/Local_Y),
+origin at the sensor::
+
+    x  = -DistLat        y  = DistLong          (m)
+    vx = -VlatOG         vy = VlongOG           (m/s, over ground when compensated, below)
+    ax = -ArelLat        ay = ArelLong          (m/s^2, relative; 0 when 0x60D missing)
+    heading = pi/2 + OrientationAngle (rad, wrapped to (-pi, pi]), or atan2(vy, vx) when
+              0x60D is missing
+    length, width = Obj_Length, Obj_Width (m; NaN when 0x60D missing)
+    cls: Obj_Class 1 car -> CAR, 2 truck -> TRUCK, 3 pedestrian -> PEDESTRIAN,
+         4 motorcycle -> MOTORCYCLE, 5 bicycle -> BICYCLE, 0 point / 6 wide / 7 -> UNKNOWN
+    track_id = Obj_ID (the radar reuses ids 0..255); t = the 0x60A's timestamp (s)
+
+Ego-motion compensation
+-----------------------
+The vehicle sends SpeedInformation ``0x300`` (speed, direction 0 standstill / 1 forward /
+2 backward) and YawRateInformation ``0x301`` (deg/s, taken as positive counter-clockwise,
+i.e. a left turn) to the radar. When a 0x300 no older than ``ego_max_age_s`` was seen,
+velocities are made over ground in the sensor frame: ``VlongOG = VrelLong + v_ego -
+omega * DistLat`` and ``VlatOG = VrelLat + omega * DistLong`` (a stationary object then has
+zero velocity); omega is 0 without a 0x301. Positions stay in the (moving) sensor frame;
+accelerations stay relative. Without 0x300 -- the case of the shipped log, recorded with
+the radar standing still -- velocities stay relative and the cycle is counted in
+``stats["cycles without ego-motion (no 0x300)"]``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from hit import paths
+from hit.errors import ConfigError, DecodeError, HitEdgeError, TransportUnavailable
+from hit.schema import ObjectClass, Tracks
+
+from .base import Source
+from .frames import TrackFrame
+
+ID_STATUS, ID_GENERAL, ID_QUALITY, ID_EXTENDED = 0x60A, 0x60B, 0x60C, 0x60D
+ID_RADAR_STATE, ID_SPEED, ID_YAW_RATE = 0x201, 0x300, 0x301
+OBJECT_IDS = (ID_GENERAL, ID_QUALITY, ID_EXTENDED)
+_PART = {ID_GENERAL: "general", ID_QUALITY: "quality", ID_EXTENDED: "extended"}
+DBC_NAME = "ARS408_id0.old.dbc"
+
+_CLASS_MAP = {1: ObjectClass.CAR, 2: ObjectClass.TRUCK, 3: ObjectClass.PEDESTRIAN,
+              4: ObjectClass.MOTORCYCLE, 5: ObjectClass.BICYCLE}
+
+
+def default_dbc_path() -> Path:
+    """The shipped ARS408 DBC (sensor id 0) under ``hit.paths.ars408_dir()``."""
+    return paths.ars408_dir() / DBC_NAME
+
+
+def load_dbc(path=None):
+    """cantools database of the ARS408 DBC (ISO-8859-1 encoded). Raises ConfigError."""
+    import cantools
+
+    path = Path(path) if path is not None else default_dbc_path()
+    if not path.is_file():
+        raise ConfigError(f"ARS408 DBC not found at {path} (set HIT_EDGE_SHARED_DATA or Ars408Config.dbc_path)")
+    try:
+        db = cantools.database.load_file(str(path), encoding="latin-1", strict=False)
+    except Exception as exc:  # cantools raises several parser errors
+        raise ConfigError(f"cannot parse DBC {path}: {exc}") from exc
+    for fid in (ID_STATUS, *OBJECT_IDS):
+        try:
+            db.get_message_by_frame_id(fid)
+        except KeyError as exc:
+            raise ConfigError(f"DBC {path} has no message {fid:#x}; is it an ARS408 (sensor id 0) DBC?") from exc
+    return db
+
+
+@dataclass(frozen=True)
+class Ars408Config:
+    """Decoder settings. ``require_quality`` / ``require_extended``: wait for 0x60C / 0x60D
+    before emitting a cycle (None: auto, see the module docstring); ``cycle_timeout_s``: bus
+    silence (s) after which an open cycle is closed; ``ego_max_age_s``: oldest usable
+    0x300 / 0x301 (s)."""
+
+    dbc_path: str | None = None
+    source: str = "ars408"
+    require_quality: bool | None = None
+    require_extended: bool | None = None
+    cycle_timeout_s: float = 0.2
+    ego_compensation: bool = True
+    ego_max_age_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.cycle_timeout_s <= 0:
+            raise ConfigError(f"Ars408Config.cycle_timeout_s must be > 0 s, got {self.cycle_timeout_s}")
+        if self.ego_max_age_s <= 0:
+            raise ConfigError(f"Ars408Config.ego_max_age_s must be > 0 s, got {self.ego_max_age_s}")
+
+
+@dataclass
+class RadarCycle:
+    """One complete measurement cycle: ``tracks`` has ``n_announced`` rows at ``t`` (s)."""
+
+    t: float
+    meas_counter: int
+    n_announced: int
+    tracks: Tracks
+    n_quality: int
+    n_extended: int
+    ego_compensated: bool
+
+
+@dataclass
+class _Pending:
+    t: float
+    meas_counter: int
+    n: int
+    last_ts: float
+    general: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
+    extended: dict = field(default_factory=dict)
+    garbled: str | None = None
+
+
+class Ars408Decoder:
+    """Feeds ``can.Message``s, returns complete ``RadarCycle``s (see the module docstring).
+
+    ``dropped``: Counter of dropped cycles / messages by reason; ``ignored_ids``: Counter of
+    non-ARS408 ids; ``stats``: Counter of cycles emitted, partial quality/extended, ego.
+    """
+
+    def __init__(self, config: Ars408Config = Ars408Config(), db=None):
+        self.config = config
+        self.db = db if db is not None else load_dbc(config.dbc_path)
+        self._msgs = {fid: self.db.get_message_by_frame_id(fid)
+                      for fid in (ID_STATUS, *OBJECT_IDS, ID_RADAR_STATE, ID_SPEED, ID_YAW_RATE)
+                      if _has(self.db, fid)}
+        self.dropped: Counter = Counter()
+        self.drop_examples: dict[str, str] = {}
+        self.ignored_ids: Counter = Counter()
+        self.stats: Counter = Counter()
+        self.meas_counter_steps: Counter = Counter()
+        self._pending: _Pending | None = None
+        self._last_meas: int | None = None
+        self._cfg_quality: bool | None = None     # from 0x201
+        self._cfg_extended: bool | None = None
+        self._seen_quality: bool | None = None    # from the last closed cycle
+        self._seen_extended: bool | None = None
+        self._speed: tuple[float, float] | None = None   # (timestamp, signed m/s)
+        self._yaw: tuple[float, float] | None = None     # (timestamp, rad/s)
+
+    # -- public ----------------------------------------------------------------------
+    @property
+    def pending(self) -> bool:
+        """A cycle is open (not yet emitted or dropped)."""
+        return self._pending is not None
+
+    def feed(self, msg) -> list[RadarCycle]:
+        """Process one ``can.Message``; returns the cycles completed by it (0, 1 or 2)."""
+        out: list[RadarCycle] = []
+        if msg.is_error_frame or msg.is_remote_frame:
+            self.ignored_ids["error/remote frame"] += 1
+            return out
+        fid = msg.arbitration_id
+        if msg.is_extended_id or fid not in self._msgs:
+            self.ignored_ids[f"{fid:#x}"] += 1
+            return out
+        if fid == ID_STATUS:
+            self._close(out, "next 0x60A")
+            self._open(msg, out)
+        elif fid in OBJECT_IDS:
+            self._object(fid, msg, out)
+        else:
+            try:
+                d = self._decode(fid, msg)
+            except _Garbled as exc:
+                self._drop(f"message dropped: garbled {fid:#x}", str(exc))
+                return out
+            if fid == ID_RADAR_STATE:
+                self._cfg_quality = bool(d.get("RadarState_SendQualityCfg", 1))
+                self._cfg_extended = bool(d.get("RadarState_SendExtInfoCfg", 1))
+            elif fid == ID_SPEED:
+                sign = {0: 0.0, 1: 1.0, 2: -1.0}.get(int(d["RadarDevice_SpeedDirection"]), 0.0)
+                self._speed = (float(msg.timestamp), sign * float(d["RadarDevice_Speed"]))
+            elif fid == ID_YAW_RATE:
+                self._yaw = (float(msg.timestamp), math.radians(float(d["RadarDevice_YawRate"])))
+        return out
+
+    def close_cycle(self, why: str = "bus silence") -> list[RadarCycle]:
+        """Close the open cycle (emit it if complete, else drop it, counted)."""
+        out: list[RadarCycle] = []
+        self._close(out, why)
+        return out
+
+    def expire(self, now: float) -> list[RadarCycle]:
+        """Close the open cycle if no message came for ``cycle_timeout_s`` before ``now``
+        (same clock as the message timestamps)."""
+        if self._pending is not None and now - self._pending.last_ts >= self.config.cycle_timeout_s:
+            return self.close_cycle("bus silence")
+        return []
+
+    # -- internals -------------------------------------------------------------------
+    def _drop(self, reason: str, detail: str | None = None) -> None:
+        self.dropped[reason] += 1
+        if detail and reason not in self.drop_examples:
+            self.drop_examples[reason] = detail
+
+    def _decode(self, fid: int, msg) -> dict | None:
+        m = self._msgs[fid]
+        if msg.dlc < m.length or len(msg.data) < m.length:
+            raise _Garbled(f"{fid:#x} {m.name} has {len(msg.data)} data bytes, the DBC says {m.length}")
+        try:
+            return m.decode(bytes(msg.data[:m.length]), decode_choices=False, scaling=True)
+        except Exception as exc:  # cantools: DecodeError, ValueError, struct.error
+            raise _Garbled(f"{fid:#x} {m.name} does not decode: {exc}") from exc
+
+    def _open(self, msg, out: list[RadarCycle]) -> None:
+        try:
+            d = self._decode(ID_STATUS, msg)
+        except _Garbled as exc:
+            self._drop("cycle dropped: garbled 0x60A", str(exc))
+            return
+        n, mc = int(d["Obj_NofObjects"]), int(d["Obj_MeasCounter"])
+        if self._last_meas is not None:
+            self.meas_counter_steps[(mc - self._last_meas) % 65536] += 1
+        self._last_meas = mc
+        self._pending = _Pending(t=float(msg.timestamp), meas_counter=mc, n=n, last_ts=float(msg.timestamp))
+        if n == 0:
+            self._close(out, "empty cycle")
+
+    def _object(self, fid: int, msg, out: list[RadarCycle]) -> None:
+        p = self._pending
+        if p is None:
+            self._drop(f"message dropped: {fid:#x} with no open cycle (no 0x60A before it)")
+            return
+        p.last_ts = float(msg.timestamp)
+        if p.garbled is not None:
+            return
+        try:
+            d = self._decode(fid, msg)
+        except _Garbled as exc:
+            p.garbled = f"undecodable {fid:#x}"
+            self.drop_examples.setdefault(f"cycle dropped: garbled ({p.garbled})", str(exc))
+            return
+        oid = int(d["Obj_ID"])
+        part = getattr(p, _PART[fid])
+        if oid in part:
+            p.garbled = f"object id repeated in {fid:#x}"
+        elif fid == ID_GENERAL and len(part) >= p.n:
+            p.garbled = "more 0x60B than announced"
+        elif fid != ID_GENERAL and oid not in p.general:
+            p.garbled = f"{fid:#x} for an object without 0x60B"
+        if p.garbled is not None:
+            self.drop_examples.setdefault(f"cycle dropped: garbled ({p.garbled})",
+                                          f"meas counter {p.meas_counter}, object id {oid}")
+            return
+        part[oid] = d
+        if self._complete_now(p):
+            self._close(out, "complete")
+
+    def _expect(self, cfg_value: bool | None, from_radar: bool | None, seen: bool | None) -> bool:
+        for v in (cfg_value, from_radar, seen):
+            if v is not None:
+                return v
+        return True
+
+    def _complete_now(self, p: _Pending) -> bool:
+        if len(p.general) < p.n:
+            return False
+        if self._expect(self.config.require_quality, self._cfg_quality, self._seen_quality) and len(p.quality) < p.n:
+            return False
+        if (self._expect(self.config.require_extended, self._cfg_extended, self._seen_extended)
+                and len(p.extended) < p.n):
+            return False
+        return True
+
+    def _close(self, out: list[RadarCycle], why: str) -> None:
+        p, self._pending = self._pending, None
+        if p is None:
+            return
+        if p.garbled is not None:
+            self._drop(f"cycle dropped: garbled ({p.garbled})")
+            return
+        if len(p.general) < p.n:
+            self._drop("cycle dropped: incomplete (fewer 0x60B than announced by 0x60A)",
+                       f"meas counter {p.meas_counter}: {len(p.general)} of {p.n} objects at {why}")
+            return
+        self._seen_quality = len(p.quality) > 0 if p.n else self._seen_quality
+        self._seen_extended = len(p.extended) > 0 if p.n else self._seen_extended
+        out.append(self._build(p))
+
+    def _ego(self, t: float) -> tuple[float, float] | None:
+        if not self.config.ego_compensation or self._speed is None:
+            return None
+        ts, v = self._speed
+        if abs(t - ts) > self.config.ego_max_age_s:
+            return None
+        omega = 0.0
+        if self._yaw is not None and abs(t - self._yaw[0]) <= self.config.ego_max_age_s:
+            omega = self._yaw[1]
+        return v, omega
+
+    def _build(self, p: _Pending) -> RadarCycle:
+        ids = np.array(sorted(p.general), dtype=np.int64)
+        n = len(ids)
+        g = [p.general[i] for i in ids]
+        dist_long = np.array([d["Obj_DistLong"] for d in g], np.float64)
+        dist_lat = np.array([d["Obj_DistLat"] for d in g], np.float64)
+        v_long = np.array([d["Obj_VrelLong"] for d in g], np.float64)
+        v_lat = np.array([d["Obj_VrelLat"] for d in g], np.float64)
+        ego = self._ego(p.t)
+        if ego is not None:
+            v_e, omega = ego
+            v_long, v_lat = v_long + v_e - omega * dist_lat, v_lat + omega * dist_long
+            self.stats["cycles ego-motion compensated"] += 1
+        elif self.config.ego_compensation:
+            self.stats["cycles without ego-motion (no 0x300)"] += 1
+        x, y, vx, vy = 0.0 - dist_lat, dist_long, 0.0 - v_lat, v_long  # 0.0 - a: no -0.0
+        ax, ay = np.zeros(n), np.zeros(n)
+        heading = np.arctan2(vy, vx)
+        length, width = np.full(n, np.nan), np.full(n, np.nan)
+        cls = np.full(n, int(ObjectClass.UNKNOWN), np.int16)
+        for k, oid in enumerate(ids):
+            e = p.extended.get(int(oid))
+            if e is None:
+                continue
+            ax[k], ay[k] = 0.0 - float(e["Obj_ArelLat"]), float(e["Obj_ArelLong"])
+            heading[k] = _wrap(math.pi / 2 + math.radians(float(e["Obj_OrientationAngle"])))
+            length[k], width[k] = float(e["Obj_Length"]), float(e["Obj_Width"])
+            cls[k] = int(_CLASS_MAP.get(int(e["Obj_Class"]), ObjectClass.UNKNOWN))
+        if len(p.quality) < n:
+            self.stats["cycles missing some 0x60C"] += 1
+        if len(p.extended) < n:
+            self.stats["cycles missing some 0x60D"] += 1
+        self.stats["cycles complete"] += 1
+        tracks = Tracks(track_id=ids, t=np.full(n, p.t), x=x, y=y, vx=vx, vy=vy, ax=ax, ay=ay, heading=heading,
+                        length=length, width=width, cls=cls, lane=np.full(n, -1, np.int16),
+                        source=np.zeros(n, np.int16), sources=(self.config.source,))
+        return RadarCycle(t=p.t, meas_counter=p.meas_counter, n_announced=p.n, tracks=tracks,
+                          n_quality=len(p.quality), n_extended=len(p.extended), ego_compensated=ego is not None)
+
+
+class _Garbled(DecodeError):
+    pass
+
+
+def _has(db, fid: int) -> bool:
+    try:
+        db.get_message_by_frame_id(fid)
+        return True
+    except KeyError:
+        return False
+
+
+def _wrap(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    w = math.remainder(a, 2 * math.pi)
+    return math.pi if w == -math.pi else w
+
+
+# =========================================================================================
+# the CAN source
+# =========================================================================================
+@dataclass(frozen=True)
+class CanConfig:
+    """Which python-can bus to read. ``bus_kwargs`` go to ``can.Bus`` (e.g.
+    ``(("sleep_after_open", 0),)`` for slcan on a pty, which otherwise waits 2 s)."""
+
+    interface: str = "virtual"
+    channel: str = "hit-ars408"
+    bitrate: int | None = None
+    bus_kwargs: tuple[tuple[str, object], ...] = ()
+    radar: Ars408Config = Ars408Config()
+    max_ready_cycles: int = 64  #: decoded cycles buffered in the source; past it the oldest is dropped
+
+
+class CanSource(Source):
+    """Track frames from an ARS408 on a python-can bus: one frame per complete cycle.
+
+    ``CanSource(interface="slcan", channel="/dev/pts/3")`` or ``CanSource(CanConfig(...))``;
+    keyword fields override the config's. ``bus``: an already open python-can bus to use
+    (not shut down on close). Frames: source = ``radar.source``, t = the 0x60A timestamp,
+    seq = 0, 1, 2, ... per emitted cycle. ``dropped`` is the decoder's Counter.
+    """
+
+    def __init__(self, config: CanConfig | None = None, *, bus=None, **overrides):
+        config = config or CanConfig()
+        known = {f.name for f in fields(CanConfig)}
+        bad = set(overrides) - known
+        if bad:
+            raise ConfigError(f"CanSource: unknown options {sorted(bad)}; known: {sorted(known)}")
+        self.config = replace(config, **overrides)
+        super().__init__(f"can:{self.config.interface}:{self.config.channel}")
+        self.decoder = Ars408Decoder(self.config.radar)
+        self.dropped = self.decoder.dropped
+        self.drop_examples = self.decoder.drop_examples
+        self._bus, self._own_bus = bus, bus is None
+        self._ready: deque[RadarCycle] = deque()
+        self._seq = 0
+        self._last_wall = time.monotonic()
+
+    @property
+    def bus(self):
+        return self._bus
+
+    def _open(self) -> None:
+        if self._bus is not None:
+            return
+        try:
+            import can
+        except ImportError as exc:
+            raise TransportUnavailable(f"CAN source needs python-can: {exc}") from exc
+        c = self.config
+        kwargs = dict(c.bus_kwargs)
+        if c.bitrate is not None:
+            kwargs["bitrate"] = c.bitrate
+        try:
+            self._bus = can.Bus(interface=c.interface, channel=c.channel, **kwargs)
+        except Exception as exc:  # python-can raises CanError subclasses, ImportError, OSError, ValueError
+            raise TransportUnavailable(f"cannot open CAN bus interface={c.interface!r} channel={c.channel!r}: "
+                                       f"{type(exc).__name__}: {exc}") from exc
+
+    def _close(self) -> None:
+        if self._bus is not None and self._own_bus:
+            self._bus.shutdown()
+
+    def _push(self, cycles: list[RadarCycle]) -> None:
+        for cyc in cycles:
+            if len(self._ready) >= self.config.max_ready_cycles:
+                self._ready.popleft()
+                self.decoder._drop("cycle dropped: source queue full (consumer too slow), oldest dropped")
+            self._ready.append(cyc)
+
+    def _frame(self, cyc: RadarCycle) -> TrackFrame:
+        f = TrackFrame(self.config.radar.source, cyc.t, self._seq, cyc.tracks)
+        self._seq += 1
+        return f
+
+    def _recv(self, timeout: float | None) -> TrackFrame | None:
+        import can
+
+        deadline = None if timeout is None else time.monotonic() + timeout
+        quiet = self.config.radar.cycle_timeout_s
+        first = True
+        while True:
+            if self._ready:
+                return self._frame(self._ready.popleft())
+            now = time.monotonic()
+            if self.decoder.pending and now - self._last_wall >= quiet:
+                self._push(self.decoder.close_cycle("bus silence"))
+                continue
+            left = None if deadline is None else max(0.0, deadline - now)
+            if left == 0.0 and not first:
+                return None
+            first = False
+            wait = left
+            if self.decoder.pending:
+                until_quiet = max(0.0, quiet - (now - self._last_wall))
+                wait = until_quiet if wait is None else min(wait, until_quiet)
+            try:
+                msg = self._bus.recv(wait)
+            except can.CanError as exc:
+                raise HitEdgeError(f"CAN source {self.name}: receive failed: {exc}") from exc
+            if msg is not None:
+                self._last_wall = time.monotonic()
+                self._push(self.decoder.feed(msg))

@@ -1,0 +1,237 @@
+"""Replay sources: recorded files played as track frames, at recorded pace or as fast as
+possible.
+
+- ``TracksReplaySource``: any file ``hit.data.loaders.load`` reads (NGSIM CSV, highD,
+  SUMO FCD, our ``.npz``) -- rows grouped into one frame per (source, timestamp), frames in
+  time order; or a ``Tracks`` given directly.
+- ``CanLogReplaySource``: a CAN log python-can's ``can.LogReader`` reads (chosen by suffix:
+  candump ``.log``, ``.asc``, ``.blf``, ``.trc``), decoded by ``Ars408Decoder``: one frame per
+  complete radar cycle.
+- ``open_replay(path, ...)`` picks one by suffix (CAN log suffixes -> CAN, else Tracks).
+
+Pacing (``ReplayConfig.realtime``): frame k is released at ``start + (t_k - t_0) / speed``
+wall-clock seconds, like python-can's ``MessageSync``, but ``recv(timeout)`` never waits
+past its timeout (it returns None and releases the frame on a later call). With
+``realtime=False`` frames come as fast as they are asked for. Timestamps in the frames are
+the recorded ones.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hit.errors import ConfigError, DataFormatError
+from hit.schema import Tracks
+
+from .base import Source
+from .can_ars408 import Ars408Config, Ars408Decoder, RadarCycle
+from .frames import TrackFrame
+
+CAN_LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc")
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """realtime: release frames at recorded pace; speed: pace factor (2.0 = twice as fast);
+    max_frames: stop after this many frames (None: the whole file)."""
+
+    realtime: bool = False
+    speed: float = 1.0
+    max_frames: int | None = None
+
+    def __post_init__(self) -> None:
+        if not self.speed > 0:
+            raise ConfigError(f"ReplayConfig.speed must be > 0, got {self.speed}")
+        if self.max_frames is not None and self.max_frames < 0:
+            raise ConfigError(f"ReplayConfig.max_frames must be >= 0 or None, got {self.max_frames}")
+
+
+class _Pacer:
+    """Maps data time (s) to wall-clock release time; waits, bounded by a deadline."""
+
+    def __init__(self, config: ReplayConfig):
+        self.config = config
+        self._t0: float | None = None
+        self._w0 = 0.0
+
+    def ready(self, t_data: float, deadline: float | None) -> bool:
+        """Wait until ``t_data`` is due; False if ``deadline`` (monotonic s) came first."""
+        if not self.config.realtime:
+            return True
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0, self._w0 = t_data, now
+        due = self._w0 + (t_data - self._t0) / self.config.speed
+        if due <= now:
+            return True
+        if deadline is not None and deadline < due:
+            time.sleep(max(0.0, deadline - now))
+            return False
+        time.sleep(due - now)
+        return True
+
+
+def _deadline(timeout: float | None) -> float | None:
+    return None if timeout is None else time.monotonic() + timeout
+
+
+class TracksReplaySource(Source):
+    """Frames from a loader-readable file (``path``) or a ``Tracks`` (``tracks=``).
+
+    One frame per (source, t); frames ordered by t (ties by source name index); each
+    source numbers its frames 0, 1, 2, ...; a repeated track_id at one (source, t) keeps the
+    first row and counts the others in ``dropped``. ``load_report`` holds the loader's
+    report after ``open()``.
+    """
+
+    def __init__(self, path=None, *, tracks: Tracks | None = None, config: ReplayConfig | None = None,
+                 fmt: str = "auto", loader_options: dict | None = None, **overrides):
+        if (path is None) == (tracks is None):
+            raise ConfigError("TracksReplaySource needs exactly one of path or tracks")
+        self.config = ReplayConfig(**{**(vars(config) if config else {}), **overrides})
+        super().__init__(f"replay:{path}" if path is not None else "replay:tracks")
+        self.path = None if path is None else Path(path)
+        self._tracks, self._fmt, self._loader_options = tracks, fmt, dict(loader_options or {})
+        self.load_report = None
+        self._pacer = _Pacer(self.config)
+        self._bounds: np.ndarray = np.zeros(0, np.int64)
+        self._next = 0
+        self._sent = 0
+        self._seq: dict[str, int] = {}
+
+    def _open(self) -> None:
+        if self._tracks is None:
+            from hit.data.loaders import load
+
+            self._tracks, self.load_report = load(self.path, self._fmt, **self._loader_options)
+        tr = self._tracks
+        order = np.lexsort((tr.track_id, tr.source, tr.t))
+        tr = tr.take(order)
+        n = len(tr)
+        same_key = np.zeros(max(n - 1, 0), bool)
+        if n > 1:
+            same_key = (np.diff(tr.t) == 0) & (np.diff(tr.source) == 0)
+            dup = same_key & (np.diff(tr.track_id) == 0)
+            if dup.any():
+                keep = np.concatenate([[True], ~dup])
+                self.drop("duplicate track_id at one timestamp (later rows dropped)", int(dup.sum()))
+                tr = tr.take(keep)
+                n = len(tr)
+                same_key = (np.diff(tr.t) == 0) & (np.diff(tr.source) == 0)
+        starts = np.concatenate([[0], np.nonzero(~same_key)[0] + 1]) if n else np.zeros(0, np.int64)
+        self._bounds = np.concatenate([starts, [n]]).astype(np.int64)
+        self._tracks = tr
+
+    @property
+    def n_frames(self) -> int:
+        """Frames in the file (after ``open()``), before ``max_frames``."""
+        return max(len(self._bounds) - 1, 0)
+
+    @property
+    def exhausted(self) -> bool:
+        limit = self.config.max_frames
+        return self._opened and (self._next >= self.n_frames or (limit is not None and self._sent >= limit))
+
+    def _recv(self, timeout: float | None) -> TrackFrame | None:
+        if self.exhausted:
+            return None
+        a, b = int(self._bounds[self._next]), int(self._bounds[self._next + 1])
+        tr = self._tracks
+        t = float(tr.t[a])
+        if not self._pacer.ready(t, _deadline(timeout)):
+            return None
+        self._next += 1
+        self._sent += 1
+        rows = tr.take(slice(a, b))
+        name = tr.sources[int(tr.source[a])]
+        seq = self._seq.get(name, 0)
+        self._seq[name] = seq + 1
+        return TrackFrame(name, t, seq, rows)
+
+
+class CanLogReplaySource(Source):
+    """Frames from an ARS408 CAN log (``can.LogReader``), one per complete radar cycle.
+
+    ``decoder`` is the ``Ars408Decoder`` (its ``dropped`` / ``stats`` are this source's).
+    Cycles are closed by the next 0x60A, by ``cycle_timeout_s`` of silence in the log's
+    clock, or at the end of the log.
+    """
+
+    def __init__(self, path, *, radar: Ars408Config | None = None, config: ReplayConfig | None = None,
+                 **overrides):
+        self.config = ReplayConfig(**{**(vars(config) if config else {}), **overrides})
+        super().__init__(f"replay:{path}")
+        self.path = Path(path)
+        self.decoder = Ars408Decoder(radar or Ars408Config())
+        self.dropped = self.decoder.dropped
+        self.drop_examples = self.decoder.drop_examples
+        self._pacer = _Pacer(self.config)
+        self._reader = None
+        self._iter = None
+        self._held = None
+        self._ready: list[RadarCycle] = []
+        self._eof = False
+        self._seq = 0
+
+    def _open(self) -> None:
+        import can
+
+        if not self.path.is_file():
+            raise DataFormatError(self.path, "no such CAN log file")
+        try:
+            self._reader = can.LogReader(str(self.path))
+        except ValueError as exc:
+            raise DataFormatError(self.path, f"python-can cannot read this log type: {exc}") from exc
+        self._iter = iter(self._reader)
+
+    def _close(self) -> None:
+        if self._reader is not None and hasattr(self._reader, "stop"):
+            self._reader.stop()
+
+    @property
+    def exhausted(self) -> bool:
+        limit = self.config.max_frames
+        return self._opened and ((self._eof and not self._ready) or (limit is not None and self._seq >= limit))
+
+    def _next_message(self):
+        if self._held is not None:
+            msg, self._held = self._held, None
+            return msg
+        try:
+            return next(self._iter)
+        except StopIteration:
+            return None
+        except Exception as exc:  # a reader's parse error: name the file
+            raise DataFormatError(self.path, f"CAN log unreadable: {type(exc).__name__}: {exc}") from exc
+
+    def _recv(self, timeout: float | None) -> TrackFrame | None:
+        deadline = _deadline(timeout)
+        while not self._ready and not self._eof:
+            msg = self._next_message()
+            if msg is None:
+                self._eof = True
+                self._ready += self.decoder.close_cycle("end of log")
+                break
+            if not self._pacer.ready(msg.timestamp, deadline):
+                self._held = msg
+                return None
+            self._ready += self.decoder.expire(msg.timestamp)
+            self._ready += self.decoder.feed(msg)
+        if not self._ready or self.exhausted:
+            return None
+        cyc = self._ready.pop(0)
+        frame = TrackFrame(self.decoder.config.source, cyc.t, self._seq, cyc.tracks)
+        self._seq += 1
+        return frame
+
+
+def open_replay(path, **options) -> Source:
+    """A replay source for ``path``: CAN logs (``.log .asc .blf .trc``) -> ``CanLogReplaySource``,
+    anything else -> ``TracksReplaySource``. Options go to the chosen class."""
+    suffix = Path(path).suffix.lower()
+    if suffix in CAN_LOG_SUFFIXES:
+        return CanLogReplaySource(path, **options)
+    return TracksReplaySource(path, **options)
