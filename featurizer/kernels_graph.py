@@ -24,8 +24,8 @@ Choices where the paper is ambiguous (reasons in docs/featurizer.md):
 * Eigenvector (eq. 13 as printed sums distances; we use what its text describes): the Perron
   vector of Ā (DGG-restricted weights), per connected component, each component's vector scaled
   to Euclidean norm sqrt(|c| / n_present) (a connected graph gives the usual unit-norm vector, as
-  networkx). Isolated nodes get 0. Solver: inverse iteration shifted by the Collatz-Wielandt
-  upper bound (always >= λ1, so it cannot lock onto another eigenvector), started from the
+  networkx). Isolated nodes get 0. Solver: inverse iteration shifted by min(Collatz-Wielandt
+  upper bound, max row sum) (both >= λ1, so it cannot lock onto another eigenvector), from the
   previous step's value (warm) or 1; converged when the Collatz-Wielandt bracket
   (max - min of (Āx)_i / x_i) is <= eig_tol relative, else stopped at eig_max_iter and counted.
   Plain power iteration needed > 1000 iterations on lane-like (path) graphs. Edges with

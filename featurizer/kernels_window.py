@@ -128,16 +128,17 @@ def _select_neighbors(k_tgt, states, m_obj, slots, reg_lat, reg_along, k_max, nb
 
 
 @njit(cache=True, parallel=True, fastmath=FASTMATH)
-def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres, p, k_max, reg_lat,
-                 reg_along, n_chunks, node_slots, n_shed, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
-                 score, valid, hinc, eig_fail):
+def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres, p, k_max,
+                 reg_lat, reg_along, n_chunks, node_slots, n_shed, polar_out, cent_out, bie, bfe,
+                 bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
     """One frame for all targets.
 
     pos: ring index of this frame (frame_no % T); slots (M,) int64 object slots of this frame;
     states (M, 6) float64 road frame. Ring state (updated in place): obj_state (C, T, 6) float64,
     obj_pres (C, T) bool, jring (C, T, C, 3) float64: [a, t, b] = centralities of object b in
-    target a's graph at ring step t; jpres (C, T, C) bool. Outputs per target (leading axis M): node_slots (M, N) int64 (-1 absent),
-    n_shed (M,) int32, polar_out / cent_out / bie / ... as in featurize_batch, eig_fail (M,) int32.
+    target a's graph at ring step t; jpres (C, T, C) bool. k_max neighbours inside the box
+    |dx| <= reg_lat, |dy| <= reg_along (m). Outputs per target (leading axis M): node_slots
+    (M, N) int64 (-1 absent), n_shed (M,) int32, polar_out / cent_out / bie / ... as in featurize_batch, eig_fail (M,) int32.
     Only the newest step's graph is solved; older centralities come from jring.
     """
     m_obj = slots.shape[0]

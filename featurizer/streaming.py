@@ -2,9 +2,10 @@
 
 Per frame, every object is a target. Its node set is itself + the nearest K objects (Euclidean)
 inside the box |dx| <= ``stream_region_lateral``, |dy| <= ``stream_region_along`` at this frame
-(the windows' region when lanes are unknown; ties by slot; the rest are counted in ``n_shed``). Only the newest step's graph (polar, DGG, the three centralities) is solved; the
-centralities of the earlier T-1 steps come from a per-(target, object) ring buffer filled by
-earlier frames, and BIE/BFE, the fuzzy inference and the score are recomputed from that ring
+(the windows' region when lanes are unknown; ties by slot; the rest are counted in ``n_shed``).
+Only the newest step's graph (polar, DGG, the three centralities) is solved; the centralities
+of the earlier T-1 steps come from a per-(target, object) ring buffer filled by earlier frames,
+and BIE/BFE, the fuzzy inference and the score are recomputed from that ring
 (they span the window by definition).
 
 Equivalence with the offline windows: a step's centralities depend on the node set chosen at
@@ -107,9 +108,11 @@ class StreamingFeaturizer:
         states = np.asarray(states, dtype=np.float64)
         m = ids.shape[0]
         if ids.ndim != 1 or states.shape != (m, 6):
-            raise DataFormatError("frame", f"ids (M,) and states (M, 6) expected, got {ids.shape} and {states.shape}")
+            raise DataFormatError("frame", f"ids (M,) and states (M, 6) expected, "
+                                           f"got {ids.shape} and {states.shape}")
         if m > self.cfg.stream_capacity:
-            raise BudgetExceeded(f"frame {self.frame_no}: {m} objects > stream_capacity={self.cfg.stream_capacity}")
+            raise BudgetExceeded(f"frame {self.frame_no}: {m} objects > "
+                                 f"stream_capacity={self.cfg.stream_capacity}")
         if not np.isfinite(states).all():
             raise DataFormatError("frame", f"frame {self.frame_no}: non-finite state values")
         if len(np.unique(ids)) != m:
@@ -131,7 +134,8 @@ class StreamingFeaturizer:
         try:
             stream_frame(pos, self.frame_no, slots, states, self._obj_state, self._obj_pres,
                          self._jring, self._jpres, self._p, self.cfg.max_neighbors,
-                         self.cfg.stream_region_lateral, self.cfg.stream_region_along, self._n_chunks, o.node_slots, o.n_shed, o.polar,
+                         self.cfg.stream_region_lateral, self.cfg.stream_region_along,
+                         self._n_chunks, o.node_slots, o.n_shed, o.polar,
                          o.cent, o.bie, o.bfe, o.bie_n, o.bfe_n, o.step_score, o.score,
                          o.score_valid, o.H, o.eig_fail)
         finally:
