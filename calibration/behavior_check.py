@@ -1,15 +1,23 @@
 """Does the aggressiveness score mean anything? (issue 3, item 6)
 
-    .venv/bin/python -m calibration.behavior_check --scene runs/demo/us101-seed1 [--calib calib-vN.json]
+    .venv/bin/python -m calibration.behavior_check --scene runs/study/us101-s13 --scene runs/study/lanedrop-s13
 
-Reads a SUMO scene written by ``hit-edge sim`` (``tracks.npz`` + ``drivers.csv`` with the
+Reads SUMO scenes written by ``hit-edge sim`` (``tracks.npz`` + ``drivers.csv`` with the
 per-vehicle ``label`` and generator ``aggressiveness``), cuts paper-protocol windows
-(``hit.data.windows``), featurizes them and averages, per vehicle, the score s of the node that
-is that vehicle (as target, node 0, by default; ``--all-nodes`` also counts its appearances as a
-neighbour). Reports ROC AUC aggressive vs calm (rank formula) and Spearman's ρ between the mean
-score and the generator's aggressiveness, plus the same two figures for each intermediate
-quantity of the chain (mean BIE/BFE per criterion, mean step score) so a loss of signal can be
-located.
+(``hit.data.windows``), featurizes them (``featurizer.api``) and averages, per vehicle, the
+score s. Vehicles of all given scenes are pooled (keyed by (scene, track id)); cars only.
+Reports ROC AUC aggressive vs calm (Mann-Whitney rank formula) and Spearman's ρ between the
+per-vehicle value and the generator's aggressiveness for:
+
+* ``s, target windows`` -- the paper's score of the node that is the vehicle, over the windows
+  in which it is the target (node 0): the figure the issue asks for;
+* ``s, all appearances`` -- also counting the windows where it is a neighbour;
+* ``s, kinematic criteria`` -- the restored variant of docs/behavior-check.md: the same fuzzy
+  chain and q-ROFWEBM, fed with the vehicle's own motion relative to its neighbours instead of
+  the graph centralities (``calibration.behavior_study.kinematic_series``);
+* ``(baseline) speed`` -- the vehicle's own speed, for scale.
+
+The full study (every step of the chain, every variant) is ``python -m calibration.behavior_study``.
 """
 from __future__ import annotations
 
@@ -18,15 +26,18 @@ import csv
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import rankdata, spearmanr
+from scipy.stats import rankdata
 
-from featurizer.api import featurize_windows
 from featurizer.config import Calibration, FeaturizerConfig
 from hit.errors import DataFormatError
 
+LABEL_POS = "aggressive"
+LABEL_NEG = "calm"
+
 
 def roc_auc(pos, neg) -> float:
-    """P(score_pos > score_neg) + 0.5 P(tie), by the Mann-Whitney rank formula."""
+    """P(x_pos > x_neg) + 0.5 P(tie), by the Mann-Whitney rank formula. pos, neg: 1-D float
+    arrays (any length); nan when either is empty."""
     pos = np.asarray(pos, float)
     neg = np.asarray(neg, float)
     if len(pos) == 0 or len(neg) == 0:
@@ -35,80 +46,126 @@ def roc_auc(pos, neg) -> float:
     return float((r[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
+def spearman(x, y) -> float:
+    """Spearman's ρ = Pearson correlation of the average ranks (ties -> mean rank). x, y: 1-D
+    arrays of equal length; nan for fewer than 3 values or a constant input."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.shape != y.shape or x.ndim != 1:
+        raise DataFormatError("spearman", f"need two 1-D arrays of equal length, got {x.shape}, {y.shape}")
+    if len(x) < 3:
+        return float("nan")
+    rx = rankdata(x) - (len(x) + 1) / 2
+    ry = rankdata(y) - (len(y) + 1) / 2
+    den = np.sqrt((rx * rx).sum() * (ry * ry).sum())
+    return float((rx * ry).sum() / den) if den > 0 else float("nan")
+
+
 def read_drivers(path):
-    """track_id -> (label, aggressiveness, vehicle_class)."""
+    """drivers.csv -> {track_id: (label, aggressiveness, vehicle_class)}; only vehicles that
+    were observed (a track id >= 0)."""
     out = {}
     try:
         with open(path, newline="") as fh:
             for row in csv.DictReader(fh):
-                out[int(row["track_id"])] = (row["label"], float(row["aggressiveness"]), row["vehicle_class"])
+                tid = int(row["track_id"])
+                if tid >= 0:
+                    out[tid] = (row["label"], float(row["aggressiveness"]), row["vehicle_class"])
     except (OSError, KeyError, ValueError) as exc:
         raise DataFormatError(path, f"cannot read drivers table: {exc}") from exc
     return out
 
 
 def per_vehicle(values, node_ids, valid, all_nodes=False):
-    """Mean of ``values`` (W, N) per track id over valid nodes (node 0 only unless all_nodes)."""
+    """Mean of ``values`` per track id.
+
+    values (W, N) float; node_ids (W, N) int64 track ids (-1 absent); valid (W, N) bool.
+    Node 0 (the window's target) only unless ``all_nodes``. Returns {track_id: mean}.
+    """
+    values = np.asarray(values, np.float64)
     cols = slice(None) if all_nodes else slice(0, 1)
-    ids = node_ids[:, cols].ravel()
+    ids = np.asarray(node_ids)[:, cols].ravel()
     v = values[:, cols].ravel()
-    ok = valid[:, cols].ravel() & (ids >= 0)
-    sums: dict[int, list[float]] = {}
-    for i, x in zip(ids[ok].tolist(), v[ok].tolist()):
-        sums.setdefault(i, []).append(x)
-    return {i: float(np.mean(xs)) for i, xs in sums.items()}
+    ok = np.asarray(valid)[:, cols].ravel() & (ids >= 0) & np.isfinite(v)
+    ids, v = ids[ok], v[ok]
+    if len(ids) == 0:
+        return {}
+    uniq, inv = np.unique(ids, return_inverse=True)
+    s = np.bincount(inv, weights=v, minlength=len(uniq))
+    c = np.bincount(inv, minlength=len(uniq))
+    return dict(zip(uniq.tolist(), (s / c).tolist()))
 
 
-def separation(means: dict, drivers: dict, cars_only=True):
-    ids = [i for i in means if i in drivers and (not cars_only or drivers[i][2] == "car")]
-    x = np.array([means[i] for i in ids])
-    lab = np.array([drivers[i][0] for i in ids])
-    agg = np.array([drivers[i][1] for i in ids])
-    auc = roc_auc(x[lab == "aggressive"], x[lab == "calm"])
-    rho = float(spearmanr(x, agg).statistic) if len(ids) > 2 else float("nan")
-    return auc, rho, len(ids), int((lab == "aggressive").sum()), int((lab == "calm").sum())
+def join_labels(means_by_scene, drivers_by_scene, cars_only=True):
+    """Pool per-vehicle values of several scenes with their labels.
+
+    means_by_scene: list of {track_id: value}; drivers_by_scene: list of read_drivers() dicts (same
+    order). Returns (x, label, aggressiveness) 1-D arrays over the vehicles with both a value and
+    a driver row (cars only by default)."""
+    xs, labs, aggs = [], [], []
+    for means, drivers in zip(means_by_scene, drivers_by_scene):
+        for i in sorted(means):
+            d = drivers.get(i)
+            if d is None or (cars_only and d[2] != "car"):
+                continue
+            xs.append(means[i])
+            labs.append(d[0])
+            aggs.append(d[1])
+    return np.array(xs, float), np.array(labs, dtype=object), np.array(aggs, float)
 
 
-def check(scene_dir: Path, calib: Calibration | None = None, all_nodes: bool = False, stride: int = 1,
-          cfg: FeaturizerConfig | None = None, windows=None):
-    from hit.data.store import load_tracks
-    from hit.data.windows import WindowConfig, make_windows
+def separation(means_by_scene, drivers_by_scene, cars_only=True):
+    """(AUC aggressive vs calm, Spearman vs aggressiveness, n vehicles, n aggressive, n calm)."""
+    if isinstance(means_by_scene, dict):
+        means_by_scene, drivers_by_scene = [means_by_scene], [drivers_by_scene]
+    x, lab, agg = join_labels(means_by_scene, drivers_by_scene, cars_only)
+    auc = roc_auc(x[lab == LABEL_POS], x[lab == LABEL_NEG])
+    return auc, spearman(x, agg), len(x), int((lab == LABEL_POS).sum()), int((lab == LABEL_NEG).sum())
 
-    scene_dir = Path(scene_dir)
-    drivers = read_drivers(scene_dir / "drivers.csv")
-    tracks = load_tracks(scene_dir / "tracks.npz")
-    w = windows if windows is not None else make_windows(tracks, WindowConfig(stride=stride), progress=True)
-    f = featurize_windows(w.hist, w.hist_mask, cfg or FeaturizerConfig(), calib)
-    valid = f.score_valid
+
+def check(scene_dirs, calib: Calibration | None = None, stride: int = 2, cfg: FeaturizerConfig | None = None):
+    """Rows (name, separation tuple) of the item-6 figures over the pooled scenes."""
+    from calibration import behavior_study as bs
+
+    scenes = [bs.load_scene(Path(d), stride) for d in scene_dirs]
+    drivers = [sc.drivers for sc in scenes]
+    cfg = cfg or FeaturizerConfig()
     rows = []
-    # the chain, quantity by quantity: where is the signal?
-    pres = w.hist_mask
-    for name, arr in (("bie", f.bie), ("bfe", f.bfe)):
-        for k, crit in enumerate(("D", "C", "E")):
-            m = (arr[..., k] * pres).sum(1) / np.maximum(pres.sum(1), 1)
-            rows.append((f"mean {name.upper()}({crit})", separation(per_vehicle(m, w.node_ids, valid, all_nodes), drivers)))
-    zs = (f.step_score * (f.step_score > 0)).sum(1) / np.maximum((f.step_score > 0).sum(1), 1)
-    rows.append(("mean step score z", separation(per_vehicle(zs, w.node_ids, valid, all_nodes), drivers)))
-    rows.append(("score s (q-ROFWEBM)", separation(per_vehicle(f.score, w.node_ids, valid, all_nodes), drivers)))
-    speed = f.polar[:, -1, :, 2]
-    rows.append(("(baseline) speed at t0", separation(per_vehicle(speed, w.node_ids, valid, all_nodes), drivers)))
-    return len(w), rows, w
+    s_tgt, s_all, s_kin, speed = [], [], [], []
+    for sc in scenes:
+        f = bs.featurize(sc, cfg, calib)
+        s_tgt.append(per_vehicle(f.score, sc.w.node_ids, f.score_valid))
+        s_all.append(per_vehicle(f.score, sc.w.node_ids, f.score_valid, all_nodes=True))
+        score, valid = bs.kinematic_score(sc)
+        s_kin.append(per_vehicle(score, sc.w.node_ids, valid))
+        speed.append(per_vehicle(f.polar[:, -1, :, 2], sc.w.node_ids, sc.w.hist_mask[:, -1]))
+    rows.append(("s, target windows (paper chain)", separation(s_tgt, drivers)))
+    rows.append(("s, all appearances", separation(s_all, drivers)))
+    rows.append(("s, kinematic criteria (restored)", separation(s_kin, drivers)))
+    rows.append(("(baseline) speed at t0", separation(speed, drivers)))
+    n_windows = sum(len(sc.w) for sc in scenes)
+    return n_windows, rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calibration.behavior_check", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scene", type=Path, required=True, help="directory with tracks.npz + drivers.csv")
+    ap.add_argument("--scene", type=Path, action="append", required=True,
+                    help="directory with tracks.npz + drivers.csv (repeat to pool scenes)")
     ap.add_argument("--calib", type=Path, help="featurizer calibration JSON (default: shipped)")
-    ap.add_argument("--all-nodes", action="store_true", help="also average the vehicle's neighbour appearances")
-    ap.add_argument("--stride", type=int, default=1, help="window stride in grid steps")
+    ap.add_argument("--stride", type=int, default=2, help="window stride in grid steps (default %(default)s = 0.4 s)")
     a = ap.parse_args(argv)
+    for d in a.scene:
+        for name in ("tracks.npz", "drivers.csv"):
+            if not (d / name).is_file():
+                raise SystemExit(f"{d}: missing {name} (write the scene with `hit-edge sim --out {d}`)")
     calib = Calibration.load(a.calib) if a.calib else None
-    n, rows, _w = check(a.scene, calib, a.all_nodes, a.stride)
-    print(f"{a.scene}: {n} windows (cars only; AUC aggressive vs calm, Spearman vs generator aggressiveness)")
-    print(f"{'quantity':28s} {'AUC':>6s} {'rho':>7s}  vehicles (aggr/calm)")
+    n, rows = check(a.scene, calib, a.stride)
+    print(f"{', '.join(map(str, a.scene))}: {n} windows (cars only; AUC aggressive vs calm, "
+          "Spearman vs generator aggressiveness)")
+    print(f"{'quantity':36s} {'AUC':>6s} {'rho':>7s}  vehicles (aggr/calm)")
     for name, (auc, rho, nv, na, nc) in rows:
-        print(f"{name:28s} {auc:6.3f} {rho:7.3f}  {nv} ({na}/{nc})")
+        print(f"{name:36s} {auc:6.3f} {rho:7.3f}  {nv} ({na}/{nc})")
     return 0
 
 

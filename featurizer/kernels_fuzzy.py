@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from featurizer.config import (
@@ -161,11 +162,51 @@ def _power_mu(t, e):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def webm(z, tau, m, p, xb, xf, yb, yf):
-    """q-ROFWEBM of the m step pairs <z_i, (1 - z_i^q)^(1/q)> with time-decay weights.
+def _tanh_pos(u):
+    """tanh(u) for u >= 0 with one exp (about half the cost of libm tanh); relative error
+    <= 1e-15 (below u = 0.05 it falls back to math.tanh to avoid the 1 - 2/(e^2u + 1) cancellation)."""
+    if u < 0.05:
+        return math.tanh(u)
+    if u > 19.0:                          # tanh(19) = 1 - 6e-17: 1.0 in float64
+        return 1.0
+    e = math.exp(2.0 * u)
+    return (e - 1.0) / (e + 1.0)
 
-    z (>= m,) float64 in [0, 1]; tau (>= m,) float64 seconds t - t_i. Scratch xb, xf, yb, yf (>= m,).
-    Returns (μ, ν) of the aggregate, both in [0, 1]."""
+
+@njit(cache=True, fastmath=FASTMATH)
+def _log_acc(r, lg, v):
+    """Running product of v >= 0 in log form: returns (r', lg') with r' * exp(lg') = r * exp(lg) * v.
+    Keeps r in (1e-200, 1e200) so the product never under/overflows (v == 0 gives lg = -inf);
+    one log per ~100 factors instead of one per factor."""
+    if 1e-100 < v < 1e100:
+        r *= v
+        if not (1e-200 < r < 1e200):
+            lg += math.log(r)
+            r = 1.0
+    else:
+        lg += math.log(v) if v > 0.0 else -math.inf
+    return r, lg
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def gamma_by_age(n_t, p, gam):
+    """Unnormalised time-decay weights by age: gam[k] = exp(-β k dt), k = 0..n_t-1 (the newest
+    step has age 0). gam (>= n_t,) float64."""
+    beta = p[P_BETA]
+    dt = p[P_DT]
+    for k in range(n_t):
+        gam[k] = math.exp(-beta * (k * dt))
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def webm_core(z, az, gam, m, p, xb, xf, yb, yf):
+    """q-ROFWEBM of the m step pairs <z_i, (1 - z_i^q)^(1/q)> (see :func:`webm`), hot-path form.
+
+    z (>= m,) float64 in [0, 1]; az (>= m,) float64 = atanh(min(z_i^q, 1)); gam (>= m,) float64
+    unnormalised time-decay weights exp(-β (t - t_i)). Scratch xb, xf, yb, yf (>= m,).
+    Returns (μ, ν). Same operator as the printed equations (tested against them); the double
+    product over the m(m-1) pairs is done without divisions and with one log per ~100 factors.
+    """
     q = p[P_Q]
     o = p[P_O]
     h = p[P_H]
@@ -173,19 +214,18 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
         return 0.0, 1.0
     if m == 1:
         return z[0], nonmembership(z[0], q)
-    beta = p[P_BETA]
     gsum = 0.0
     for i in range(m):
-        gsum += math.exp(-beta * tau[i])
+        gsum += gam[i]
+    cb = m * p[P_WBIE] / gsum
+    cf = m * p[P_WBFE] / gsum
     for i in range(m):
-        g = math.exp(-beta * tau[i]) / gsum
         # Einstein scalar multiple λ·<μ, ν> on the q-th-power scale: with A = (1 + μ^q)^λ and
         # B = (1 - μ^q)^λ, μ'^q = (A - B)/(A + B) = tanh(λ atanh μ^q) and, because ν^q = 1 - μ^q
         # for our pairs, ν'^q = 2 B / (A + B) = 1 - μ'^q (the tests check both against the
-        # printed formulas).
-        at = math.atanh(min(_pow(z[i], q), 1.0))
-        tb = math.tanh(m * g * p[P_WBIE] * at)
-        tf = math.tanh(m * g * p[P_WBFE] * at)
+        # printed formulas). λ = m w_i, w_i = γ_i/Σγ · w_BIE (BIE role) or · w_BFE (BFE role).
+        tb = _tanh_pos(cb * gam[i] * az[i])
+        tf = _tanh_pos(cf * gam[i] * az[i])
         xb[i] = _power_mu(tb, o)
         xf[i] = _power_mu(tf, h)
         gb = 1.0 - tb
@@ -193,32 +233,50 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
         yb[i] = gb if o == 1.0 else math.tanh(o * math.atanh(gb))   # Einstein power of a ν
         yf[i] = gf if h == 1.0 else math.tanh(h * math.atanh(gf))
     inv_n = 1.0 / (m * (m - 1))
+    # Π_{i != j} over the pairs of: 1 + e, 1 - e with e = x_i x_j / D, D = 1 + (1-x_i)(1-x_j)
+    # (Einstein product), and fn = (y_i + y_j) / E, 2 - fn, E = 1 + y_i y_j (Einstein sum):
+    # per i the numerators and denominators are multiplied separately (no division per pair).
+    r1 = 1.0
+    r2 = 1.0
+    r3 = 1.0
+    r4 = 1.0
     la = 0.0
     lb = 0.0
     lc = 0.0
     ld = 0.0
     for i in range(m):
-        p1 = 1.0
-        p2 = 1.0
-        p3 = 1.0
-        p4 = 1.0
         xi = xb[i]
+        cxi = 1.0 - xi
         yi = yb[i]
+        a1 = 1.0
+        a2 = 1.0
+        dd = 1.0
+        c3 = 1.0
+        c4 = 1.0
+        ee = 1.0
         for j in range(m):
             if j == i:
                 continue
             xj = xf[j]
-            e = xi * xj / (1.0 + (1.0 - xi) * (1.0 - xj))
-            p1 *= 1.0 + e
-            p2 *= 1.0 - e
+            nn = xi * xj
+            d = 1.0 + cxi * (1.0 - xj)
+            a1 *= d + nn
+            a2 *= d - nn
+            dd *= d
             yj = yf[j]
-            fn = (yi + yj) / (1.0 + yi * yj)
-            p3 *= fn
-            p4 *= 2.0 - fn
-        la += math.log(p1)
-        lb += math.log(p2) if p2 > 0.0 else -math.inf
-        lc += math.log(p3) if p3 > 0.0 else -math.inf
-        ld += math.log(p4)
+            num = yi + yj
+            den = 1.0 + yi * yj
+            c3 *= num
+            c4 *= 2.0 * den - num
+            ee *= den
+        r1, la = _log_acc(r1, la, a1 / dd)
+        r2, lb = _log_acc(r2, lb, a2 / dd)
+        r3, lc = _log_acc(r3, lc, c3 / ee)
+        r4, ld = _log_acc(r4, ld, c4 / ee)
+    la += math.log(r1)
+    lb += math.log(r2)
+    lc += math.log(r3)
+    ld += math.log(r4)
     a1 = math.exp(la * inv_n)
     a2 = math.exp(lb * inv_n)
     s = (a1 - a2) / (a1 + a2)
@@ -241,6 +299,24 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def webm(z, tau, m, p, xb, xf, yb, yf):
+    """q-ROFWEBM of the m step pairs <z_i, (1 - z_i^q)^(1/q)> with time-decay weights.
+
+    z (>= m,) float64 in [0, 1]; tau (>= m,) float64 seconds t - t_i. Scratch xb, xf, yb, yf (>= m,).
+    Returns (μ, ν) of the aggregate, both in [0, 1]. (Convenience form of :func:`webm_core`,
+    which the hot paths call with precomputed atanh(z^q) and weights; this one allocates.)"""
+    n = max(m, 1)
+    az = np.empty(n, np.float64)
+    gam = np.empty(n, np.float64)
+    q = p[P_Q]
+    beta = p[P_BETA]
+    for i in range(m):
+        az[i] = math.atanh(min(_pow(z[i], q), 1.0))
+        gam[i] = math.exp(-beta * tau[i])
+    return webm_core(z, az, gam, m, p, xb, xf, yb, yf)
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def step_aggressiveness(mu_out, p):
     """Centre of the output sets weighted by memberships: z = Σ μ_c c_c / Σ μ_c (0 if all zero)."""
     num = 0.0
@@ -252,29 +328,82 @@ def step_aggressiveness(mu_out, p):
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def step_criteria(j0, j1, j2, d2, p, out):
+    """BIE/BFE, normalisation, fuzzification, rules and z of one node at one step where BIE is
+    defined (node present at t and t-1). j0, j1, j2 (3,) float64 centralities at t, t-1, t-2
+    (j2 read only if d2: BFE defined, present at t-2 too). Writes out[0:3] BIE, out[3:6] BFE
+    (0 if not d2), out[6:9], out[9:12] normalised, out[12] z (0 if not d2), out[13] atanh(z^q)
+    (0 if not d2) and uses out[14:23] as scratch; out (>= 23,) float64."""
+    dt = p[P_DT]
+    inv_dt = 1.0 / dt
+    inv_dt2 = inv_dt * inv_dt
+    use_max = p[P_REDUCE] > 0.5
+    ri = 0.0
+    rf = 0.0
+    for k in range(3):
+        vi = abs(j0[k] - j1[k]) * inv_dt
+        vf = abs(j0[k] - 2.0 * j1[k] + j2[k]) * inv_dt2 if d2 else 0.0
+        ni = min(vi / p[P_NORM_BIE + k], 1.0)
+        nf = min(vf / p[P_NORM_BFE + k], 1.0)
+        out[k] = vi
+        out[3 + k] = vf
+        out[6 + k] = ni
+        out[9 + k] = nf
+        if use_max:
+            ri = max(ri, ni)
+            rf = max(rf, nf)
+        else:
+            ri += ni / 3.0
+            rf += nf / 3.0
+    out[12] = 0.0
+    out[13] = 0.0
+    if d2:
+        mi = out[14:17]
+        mf = out[17:20]
+        mo = out[20:23]
+        membership3(ri, p, P_BP_BIE, mi)
+        membership3(rf, p, P_BP_BFE, mf)
+        infer_rules_mu(mi, mf, mo)
+        z = step_aggressiveness(mo, p)
+        out[12] = z
+        out[13] = math.atanh(min(_pow(z, p[P_Q]), 1.0))
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def hyperedge(mu, p, hinc):
+    """Incidence row hinc (3,) of a present node with score mu: low / medium / high."""
+    hinc[0] = 0.0
+    hinc[1] = 0.0
+    hinc[2] = 0.0
+    if mu < p[P_S_LOW]:
+        hinc[0] = 1.0
+    elif mu < p[P_S_HIGH]:
+        hinc[1] = 1.0
+    else:
+        hinc[2] = 1.0
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work):
     """Criteria, fuzzy inference and score for one target's window.
 
     cent (T, N, 3) float64 centralities; pres (T, N) bool (node present AND target present).
     Writes (float32 unless noted): bie, bfe, bie_n, bfe_n (T, N, 3); zstep (T, N) per-step
     aggressiveness z (0 where no fuzzy pair); score (N,) s ∈ [0, 1]; valid (N,) bool (m >= 1);
-    hinc (N, 3) incidence [low, medium, high]. work (8 * T + 12,) float64 scratch.
+    hinc (N, 3) incidence [low, medium, high]. work (8 * T + 12,) float64 scratch (T >= 3).
     """
     n_t = cent.shape[0]
     n_nodes = cent.shape[1]
-    dt = p[P_DT]
-    use_max = p[P_REDUCE] > 0.5
     zb = work[0:n_t]
-    taub = work[n_t:2 * n_t]
-    xb = work[2 * n_t:3 * n_t]
-    xf = work[3 * n_t:4 * n_t]
-    yb = work[4 * n_t:5 * n_t]
-    yf = work[5 * n_t:6 * n_t]
-    mi = work[6 * n_t:6 * n_t + 3]
-    mf = work[6 * n_t + 3:6 * n_t + 6]
-    mo = work[6 * n_t + 6:6 * n_t + 9]
-    inv_dt = 1.0 / dt
-    inv_dt2 = inv_dt * inv_dt
+    azb = work[n_t:2 * n_t]
+    gb = work[2 * n_t:3 * n_t]
+    gam = work[3 * n_t:4 * n_t]
+    xb = work[4 * n_t:5 * n_t]
+    xf = work[5 * n_t:6 * n_t]
+    yb = work[6 * n_t:7 * n_t]
+    yf = work[7 * n_t:8 * n_t]
+    sc = work[4 * n_t:4 * n_t + 23]     # step_criteria scratch; overlaps xb.. (free outside webm_core)
+    gamma_by_age(n_t, p, gam)
     for i in range(n_nodes):
         ever = False
         for t in range(n_t):
@@ -307,42 +436,19 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
                     bie_n[t, i, k] = 0.0
                     bfe_n[t, i, k] = 0.0
                 continue
-            ri = 0.0
-            rf = 0.0
+            step_criteria(cent[t, i], cent[t - 1, i], cent[t - 2 if t >= 2 else 0, i], d2, p, sc)
             for k in range(3):
-                vi = abs(cent[t, i, k] - cent[t - 1, i, k]) * inv_dt
-                vf = abs(cent[t, i, k] - 2.0 * cent[t - 1, i, k] + cent[t - 2, i, k]) * inv_dt2 if d2 else 0.0
-                ni = min(vi / p[P_NORM_BIE + k], 1.0)
-                nf = min(vf / p[P_NORM_BFE + k], 1.0)
-                bie[t, i, k] = vi
-                bfe[t, i, k] = vf
-                bie_n[t, i, k] = ni
-                bfe_n[t, i, k] = nf
-                if use_max:
-                    ri = max(ri, ni)
-                    rf = max(rf, nf)
-                else:
-                    ri += ni / 3.0
-                    rf += nf / 3.0
+                bie[t, i, k] = sc[k]
+                bfe[t, i, k] = sc[3 + k]
+                bie_n[t, i, k] = sc[6 + k]
+                bfe_n[t, i, k] = sc[9 + k]
             if d2:
-                membership3(ri, p, P_BP_BIE, mi)
-                membership3(rf, p, P_BP_BFE, mf)
-                infer_rules_mu(mi, mf, mo)
-                z = step_aggressiveness(mo, p)
-                zstep[t, i] = z
-                zb[m] = z
-                taub[m] = (n_t - 1 - t) * dt
+                zstep[t, i] = sc[12]
+                zb[m] = sc[12]
+                azb[m] = sc[13]
+                gb[m] = gam[n_t - 1 - t]
                 m += 1
-        mu, _nu = webm(zb, taub, m, p, xb, xf, yb, yf)
+        mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf)
         score[i] = mu
         valid[i] = m >= 1
-        hinc[i, 0] = 0.0
-        hinc[i, 1] = 0.0
-        hinc[i, 2] = 0.0
-        if True:                          # present at some step (absent nodes took the fast path)
-            if mu < p[P_S_LOW]:
-                hinc[i, 0] = 1.0
-            elif mu < p[P_S_HIGH]:
-                hinc[i, 1] = 1.0
-            else:
-                hinc[i, 2] = 1.0
+        hyperedge(mu, p, hinc[i])

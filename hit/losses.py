@@ -6,9 +6,13 @@
       NLL = log(2π) + log σx + log σy + ½·log(1−ρ²)
             + [dx²/σx² + dy²/σy² − 2ρ·dx·dy/(σx·σy)] / (2(1−ρ²))
 
-  with dx = x − μx, dy = y − μy. The CS-LSTM reference code (``maskedNLL``) uses
-  ½·σ² style terms and drops the factor 2 on the ρ term; that is *not* a
-  log-density and is not inherited here (tested against ``scipy.stats``).
+  with dx = x − μx, dy = y − μy, tested against ``scipy.stats.multivariate_normal``.
+  About the CS-LSTM reference ``maskedNLL`` (issue 8 calls it buggy: "0.5·σ² and a
+  missing factor 2 on the ρ term"): the copies we read compute
+  ½·ohr²·(σx²dx² + σy²dy² − 2ρσxσy·dx·dy) − log(σx σy ohr) + log 2π with ohr = (1−ρ²)^−½,
+  which is the exact density *only because* their ``sigX`` is 1/σ (their output
+  activation says so). Reading their ``sigX`` as σ, or dropping the 2, gives a wrong
+  loss; we parameterise by σ itself and test both pitfalls (tests/test_losses.py).
 * ``mse``: squared displacement, m² (the paper's trajectory loss L_tra).
 * Kendall et al. homoscedastic uncertainty weighting of the two (App. F)::
 

@@ -53,6 +53,26 @@ def test_nll_differs_from_the_cs_lstm_reference_bug():
     assert abs(float(no_factor_2) - ref) > 0.1
 
 
+def _cs_lstm_masked_nll(mux, muy, sig_x, sig_y, rho, x, y):
+    """The CS-LSTM ``maskedNLL`` expression (its sig_x, sig_y are the *reciprocals* 1/σ)."""
+    ohr = (1 - rho ** 2) ** -0.5
+    return (0.5 * ohr ** 2 * (sig_x ** 2 * (x - mux) ** 2 + sig_y ** 2 * (y - muy) ** 2
+                              - 2 * rho * sig_x * sig_y * (x - mux) * (y - muy))
+            - np.log(sig_x * sig_y * ohr) + np.log(2 * np.pi))
+
+
+def test_cs_lstm_expression_is_exact_only_with_reciprocal_sigmas():
+    rng = np.random.default_rng(4)
+    p = _random_params(rng, 200)
+    x = p[:, :2] + rng.normal(0, 2, (200, 2))
+    ours = bivariate_nll(torch.from_numpy(p), torch.from_numpy(x)).numpy()
+    mux, muy, sx, sy, rho = p.T
+    np.testing.assert_allclose(_cs_lstm_masked_nll(mux, muy, 1 / sx, 1 / sy, rho, x[:, 0], x[:, 1]), ours,
+                               rtol=1e-9, atol=1e-9)
+    misread = _cs_lstm_masked_nll(mux, muy, sx, sy, rho, x[:, 0], x[:, 1])  # σ where 1/σ is meant
+    assert np.abs(misread - ours).max() > 1.0
+
+
 def test_nll_lower_bound_holds():
     rng = np.random.default_rng(1)
     cfg = HiTConfig()

@@ -15,7 +15,9 @@ torch.set_num_threads(1)
 
 def synthetic_batch(B=32, seed=0):
     """Random inputs plus futures that follow labelled maneuvers (lane change ±3.5 m, brake/accelerate)."""
-    inp = random_inputs(B, seed, n_present=(1, 4, 9, 25, 12))
+    inp = random_inputs(B, seed, n_present=(1, 4, 9, 12, 6))
+    # absent slots are trailing; cut them (exact, see test_model.test_absent_slots_equal_no_slots) to halve the cost
+    inp = {k: (v[:, :12] if k in ("node_mask", "H") else v[:, :, :12]) for k, v in inp.items()}
     rng = np.random.default_rng(seed)
     lat = rng.integers(0, 3, B)
     lon = rng.integers(0, 3, B)

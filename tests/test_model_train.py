@@ -105,3 +105,18 @@ def test_train_time_limit_stops_and_saves(windows_file, tmp_path):
                      [windows_file], tmp_path / "t", progress=False, log=lambda *_: None)
     assert res["stopped"] == "time limit" and len(res["history"]) == 1
     assert (tmp_path / "t" / "best.pt").exists() and (tmp_path / "t" / "history.json").exists()
+
+
+def test_training_is_reproducible_with_a_fixed_seed(windows_file, tmp_path):
+    from hit.train import TrainConfig, train_main
+
+    cfg = TrainConfig(model="hit", epochs=1, batch_size=16, threads=1, seed=5)
+    states = []
+    for run in ("a", "b"):
+        train_main(cfg, [windows_file], tmp_path / run, progress=False, log=lambda *_: None)
+        states.append(load_checkpoint(tmp_path / run / "last.pt")[0].state_dict())
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    train_main(TrainConfig(model="hit", epochs=1, batch_size=16, threads=1, seed=6), [windows_file],
+               tmp_path / "c", progress=False, log=lambda *_: None)
+    other = load_checkpoint(tmp_path / "c" / "last.pt")[0].state_dict()
+    assert any(not torch.equal(states[0][k], other[k]) for k in other)

@@ -1,0 +1,544 @@
+"""Where does the aggressiveness signal go? The measurements behind docs/behavior-check.md.
+
+    .venv/bin/python -m calibration.behavior_study [--part chain|visibility|variants|heldout|all]
+
+Scenes (``hit-edge sim --minutes 5``; written on first use if missing, ~5-10 s each):
+train/tuning = us101 seeds 11, 12 and lanedrop seed 11; held out = us101 seed 13 and lanedrop
+seed 13 (touched only by ``--part heldout``). Per vehicle, cars only, vehicles of the scenes of
+one set pooled; AUC aggressive vs calm and Spearman ρ against the generator's aggressiveness
+(``calibration.behavior_check``).
+
+Parts:
+
+* ``chain`` -- every step of the featurizer chain (polar features, J(D)/J(C)/J(E), BIE/BFE per
+  criterion, normalised values, the reduced criterion, its Low/Medium/High memberships, z_t, s),
+  each averaged over the vehicle's windows as target and over all its appearances;
+* ``visibility`` -- what the generator's parameters do to the motion (track-level kinematics
+  against each parameter and against the label);
+* ``variants`` -- principled changes, each a function ``variant_*(scene) -> (score, valid)``
+  with score (W, N) float per window and node; measured on the train scenes;
+* ``heldout`` -- the default chain and the chosen variant on the held-out scenes.
+
+Nothing here changes ``featurizer/*`` or ``hit/sim/*``: config variants go through
+``FeaturizerConfig`` / ``Calibration``; criterion variants feed other per-node time series
+through the unchanged fuzzy kernel ``featurizer.kernels_fuzzy.window_scores`` (via
+:func:`fuzzy_chain`), so they differ from the paper's chain only in the quantity fuzzified.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from calibration.behavior_check import per_vehicle, read_drivers, separation
+from featurizer.api import featurize_windows
+from featurizer.config import Calibration, FeaturizerConfig, pack_params
+from featurizer.kernels_fuzzy import window_scores
+from hit.errors import DataFormatError
+
+STUDY_DIR = Path("runs/study")
+TRAIN_SCENES = (("us101", 11), ("lanedrop", 11), ("us101", 12))
+HELDOUT_SCENES = (("us101", 13), ("lanedrop", 13))
+SCENE_MINUTES = 5.0
+STRIDE = 2          # grid steps between windows (0.4 s)
+
+
+@dataclass
+class Scene:
+    """One SUMO scene: name, drivers table, tracks and its windows (``hit.data.windows``)."""
+
+    name: str
+    drivers: dict
+    tracks: object
+    w: object
+
+    @property
+    def pres(self) -> np.ndarray:
+        """(W, T, N) bool: node present and target present (the featurizer's presence)."""
+        return self.w.hist_mask & self.w.hist_mask[:, :, :1]
+
+
+def scene_dir(layout: str, seed: int) -> Path:
+    return STUDY_DIR / f"{layout}-s{seed}"
+
+
+def ensure_scene(layout: str, seed: int) -> Path:
+    """The scene directory, generating it with ``hit.sim`` (5 recorded minutes) if missing."""
+    d = scene_dir(layout, seed)
+    if not (d / "tracks.npz").is_file():
+        from hit.sim.generate import generate_scene
+        from hit.sim.scenario import SceneConfig
+        generate_scene(SceneConfig(layout=layout, seed=seed, minutes=SCENE_MINUTES), d, progress=False)
+    return d
+
+
+def load_scene(path: Path, stride: int = STRIDE) -> Scene:
+    """Scene from a ``hit-edge sim`` output directory; windows at ``stride`` grid steps."""
+    from hit.data.store import load_tracks
+    from hit.data.windows import WindowConfig, make_windows
+
+    path = Path(path)
+    for name in ("tracks.npz", "drivers.csv"):
+        if not (path / name).is_file():
+            raise DataFormatError(path / name, "missing; write the scene with `hit-edge sim --out DIR`")
+    tracks = load_tracks(path / "tracks.npz")
+    w = make_windows(tracks, WindowConfig(stride=stride), progress=False)
+    return Scene(path.name, read_drivers(path / "drivers.csv"), tracks, w)
+
+
+def featurize(sc: Scene, cfg: FeaturizerConfig | None = None, calib: Calibration | None = None):
+    return featurize_windows(sc.w.hist, sc.w.hist_mask, cfg or FeaturizerConfig(), calib)
+
+
+# --------------------------------------------------------------------------- helpers
+def step_mean(x, m):
+    """Mean over steps of x (W, T, N) where m (W, T, N) bool; (W, N) float64, nan where none."""
+    c = m.sum(1)
+    s = np.where(m, x, 0.0).sum(1, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def pair_mask(pres):
+    """(W, T, N) bool: steps where BFE is defined (present at t, t-1, t-2) = the fuzzy pairs."""
+    d = np.zeros_like(pres)
+    d[:, 2:] = pres[:, 2:] & pres[:, 1:-1] & pres[:, :-2]
+    return d
+
+
+def memberships(x, breaks):
+    """Vectorised Appendix-D memberships. x any shape (clipped to [0, 1]); returns (..., 3)."""
+    x = np.clip(x, 0.0, 1.0)
+    l_end, m_s, m_p, m_e, h_s = breaks
+    lo = np.where(x < l_end, 1 - x / l_end, 0.0)
+    mid = np.where((x > m_s) & (x <= m_p), (x - m_s) / (m_p - m_s),
+                   np.where((x > m_p) & (x <= m_e), (m_e - x) / (m_e - m_p), 0.0))
+    hi = np.where(x < h_s, 0.0, np.where(x < 1, (x - h_s) / (1 - h_s), 1.0))
+    return np.stack([lo, mid, hi], -1)
+
+
+def evaluate(per_scene_values, scenes, valid=None, both=True):
+    """Per-window (W, N) values of each scene -> [(AUC, ρ, n, na, nc) target-only, all nodes]."""
+    drivers = [sc.drivers for sc in scenes]
+    out = []
+    for all_nodes in ((False, True) if both else (False,)):
+        means = []
+        for k, (sc, v) in enumerate(zip(scenes, per_scene_values)):
+            ok = np.isfinite(v) if valid is None else (valid[k] & np.isfinite(v))
+            means.append(per_vehicle(v, sc.w.node_ids, ok, all_nodes))
+        out.append(separation(means, drivers))
+    return out
+
+
+@njit(cache=True)
+def _fuzzy_batch(series, pres, p, score, valid, zstep):
+    """window_scores over windows: series (W, T, N, 3) float64 'centralities', pres (W, T, N)."""
+    n_w, n_t, n_nodes, _ = series.shape
+    bie = np.zeros((n_t, n_nodes, 3), np.float32)
+    bfe = np.zeros((n_t, n_nodes, 3), np.float32)
+    bie_n = np.zeros((n_t, n_nodes, 3), np.float32)
+    bfe_n = np.zeros((n_t, n_nodes, 3), np.float32)
+    hinc = np.zeros((n_nodes, 3), np.float32)
+    work = np.zeros(8 * n_t + 12, np.float64)
+    for w in range(n_w):
+        window_scores(series[w], pres[w], p, bie, bfe, bie_n, bfe_n, zstep[w], score[w], valid[w],
+                      hinc, work)
+
+
+def fuzzy_chain(series, pres, cfg: FeaturizerConfig, calib: Calibration):
+    """The unchanged criteria -> fuzzy -> q-ROFWEBM kernel on any per-node series.
+
+    series (W, T, N, 3) float: three per-node quantities taking the place of [J(D), J(C), J(E)]
+    (BIE = |Δ|/dt, BFE = |Δ²|/dt², normalised by ``calib`` scales, reduced per
+    ``cfg.criterion_reduce``); pres (W, T, N) bool. Returns score (W, N) float32, valid (W, N)
+    bool, zstep (W, T, N) float32.
+    """
+    w, t, n, _ = series.shape
+    score = np.zeros((w, n), np.float32)
+    valid = np.zeros((w, n), np.bool_)
+    zstep = np.zeros((w, t, n), np.float32)
+    _fuzzy_batch(np.ascontiguousarray(series, np.float64), np.ascontiguousarray(pres), pack_params(cfg, calib),
+                 score, valid, zstep)
+    return score, valid, zstep
+
+
+def level_series(x, dt):
+    """A series whose backward difference / dt is x: the running integral (W, T, N) -> same.
+    Feeding it to :func:`fuzzy_chain` makes BIE = |x_t| and BFE = |x_t - x_{t-1}| / dt."""
+    return np.cumsum(x, axis=1) * dt
+
+
+# --------------------------------------------------------------------------- raw kinematics
+def track_kinematics(tracks) -> dict[str, dict[int, float]]:
+    """Per track, from the 10 Hz tracks (whole observed trajectory): mean speed [m/s], speed
+    relative to the mean speed of the others within ±50 m along the road [m/s], mean |a|
+    [m/s²], mean |jerk| [m/s³], mean |lateral speed| [m/s], lane changes per minute, median
+    time headway to the leader in the same lane [s] (gap / own speed, gaps < 100 m)."""
+    tr = tracks.sorted()
+    tid, t = tr.track_id, tr.t
+    v = np.hypot(tr.vx, tr.vy)
+    a = np.hypot(tr.ax, tr.ay)
+    # relative speed and headway, frame by frame
+    order = np.lexsort((tr.y, np.round(t, 2)))
+    tt = np.round(t[order], 2)
+    cuts = np.flatnonzero(np.diff(tt)) + 1
+    rel = np.full(len(t), np.nan)
+    hw = np.full(len(t), np.nan)
+    for grp in np.split(order, cuts):
+        y, vv, ln, lg = tr.y[grp], v[grp], tr.lane[grp], tr.length[grp]
+        dy = y[None, :] - y[:, None]
+        near = (np.abs(dy) <= 50.0) & ~np.eye(len(grp), dtype=bool)
+        cnt = near.sum(1)
+        rel[grp] = np.where(cnt > 0, vv - (near * vv[None, :]).sum(1) / np.maximum(cnt, 1), np.nan)
+        ahead = (ln[None, :] == ln[:, None]) & (dy > 0) & (dy < 100.0)
+        gap = np.where(ahead, dy - lg[None, :], np.inf).min(1)
+        hw[grp] = np.where(np.isfinite(gap) & (vv > 1.0), gap / np.maximum(vv, 1e-3), np.nan)
+    out: dict[str, dict[int, float]] = {k: {} for k in (
+        "speed", "speed rel. to traffic", "|accel|", "|jerk|", "|lateral speed|", "lane changes/min",
+        "time headway (median)", "-time headway (median)")}
+    for _src, i, sl in tr.track_slices():
+        if sl.stop - sl.start < 20:
+            continue
+        ts = t[sl]
+        dur = max(ts[-1] - ts[0], 1e-9)
+        out["speed"][i] = float(v[sl].mean())
+        out["speed rel. to traffic"][i] = float(np.nanmean(rel[sl])) if np.isfinite(rel[sl]).any() else np.nan
+        out["|accel|"][i] = float(a[sl].mean())
+        jerk = np.abs(np.diff(tr.ax[sl] + 1j * tr.ay[sl])) / np.maximum(np.diff(ts), 1e-9)
+        out["|jerk|"][i] = float(jerk.mean())
+        out["|lateral speed|"][i] = float(np.abs(tr.vx[sl]).mean())
+        lane = tr.lane[sl]
+        out["lane changes/min"][i] = float((np.diff(lane) != 0).sum() / dur * 60.0)
+        h = hw[sl]
+        h = h[np.isfinite(h)]
+        out["time headway (median)"][i] = float(np.median(h)) if len(h) else np.nan
+        out["-time headway (median)"][i] = -out["time headway (median)"][i]
+    return out
+
+
+def _clean(d):
+    return {k: v for k, v in d.items() if np.isfinite(v)}
+
+
+# --------------------------------------------------------------------------- the chain
+def chain_quantities(sc: Scene, f, cfg: FeaturizerConfig, calib: Calibration):
+    """(name, (W, N) float per window/node) for every step of the chain, time-averaged over the
+    steps where the quantity is defined."""
+    pres = sc.pres
+    d2 = pair_mask(pres)
+    d1 = np.zeros_like(pres)
+    d1[:, 1:] = pres[:, 1:] & pres[:, :-1]
+    q = []
+    q.append(("polar: speed v", step_mean(f.polar[..., 2], pres)))
+    q.append(("polar: |a|", step_mean(np.abs(f.polar[..., 3]), pres)))
+    q.append(("polar: ρ to target (neighbours)", step_mean(f.polar[..., 0], pres & (np.arange(pres.shape[2]) > 0))))
+    nb = pres[:, :, 1:].sum(2, keepdims=True) * np.ones_like(pres, dtype=np.float64)
+    q.append(("n neighbours in window", step_mean(nb, pres)))
+    for k, c in enumerate("DCE"):
+        q.append((f"J({c})", step_mean(f.cent[..., k], pres)))
+    for name, arr, m in (("BIE", f.bie, d1), ("BFE", f.bfe, d2)):
+        for k, c in enumerate("DCE"):
+            q.append((f"{name}({c})", step_mean(arr[..., k], m)))
+    for name, arr, m in (("BIE_n", f.bie_n, d1), ("BFE_n", f.bfe_n, d2)):
+        for k, c in enumerate("DCE"):
+            q.append((f"{name}({c})", step_mean(arr[..., k], m)))
+    red = np.max if cfg.criterion_reduce == "max" else np.mean
+    ri = red(f.bie_n, -1)
+    rf = red(f.bfe_n, -1)
+    q.append(("reduced BIE criterion", step_mean(ri, d2)))
+    q.append(("reduced BFE criterion", step_mean(rf, d2)))
+    mi = memberships(ri, calib.bie_breaks)
+    mf = memberships(rf, calib.bfe_breaks)
+    for k, lv in enumerate(("Low", "Medium", "High")):
+        q.append((f"μ_BIE {lv}", step_mean(mi[..., k], d2)))
+    for k, lv in enumerate(("Low", "Medium", "High")):
+        q.append((f"μ_BFE {lv}", step_mean(mf[..., k], d2)))
+    q.append(("step score z_t", step_mean(f.step_score, d2)))
+    q.append(("score s (q-ROFWEBM)", np.where(f.score_valid, f.score, np.nan)))
+    return q
+
+
+def part_chain(scenes, cfg=None, calib=None, out=sys.stdout):
+    cfg = cfg or FeaturizerConfig()
+    calib = calib or Calibration.default()
+    per_q: dict[str, list] = {}
+    for sc in scenes:
+        f = featurize(sc, cfg, calib)
+        for name, v in chain_quantities(sc, f, cfg, calib):
+            per_q.setdefault(name, []).append(v)
+        del f
+    kin = [track_kinematics(sc.tracks) for sc in scenes]
+    print("\n## The chain, step by step (train scenes pooled; per vehicle)", file=out)
+    print(f"| quantity | AUC target | ρ target | AUC all appearances | ρ all |\n|---|---|---|---|---|", file=out)
+    drivers = [sc.drivers for sc in scenes]
+    for name in kin[0]:
+        r = separation([_clean(k[name]) for k in kin], drivers)
+        print(f"| track: {name} | {r[0]:.3f} | {r[1]:.3f} | | |", file=out)
+    for name, vals in per_q.items():
+        (a0, r0, *_), (a1, r1, *_) = evaluate(vals, scenes)
+        print(f"| {name} | {a0:.3f} | {r0:.3f} | {a1:.3f} | {r1:.3f} |", file=out)
+    n = separation([_clean(k["speed"]) for k in kin], drivers)
+    print(f"\nvehicles: {n[2]} cars ({n[3]} aggressive / {n[4]} calm)", file=out)
+
+
+# --------------------------------------------------------------------------- visibility
+def part_visibility(scenes, out=sys.stdout):
+    """Spearman of every generator parameter with the observed kinematics (cars, pooled)."""
+    import csv
+    kin = [track_kinematics(sc.tracks) for sc in scenes]
+    params = ("accel", "decel", "tau", "minGap", "delta", "sigma", "speedFactor", "lcAssertive",
+              "lcSpeedGain", "lcCooperative", "lcKeepRight", "aggressiveness")
+    rows = []
+    for sc, k in zip(scenes, kin):
+        with open(STUDY_DIR / sc.name / "drivers.csv", newline="") as fh:
+            for r in csv.DictReader(fh):
+                i = int(r["track_id"])
+                if i < 0 or r["vehicle_class"] != "car" or i not in k["speed"]:
+                    continue
+                rows.append(([float(r[p]) for p in params], [k[q].get(i, np.nan) for q in kin[0]], r["label"]))
+    from calibration.behavior_check import spearman
+    P = np.array([r[0] for r in rows])
+    K = np.array([r[1] for r in rows])
+    lab = np.array([r[2] for r in rows])
+    names = [q for q in kin[0] if not q.startswith("-")]
+    print("\n## Visibility: Spearman ρ of each generator parameter with the observed motion (cars, train scenes)", file=out)
+    print("| parameter | " + " | ".join(names) + " |", file=out)
+    print("|---" * (len(names) + 1) + "|", file=out)
+    for j, p in enumerate(params):
+        cells = []
+        for q in names:
+            c = list(kin[0]).index(q)
+            ok = np.isfinite(K[:, c])
+            cells.append(f"{spearman(P[ok, j], K[ok, c]):+.2f}")
+        print(f"| {p} | " + " | ".join(cells) + " |", file=out)
+    print("\nmean per label (aggressive / normal / calm):", file=out)
+    for q in names:
+        c = list(kin[0]).index(q)
+        ms = [np.nanmean(K[lab == L, c]) for L in ("aggressive", "normal", "calm")]
+        print(f"- {q}: " + " / ".join(f"{m:.3f}" for m in ms), file=out)
+
+
+# --------------------------------------------------------------------------- variants
+SAME_LANE_DX = 1.5      # m, |lateral offset| below which a node counts as in the same lane
+MIN_GAP = 2.0           # m, floor of the centre-to-centre gap in the inverse time headway
+KINEMATIC_NAMES = ("inverse time headway [1/s]", "speed above neighbours [m/s]", "|lateral speed| [m/s]")
+
+
+def kinematic_series(hist, mask):
+    """Per node and step, the vehicle's own motion relative to its neighbours (W, T, N, 3) float64:
+
+    0: inverse time headway v_i / gap_i [1/s] to the nearest present node ahead in the same lane
+       (|Δx| < SAME_LANE_DX), gap = centre-to-centre Δy floored at MIN_GAP m; 0 without a leader
+       in the node set (the windows' region reaches 27.4 m ahead of the target);
+    1: speed above the mean speed of the other present nodes, max(0, v_i - mean_j v_j) [m/s];
+    2: |lateral speed| |vx_i| [m/s].
+    hist (W, T, N, 6) road frame, mask (W, T, N) bool; absent nodes get 0.
+    """
+    x, y = hist[..., 0].astype(np.float64), hist[..., 1].astype(np.float64)
+    v = np.hypot(hist[..., 2], hist[..., 3]).astype(np.float64)
+    m = mask
+    out = np.zeros(hist.shape[:3] + (3,), np.float64)
+    # pairwise within each (window, step): (W, T, N, N), j relative to i
+    dx = x[..., None, :] - x[..., :, None]
+    dy = y[..., None, :] - y[..., :, None]
+    both = m[..., :, None] & m[..., None, :]
+    n = m.shape[-1]
+    both &= ~np.eye(n, dtype=bool)
+    ahead = both & (np.abs(dx) < SAME_LANE_DX) & (dy > 0)
+    gap = np.where(ahead, dy, np.inf).min(-1)
+    out[..., 0] = np.where(np.isfinite(gap), v / np.maximum(gap, MIN_GAP), 0.0)
+    cnt = both.sum(-1)
+    vmean = np.where(both, v[..., None, :], 0.0).sum(-1) / np.maximum(cnt, 1)
+    out[..., 1] = np.where(cnt > 0, np.maximum(v - vmean, 0.0), 0.0)
+    out[..., 2] = np.abs(hist[..., 2])
+    out[~m] = 0.0
+    return out
+
+
+def _chunks(n, size=4096):
+    for a in range(0, n, size):
+        yield slice(a, min(a + size, n))
+
+
+def kinematic_fuzzy(sc: Scene, calib: Calibration, components=(0, 1, 2), cfg: FeaturizerConfig | None = None):
+    """The paper's fuzzy chain on :func:`kinematic_series` levels (BIE role = the level |x_t|,
+    BFE role = its rate |Δx|/dt; see :func:`level_series`). ``components`` picks which of the
+    three quantities enter the mean reduction (a picked subset is tiled to 3 columns)."""
+    cfg = cfg or FeaturizerConfig()
+    w = len(sc.w)
+    score = np.zeros((w, sc.w.hist.shape[2]), np.float32)
+    valid = np.zeros(score.shape, np.bool_)
+    comp = np.resize(np.asarray(components), 3)
+    cal = dataclasses.replace(calib, bie_scale=tuple(np.asarray(calib.bie_scale)[comp].tolist()),
+                              bfe_scale=tuple(np.asarray(calib.bfe_scale)[comp].tolist()))
+    for sl in _chunks(w):
+        ks = kinematic_series(sc.w.hist[sl], sc.w.hist_mask[sl])[..., comp]
+        s, v, _z = fuzzy_chain(level_series(ks, cfg.dt), sc.pres[sl], cfg, cal)
+        score[sl], valid[sl] = s, v
+    return score, valid
+
+
+def fit_kinematic_scales(scenes, quantile=0.95):
+    """Normalisation scales of the kinematic criteria: the ``quantile`` of the targets' level
+    (BIE role) and of its rate |Δx|/dt (BFE role) over the scenes' pair steps. Returns
+    (bie_scale (3,), bfe_scale (3,))."""
+    lv, rt = [], []
+    for sc in scenes:
+        for sl in _chunks(len(sc.w)):
+            ks = kinematic_series(sc.w.hist[sl], sc.w.hist_mask[sl])[:, :, 0]       # targets
+            d = sc.w.hist_mask[sl][:, :, 0]
+            lv.append(ks[:, 2:][d[:, 2:]])
+            r = np.abs(np.diff(ks, axis=1)) / FeaturizerConfig().dt
+            rt.append(r[:, 1:][d[:, 2:] & d[:, 1:-1]])
+    lv, rt = np.concatenate(lv), np.concatenate(rt)
+    return (tuple(float(max(np.quantile(lv[:, k], quantile), 1e-3)) for k in range(3)),
+            tuple(float(max(np.quantile(rt[:, k], quantile), 1e-3)) for k in range(3)))
+
+
+# Fitted by fit_kinematic_scales(train scenes, 0.95) (``--part variants`` prints them); frozen
+# here so the held-out check does not refit on the held-out scenes.
+KINEMATIC_BIE_SCALE = (1.0, 1.0, 1.0)
+KINEMATIC_BFE_SCALE = (1.0, 1.0, 1.0)
+
+
+def kinematic_calibration() -> Calibration:
+    return dataclasses.replace(Calibration.default(), version="kinematic-train-fit",
+                               bie_scale=KINEMATIC_BIE_SCALE, bfe_scale=KINEMATIC_BFE_SCALE)
+
+
+def kinematic_score(sc: Scene):
+    """The restored variant with the frozen train-fitted scales: (score (W, N), valid (W, N))."""
+    return kinematic_fuzzy(sc, kinematic_calibration())
+
+
+def fit_centrality_scales(scenes, cfg, calib, quantile=0.95):
+    """Per-criterion quantile of the defined BIE / BFE values (all nodes) on ``scenes``."""
+    bi, bf = [], []
+    for sc in scenes:
+        f = featurize(sc, cfg, calib)
+        d2 = pair_mask(sc.pres)
+        bi.append(f.bie[d2])
+        bf.append(f.bfe[d2])
+    bi, bf = np.concatenate(bi), np.concatenate(bf)
+    return (tuple(float(max(np.quantile(bi[:, k], quantile), 1e-6)) for k in range(3)),
+            tuple(float(max(np.quantile(bf[:, k], quantile), 1e-6)) for k in range(3)))
+
+
+def chain_score(cfg=None, calib=None):
+    """Variant: the featurizer's own score s with a config / calibration."""
+    def run(sc):
+        f = featurize(sc, cfg, calib)
+        return f.score.copy(), f.score_valid.copy()
+    return run
+
+
+def single_criterion(k, cfg=None, calib=None):
+    """Variant: the fuzzy chain on one centrality only (J(D), J(C) or J(E), tiled to 3 columns,
+    so the mean reduction is that criterion's normalised value)."""
+    def run(sc):
+        cfg_ = cfg or FeaturizerConfig()
+        cal = calib or Calibration.default()
+        f = featurize(sc, cfg_, cal)
+        cent = np.repeat(f.cent[..., k:k + 1], 3, -1)
+        cal_k = dataclasses.replace(cal, bie_scale=(cal.bie_scale[k],) * 3, bfe_scale=(cal.bfe_scale[k],) * 3)
+        s, v, _ = fuzzy_chain(cent, sc.pres, cfg_, cal_k)
+        return s, v
+    return run
+
+
+def centrality_levels(cfg=None, calib=None, scale=(8.0, 1.0, 1.0)):
+    """Variant: the fuzzy chain on the centrality LEVELS J (not their derivatives), J/scale."""
+    def run(sc):
+        cfg_ = cfg or FeaturizerConfig()
+        cal = dataclasses.replace(calib or Calibration.default(), bie_scale=scale,
+                                  bfe_scale=tuple(10 * s for s in scale))
+        f = featurize(sc, cfg_, cal)
+        s, v, _ = fuzzy_chain(level_series(f.cent.astype(np.float64), cfg_.dt), sc.pres, cfg_, cal)
+        return s, v
+    return run
+
+
+def run_variants(variants, scenes, out=sys.stdout, title="Variants"):
+    print(f"\n## {title}", file=out)
+    print("| variant | AUC target | ρ target | AUC all appearances | ρ all |\n|---|---|---|---|---|", file=out)
+    res = {}
+    for name, fn in variants:
+        t0 = time.perf_counter()
+        vals, valids = [], []
+        for sc in scenes:
+            s, v = fn(sc)
+            vals.append(s)
+            valids.append(v)
+        (a0, r0, *_), (a1, r1, *_) = evaluate(vals, scenes, valids)
+        res[name] = (a0, r0, a1, r1)
+        print(f"| {name} | {a0:.3f} | {r0:.3f} | {a1:.3f} | {r1:.3f} |", file=out, flush=True)
+        del vals, valids
+        _ = t0
+    return res
+
+
+def part_variants(scenes, out=sys.stdout):
+    base = FeaturizerConfig()
+    cal0 = Calibration.default()
+    bi, bf = fit_centrality_scales(scenes, base, cal0)
+    cal_fit = dataclasses.replace(cal0, bie_scale=bi, bfe_scale=bf)
+    print(f"\ncentrality BIE / BFE scales (95th pct, train): {np.round(bi, 3)} / {np.round(bf, 3)}", file=out)
+    kb, kf = fit_kinematic_scales(scenes)
+    print(f"kinematic BIE / BFE scales (95th pct of targets, train): {np.round(kb, 4)} / {np.round(kf, 4)}", file=out)
+    cal_kin = dataclasses.replace(cal0, bie_scale=kb, bfe_scale=kf)
+    cal_kin_nobfe = dataclasses.replace(cal0, bie_scale=kb, bfe_scale=tuple(1e6 for _ in kf))
+    rep = dataclasses.replace
+    variants = [
+        ("default chain (mean reduce)", chain_score(base, cal0)),
+        ("criterion reduce = max", chain_score(rep(base, criterion_reduce="max"), cal0)),
+        ("only J(D)", single_criterion(0, base, cal0)),
+        ("only J(C)", single_criterion(1, base, cal0)),
+        ("only J(E)", single_criterion(2, base, cal0)),
+        ("scales = 95th pct fitted on train", chain_score(base, cal_fit)),
+        ("only J(E), fitted scale", single_criterion(2, base, cal_fit)),
+        ("σ_v = 1 m/s, σ_a = 0.5 (kernel sees relative speed)", chain_score(rep(base, sigma=(10.0, 0.5, 1.0, 0.5)), cal0)),
+        ("σ_v = 1, σ_a = 0.5, fitted scales", chain_score(rep(base, sigma=(10.0, 0.5, 1.0, 0.5)), None)),
+        ("σ_ρ = 5 m (kernel sees gaps)", chain_score(rep(base, sigma=(5.0, 0.5, 3.0, 1.5)), cal0)),
+        ("r = 60 m", chain_score(rep(base, dgg_radius=60.0), cal0)),
+        ("centrality levels J instead of |ΔJ|", centrality_levels(base, cal0)),
+        ("kinematic criteria (3, mean), fitted scales", lambda sc: kinematic_fuzzy(sc, cal_kin)),
+        ("kinematic: inverse headway only", lambda sc: kinematic_fuzzy(sc, cal_kin, (0,))),
+        ("kinematic: speed above neighbours only", lambda sc: kinematic_fuzzy(sc, cal_kin, (1,))),
+        ("kinematic: |lateral speed| only", lambda sc: kinematic_fuzzy(sc, cal_kin, (2,))),
+        ("kinematic: headway + speed above", lambda sc: kinematic_fuzzy(sc, cal_kin, (0, 1))),
+        ("kinematic (3), BFE role off", lambda sc: kinematic_fuzzy(sc, cal_kin_nobfe)),
+    ]
+    # the σ-variant with fitted scales needs its own fit
+    sig_cfg = rep(base, sigma=(10.0, 0.5, 1.0, 0.5))
+    bi2, bf2 = fit_centrality_scales(scenes, sig_cfg, cal0)
+    variants[8] = (variants[8][0], chain_score(sig_cfg, rep(cal0, bie_scale=bi2, bfe_scale=bf2)))
+    return run_variants(variants, scenes, out, "Variants (train scenes pooled)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m calibration.behavior_study", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--part", choices=("chain", "visibility", "variants", "heldout", "all"), default="all")
+    a = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    train = [load_scene(ensure_scene(l, s)) for l, s in TRAIN_SCENES]
+    print(f"train scenes: {', '.join(sc.name for sc in train)}; {sum(len(sc.w) for sc in train)} windows "
+          f"(stride {STRIDE}) [{time.perf_counter() - t0:.0f} s]")
+    if a.part in ("chain", "all"):
+        part_chain(train)
+    if a.part in ("visibility", "all"):
+        part_visibility(train)
+    if a.part in ("variants", "all"):
+        part_variants(train)
+    print(f"\n[{time.perf_counter() - t0:.0f} s]")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
