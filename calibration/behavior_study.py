@@ -403,8 +403,8 @@ def fit_kinematic_scales(scenes, quantile=0.95):
 
 # Fitted by fit_kinematic_scales(train scenes, 0.95) (``--part variants`` prints them); frozen
 # here so the held-out check does not refit on the held-out scenes.
-KINEMATIC_BIE_SCALE = (1.0, 1.0, 1.0)
-KINEMATIC_BFE_SCALE = (1.0, 1.0, 1.0)
+KINEMATIC_BIE_SCALE = (0.4971, 7.48, 0.9702)
+KINEMATIC_BFE_SCALE = (0.0352, 0.8643, 0.0195)
 
 
 def kinematic_calibration() -> Calibration:
@@ -521,21 +521,39 @@ def part_variants(scenes, out=sys.stdout):
     return run_variants(variants, scenes, out, "Variants (train scenes pooled)")
 
 
+def part_heldout(out=sys.stdout):
+    """The item-6 figures (``calibration.behavior_check``) on the held-out scenes."""
+    from calibration.behavior_check import check
+    dirs = [ensure_scene(l, s) for l, s in HELDOUT_SCENES]
+    n, rows = check(dirs)
+    print(f"\n## Held out ({', '.join(d.name for d in dirs)}; {n} windows)", file=out)
+    print("| quantity | AUC | ρ | vehicles (aggr/calm) |\n|---|---|---|---|", file=out)
+    for name, (auc, rho, nv, na, nc) in rows:
+        print(f"| {name} | {auc:.3f} | {rho:.3f} | {nv} ({na}/{nc}) |", file=out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calibration.behavior_study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", choices=("chain", "visibility", "variants", "heldout", "all"), default="all")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
-    train = [load_scene(ensure_scene(l, s)) for l, s in TRAIN_SCENES]
-    print(f"train scenes: {', '.join(sc.name for sc in train)}; {sum(len(sc.w) for sc in train)} windows "
-          f"(stride {STRIDE}) [{time.perf_counter() - t0:.0f} s]")
+    if a.part != "heldout":
+        train = [load_scene(ensure_scene(l, s)) for l, s in TRAIN_SCENES]
+        print(f"train scenes: {', '.join(sc.name for sc in train)}; {sum(len(sc.w) for sc in train)} windows "
+              f"(stride {STRIDE}) [{time.perf_counter() - t0:.0f} s]")
+        for sc in train:
+            lab = [d[0] for d in sc.drivers.values() if d[2] == "car"]
+            print(f"  {sc.name}: {len(sc.w)} windows; observed cars by label: "
+                  + ", ".join(f"{L} {lab.count(L)}" for L in ("aggressive", "normal", "calm")))
     if a.part in ("chain", "all"):
         part_chain(train)
     if a.part in ("visibility", "all"):
         part_visibility(train)
     if a.part in ("variants", "all"):
         part_variants(train)
+    if a.part in ("heldout", "all"):
+        part_heldout()
     print(f"\n[{time.perf_counter() - t0:.0f} s]")
     return 0
 

@@ -46,7 +46,6 @@ windows) take ~1.5 GB; measured ~5 s to build on this machine. Use ``stride`` to
 from __future__ import annotations
 
 import json
-import zipfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +54,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hit.data.maneuvers import lateral_labels, longitudinal_labels
+from hit.data.npz import read_npz, write_npz
 from hit.data.split import vehicle_split
 from hit.errors import ConfigError, DataFormatError
 from hit.schema import Tracks
@@ -266,40 +266,19 @@ class Windows:
 # save / load
 def save_windows(path, w: Windows) -> Path:
     """Write ``w`` to ``path`` (.npz, deflated, fixed member order and dates: equal input -> equal bytes)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     members = dict(w.arrays())
     members["sources"] = np.array(w.sources, dtype=np.str_)
     members["meta"] = np.array(json.dumps({"drops": w.drops, "counts": w.counts}, sort_keys=True), dtype=np.str_)
-    members["format_version"] = np.array(WINDOWS_FORMAT_VERSION, dtype=np.int32)
-    # streamed member by member (no in-memory copy of hist); level 1: hist is mostly zeros
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-        for name, arr in members.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info._compresslevel = 1  # ZipFile.open(ZipInfo) reads the level from here (public in 3.13)
-            with zf.open(info, "w", force_zip64=True) as fh:
-                np.lib.format.write_array(fh, np.asarray(arr), allow_pickle=False)
-    return path
+    # level 1: hist is mostly zeros, higher levels cost time for little
+    return write_npz(path, members, kind="windows", version=WINDOWS_FORMAT_VERSION, compresslevel=1)
 
 
 def load_windows(path) -> Windows:
     """Read a ``.npz`` written by ``save_windows``."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            version = int(z["format_version"]) if "format_version" in z else None
-            if version != WINDOWS_FORMAT_VERSION:
-                raise DataFormatError(path, f"windows format version {version}, expected {WINDOWS_FORMAT_VERSION}")
-            missing = [k for k in _ARRAYS if k not in z]
-            if missing:
-                raise DataFormatError(path, f"missing arrays {missing}")
-            arrays = {k: z[k] for k in _ARRAYS}
-            sources = tuple(str(s) for s in z["sources"])
-            meta = json.loads(str(z["meta"]))
-    except (OSError, ValueError, zipfile.BadZipFile, KeyError) as exc:
-        raise DataFormatError(path, f"not a hit-edge windows file ({exc})") from exc
-    return Windows(**arrays, sources=sources, drops=meta.get("drops", {}), counts=meta.get("counts", {}))
+    z = read_npz(path, kind="windows", version=WINDOWS_FORMAT_VERSION, required=list(_ARRAYS) + ["sources", "meta"])
+    meta = json.loads(str(z["meta"]))
+    return Windows(**{k: z[k] for k in _ARRAYS}, sources=tuple(str(s) for s in z["sources"]),
+                   drops=meta.get("drops", {}), counts=meta.get("counts", {}))
 
 
 # ----------------------------------------------------------------------------------------

@@ -36,7 +36,14 @@ import numpy as np
 from hit.errors import DataFormatError
 from hit.schema import ObjectClass, Tracks
 
-from ._common import SourceLoadReport, clean_order, drop_nonfinite, flag_unterminated, make_tracks, source_name
+from ._common import (
+    SourceLoadReport,
+    clean_order,
+    drop_nonfinite,
+    flag_unterminated,
+    make_tracks,
+    source_name,
+)
 from ._csv import read_csv
 
 TRACKS_COLUMNS = (

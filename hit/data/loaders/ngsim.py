@@ -55,8 +55,16 @@ from hit.errors import ConfigError, DataFormatError
 from hit.schema import ObjectClass, Tracks
 
 from . import _kinematics as kin
-from ._common import (SourceLoadReport, clean_order, drop_nonfinite, flag_unterminated, make_tracks, segment_starts,
-                      source_name, split_tracks)
+from ._common import (
+    SourceLoadReport,
+    clean_order,
+    drop_nonfinite,
+    flag_unterminated,
+    make_tracks,
+    segment_starts,
+    source_name,
+    split_tracks,
+)
 from ._csv import read_csv
 
 FT = 0.3048  # metres per foot, exact

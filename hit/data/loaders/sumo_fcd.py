@@ -53,7 +53,14 @@ from hit.errors import ConfigError, DataFormatError
 from hit.schema import ObjectClass, Tracks
 
 from . import _kinematics as kin
-from ._common import SourceLoadReport, clean_order, drop_nonfinite, make_tracks, segment_starts, source_name
+from ._common import (
+    SourceLoadReport,
+    clean_order,
+    drop_nonfinite,
+    make_tracks,
+    segment_starts,
+    source_name,
+)
 
 # (our x, our y) = M @ (SUMO X, SUMO Y)
 ROAD_AXES = {
