@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import rankdata
 
 from featurizer.config import Calibration, FeaturizerConfig
-from hit.errors import DataFormatError
+from hit.errors import ConfigError, DataFormatError, HitEdgeError
 
 LABEL_POS = "aggressive"
 LABEL_NEG = "calm"
@@ -62,14 +63,14 @@ def spearman(x, y) -> float:
 
 
 def read_drivers(path):
-    """drivers.csv -> {track_id: (label, aggressiveness, vehicle_class)}; only vehicles that
-    were observed (a track id >= 0)."""
+    """drivers.csv -> {track_id: (label, aggressiveness, vehicle_class)}; vehicles with
+    ``observed_rows`` == 0 (never inside the recorded section) are left out."""
     out = {}
     try:
         with open(path, newline="") as fh:
             for row in csv.DictReader(fh):
                 tid = int(row["track_id"])
-                if tid >= 0:
+                if int(row.get("observed_rows") or 1) > 0:
                     out[tid] = (row["label"], float(row["aggressiveness"]), row["vehicle_class"])
     except (OSError, KeyError, ValueError) as exc:
         raise DataFormatError(path, f"cannot read drivers table: {exc}") from exc
@@ -147,18 +148,20 @@ def check(scene_dirs, calib: Calibration | None = None, stride: int = 2, cfg: Fe
     return n_windows, rows
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m calibration.behavior_check", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--scene", type=Path, action="append", required=True,
                     help="directory with tracks.npz + drivers.csv (repeat to pool scenes)")
-    ap.add_argument("--calib", type=Path, help="featurizer calibration JSON (default: shipped)")
+    ap.add_argument("--calib", type=Path, help="featurizer calibration JSON for the paper chain (default: shipped)")
     ap.add_argument("--stride", type=int, default=2, help="window stride in grid steps (default %(default)s = 0.4 s)")
-    a = ap.parse_args(argv)
+
+
+def run(a: argparse.Namespace) -> int:
+    if a.stride < 1:
+        raise ConfigError(f"--stride {a.stride}: need >= 1")
     for d in a.scene:
         for name in ("tracks.npz", "drivers.csv"):
             if not (d / name).is_file():
-                raise SystemExit(f"{d}: missing {name} (write the scene with `hit-edge sim --out {d}`)")
+                raise DataFormatError(d / name, f"missing; write the scene with `hit-edge sim --out {d}`")
     calib = Calibration.load(a.calib) if a.calib else None
     n, rows = check(a.scene, calib, a.stride)
     print(f"{', '.join(map(str, a.scene))}: {n} windows (cars only; AUC aggressive vs calm, "
@@ -167,6 +170,17 @@ def main(argv=None) -> int:
     for name, (auc, rho, nv, na, nc) in rows:
         print(f"{name:36s} {auc:6.3f} {rho:7.3f}  {nv} ({na}/{nc})")
     return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m calibration.behavior_check", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    try:
+        return run(ap.parse_args(argv))
+    except HitEdgeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

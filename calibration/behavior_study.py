@@ -317,6 +317,20 @@ def part_visibility(scenes, out=sys.stdout):
             ok = np.isfinite(K[:, c])
             cells.append(f"{spearman(P[ok, j], K[ok, c]):+.2f}")
         print(f"| {p} | " + " | ".join(cells) + " |", file=out)
+    print("\nwithin-label Spearman ρ (mean over calm / normal / aggressive; the label's common shift removed):",
+          file=out)
+    print("| parameter | " + " | ".join(names) + " |", file=out)
+    print("|---" * (len(names) + 1) + "|", file=out)
+    for j, p in enumerate(params[:-1]):
+        cells = []
+        for q in names:
+            c = list(kin[0]).index(q)
+            rs = []
+            for L in ("calm", "normal", "aggressive"):
+                ok = np.isfinite(K[:, c]) & (lab == L)
+                rs.append(spearman(P[ok, j], K[ok, c]))
+            cells.append(f"{np.nanmean(rs):+.2f}")
+        print(f"| {p} | " + " | ".join(cells) + " |", file=out)
     print("\nmean per label (aggressive / normal / calm):", file=out)
     for q in names:
         c = list(kin[0]).index(q)
@@ -464,6 +478,176 @@ def centrality_levels(cfg=None, calib=None, scale=(8.0, 1.0, 1.0)):
     return run
 
 
+def scene_graph_centralities(tracks, cfg: FeaturizerConfig | None = None):
+    """Centralities on the TARGET-INDEPENDENT scene graph, frame by frame on the 0.2 s grid.
+
+    Per frame: every vehicle is a node; DGG edge when the centre distance d_ij <= r; kernel
+    weight ā_ij = exp(-(d_ij²/2σ_ρ² + Δv²/2σ_v² + Δa²/2σ_a²)) (Δv, Δa: differences of speed
+    and tangential acceleration; no θ term, a bearing needs a reference node); J(D) = (I+εL̄)^-1 d,
+    J(C) = |N_i| / Σ_j w̄_ij d̄_ij with the featurizer's γ, η (θ terms dropped), J(E) = Perron
+    vector of each connected component (ā >= eig_min_weight) scaled to norm sqrt(|c|/n), as the
+    featurizer does. Returns {track_id: (grid slot (n,) int64, J (n, 3) float64)}.
+    """
+    import scipy.linalg
+    from scipy.sparse.csgraph import connected_components
+
+    cfg = cfg or FeaturizerConfig()
+    sr, _sth, sv, sa = cfg.sigma
+    g1, _g2, g3, g4 = cfg.gamma
+    e1, _e2, e3, e4 = cfg.eta
+    slot = np.rint(tracks.t / cfg.dt).astype(np.int64)
+    on = np.abs(tracks.t - slot * cfg.dt) < 0.01
+    idx = np.flatnonzero(on)
+    order = idx[np.lexsort((tracks.track_id[idx], slot[idx]))]
+    sl = slot[order]
+    cuts = np.flatnonzero(np.diff(sl)) + 1
+    v = np.hypot(tracks.vx, tracks.vy)
+    acc = (tracks.vx * tracks.ax + tracks.vy * tracks.ay) / np.maximum(v, cfg.v_eps)
+    cent = np.zeros((len(order), 3))
+    for grp_pos in np.split(np.arange(len(order)), cuts):
+        rows = order[grp_pos]
+        n = len(rows)
+        P = np.stack([tracks.x[rows], tracks.y[rows]], -1)
+        D = np.hypot(*(P[:, None, :] - P[None, :, :]).transpose(2, 0, 1))
+        dv = v[rows][:, None] - v[rows][None, :]
+        da = acc[rows][:, None] - acc[rows][None, :]
+        A = (D <= cfg.dgg_radius) & ~np.eye(n, dtype=bool)
+        ab = np.where(A, np.exp(-(D ** 2 / (2 * sr ** 2) + dv ** 2 / (2 * sv ** 2) + da ** 2 / (2 * sa ** 2))), 0.0)
+        deg = A.sum(1).astype(float)
+        L = np.diag(ab.sum(1)) - ab
+        jd = scipy.linalg.solve(np.eye(n) + cfg.epsilon * L, deg, assume_a="pos")
+        wbar = np.exp(-(g1 * D + g3 * np.abs(dv) + g4 * np.abs(da)))
+        dbar = np.sqrt(e1 * D ** 2 + e3 * dv ** 2 + e4 * da ** 2)
+        den = np.where(A, wbar * dbar, 0.0).sum(1)
+        jc = np.where(deg > 0, deg / np.maximum(den, cfg.closeness_eps), 0.0)
+        je = np.zeros(n)
+        strong = np.where(ab >= cfg.eig_min_weight, ab, 0.0)
+        nc, lab = connected_components(strong > 0, directed=False)
+        for c in range(nc):
+            mem = np.flatnonzero(lab == c)
+            if len(mem) < 2:
+                continue
+            _w, vec = scipy.linalg.eigh(strong[np.ix_(mem, mem)])
+            x = np.abs(vec[:, -1])
+            je[mem] = x / np.linalg.norm(x) * np.sqrt(len(mem) / n)
+        cent[grp_pos] = np.stack([jd, jc, je], -1)
+    out = {}
+    tid = tracks.track_id[order]
+    by = np.lexsort((sl, tid))
+    tid_s, sl_s, cent_s = tid[by], sl[by], cent[by]
+    starts = np.flatnonzero(np.r_[True, np.diff(tid_s) != 0])
+    ends = np.r_[starts[1:], len(tid_s)]
+    for a, b in zip(starts, ends):
+        out[int(tid_s[a])] = (sl_s[a:b], cent_s[a:b])
+    return out
+
+
+def trajectory_chunks(series: dict, n_t: int = 16, stride: int = STRIDE):
+    """Cut per-vehicle series {id: (slots, (n, 3))} into windows of n_t consecutive slots.
+    Returns (chunks (C, n_t, 1, 3) float64, ids (C, 1) int64)."""
+    xs, ids = [], []
+    for i, (slots, j) in series.items():
+        for a in range(0, len(slots) - n_t + 1, stride):
+            if slots[a + n_t - 1] - slots[a] == n_t - 1:        # no gap
+                xs.append(j[a:a + n_t])
+                ids.append(i)
+    return np.array(xs, float).reshape(-1, n_t, 1, 3), np.array(ids, np.int64).reshape(-1, 1)
+
+
+def part_scene_graph(scenes, out=sys.stdout):
+    """Target-independent scene-graph centralities through the same criteria / fuzzy chain."""
+    cfg = FeaturizerConfig()
+    cal0 = Calibration.default()
+    data = []
+    for sc in scenes:
+        ch, ids = trajectory_chunks(scene_graph_centralities(sc.tracks, cfg), cfg.hist_steps)
+        data.append((ch, ids))
+    allc = np.concatenate([c for c, _ in data])
+    bie = np.abs(np.diff(allc, axis=1))[:, 1:] / cfg.dt
+    bfe = np.abs(np.diff(allc, 2, axis=1)) / cfg.dt ** 2
+    bi = tuple(float(np.quantile(bie[..., 0, k], 0.95)) for k in range(3))
+    bf = tuple(float(np.quantile(bfe[..., 0, k], 0.95)) for k in range(3))
+    cal_fit = dataclasses.replace(cal0, bie_scale=bi, bfe_scale=bf)
+    drivers = [sc.drivers for sc in scenes]
+    print(f"\n## Scene graph (target-independent) centralities (train scenes pooled; "
+          f"{len(allc)} trajectory windows; fitted BIE / BFE scales {np.round(bi, 3)} / {np.round(bf, 3)})", file=out)
+    print("| quantity | AUC | ρ |\n|---|---|---|", file=out)
+    rows = []
+    for k, c in enumerate("DCE"):
+        rows.append((f"scene J({c}) level", [ch[:, :, 0, k].mean(1) for ch, _ in data]))
+        rows.append((f"scene BIE({c})", [np.abs(np.diff(ch[:, :, 0, k], axis=1)).mean(1) / cfg.dt for ch, _ in data]))
+    for name, cal in (("scene-graph s, default scales", cal0), ("scene-graph s, fitted scales", cal_fit)):
+        vals = []
+        for ch, _ids in data:
+            s, _v, _z = fuzzy_chain(ch, np.ones(ch.shape[:3], bool), cfg, cal)
+            vals.append(s[:, 0])
+        rows.append((name, vals))
+    for name, vals in rows:
+        means = [per_vehicle(v[:, None], ids, np.ones((len(v), 1), bool)) for v, (_c, ids) in zip(vals, data)]
+        r = separation(means, drivers)
+        print(f"| {name} | {r[0]:.3f} | {r[1]:.3f} |", file=out, flush=True)
+
+
+# --------------------------------------------------------------------------- sim-side variants
+SIM_VARIANTS = {
+    # stronger lane-change / gap-acceptance heterogeneity (calm, normal, aggressive means)
+    "lc-heterogeneity": {"lcAssertive": (0.4, 1.0, 2.8), "lcSpeedGain": (0.2, 1.0, 3.8),
+                         "lcKeepRight": (2.5, 1.0, 0.1), "lcCooperative": (1.0, 0.8, 0.1)},
+    # Krauss car following: honours sigma (driver imperfection; drawn 0.3 / 0.5 / 0.7)
+    "krauss": {},
+    "lc-heterogeneity+krauss": {},
+}
+SIM_SEEDS = (11, 12)
+
+
+def generate_sim_variant(name: str, layout: str = "us101", seed: int = 11) -> Path:
+    """Write a scene with a changed generator (monkeypatched, restored afterwards) to
+    runs/study/sim-<name>-<layout>-s<seed>. Nothing in hit/sim is edited."""
+    from hit.sim import drivers as drv
+    from hit.sim import scenario
+    from hit.sim.generate import generate_scene
+    from hit.sim.scenario import SceneConfig
+
+    d = STUDY_DIR / f"sim-{name}-{layout}-s{seed}"
+    if (d / "tracks.npz").is_file():
+        return d
+    saved_means = dict(drv.TYPE_MEANS)
+    saved_xml = scenario.vtype_xml
+    try:
+        drv.TYPE_MEANS.update(SIM_VARIANTS["lc-heterogeneity" if name.startswith("lc-") else name])
+        if "krauss" in name:
+            scenario.vtype_xml = lambda tid, dr: saved_xml(tid, dr).replace('carFollowModel="IDM"', 'carFollowModel="Krauss"')
+        generate_scene(SceneConfig(layout=layout, seed=seed, minutes=SCENE_MINUTES), d, progress=False)
+    finally:
+        drv.TYPE_MEANS.clear()
+        drv.TYPE_MEANS.update(saved_means)
+        scenario.vtype_xml = saved_xml
+    return d
+
+
+def part_sim(out=sys.stdout):
+    """The default chain, the kinematic variant and speed on generator variants (us101, seeds
+    SIM_SEEDS pooled)."""
+    from calibration.behavior_check import check
+    print(f"\n## Sim-side variants (us101 seeds {SIM_SEEDS} pooled, 5 min each; AUC / ρ)", file=out)
+    print("| generator | paper s (target) | paper s (all) | kinematic s | speed | lane changes/min aggr/calm |"
+          "\n|---|---|---|---|---|---|", file=out)
+    for name in ("baseline",) + tuple(SIM_VARIANTS):
+        dirs = [scene_dir("us101", sd) if name == "baseline" else generate_sim_variant(name, "us101", sd)
+                for sd in SIM_SEEDS]
+        _n, rows = check(dirs)
+        lc = {"aggressive": [], "calm": []}
+        for d in dirs:
+            from hit.data.store import load_tracks
+            kin = track_kinematics(load_tracks(d / "tracks.npz"))["lane changes/min"]
+            for i, dd in read_drivers(d / "drivers.csv").items():
+                if dd[0] in lc and dd[2] == "car" and i in kin:
+                    lc[dd[0]].append(kin[i])
+        cells = " | ".join(f"{r[1][0]:.3f} / {r[1][1]:.3f}" for r in rows)
+        print(f"| {name} | {cells} | {np.mean(lc['aggressive']):.2f} / {np.mean(lc['calm']):.2f} |",
+              file=out, flush=True)
+
+
 def run_variants(variants, scenes, out=sys.stdout, title="Variants"):
     print(f"\n## {title}", file=out)
     print("| variant | AUC target | ρ target | AUC all appearances | ρ all |\n|---|---|---|---|---|", file=out)
@@ -535,10 +719,11 @@ def part_heldout(out=sys.stdout):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calibration.behavior_study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=("chain", "visibility", "variants", "heldout", "all"), default="all")
+    ap.add_argument("--part", choices=("chain", "visibility", "variants", "scene-graph", "sim", "heldout", "all"),
+                    default="all")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
-    if a.part != "heldout":
+    if a.part not in ("heldout", "sim"):
         train = [load_scene(ensure_scene(l, s)) for l, s in TRAIN_SCENES]
         print(f"train scenes: {', '.join(sc.name for sc in train)}; {sum(len(sc.w) for sc in train)} windows "
               f"(stride {STRIDE}) [{time.perf_counter() - t0:.0f} s]")
@@ -552,6 +737,10 @@ def main(argv=None) -> int:
         part_visibility(train)
     if a.part in ("variants", "all"):
         part_variants(train)
+    if a.part in ("scene-graph", "all"):
+        part_scene_graph(train)
+    if a.part in ("sim", "all"):
+        part_sim()
     if a.part in ("heldout", "all"):
         part_heldout()
     print(f"\n[{time.perf_counter() - t0:.0f} s]")

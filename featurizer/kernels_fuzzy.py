@@ -163,14 +163,20 @@ def _power_mu(t, e):
 
 @njit(cache=True, fastmath=FASTMATH)
 def _tanh_pos(u):
-    """tanh(u) for u >= 0 with one exp (about half the cost of libm tanh); relative error
-    <= 1e-15 (below u = 0.05 it falls back to math.tanh to avoid the 1 - 2/(e^2u + 1) cancellation)."""
-    if u < 0.05:
-        return math.tanh(u)
-    if u > 19.0:                          # tanh(19) = 1 - 6e-17: 1.0 in float64
+    """tanh(u) for u >= 0 as 1 - 2 / (e^(2u) + 1): one exp, about half the cost of libm tanh.
+    Absolute error <= 2e-16 (relative error grows as 1e-16 / u for tiny u; the q-ROFWEBM only
+    uses it inside 1 ± x sums, where the absolute error is what counts)."""
+    if u > 19.0:                          # tanh(19) = 1 - 6e-17: 1.0 in float64 (and no overflow)
         return 1.0
-    e = math.exp(2.0 * u)
-    return (e - 1.0) / (e + 1.0)
+    return 1.0 - 2.0 / (math.exp(2.0 * u) + 1.0)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _one_minus_tanh_pos(u):
+    """1 - tanh(u) = 2 / (e^(2u) + 1) for u >= 0 (relative error ~1e-16, no cancellation)."""
+    if u > 354.0:                         # e^(2u) overflows
+        return 0.0
+    return 2.0 / (math.exp(2.0 * u) + 1.0)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -199,12 +205,59 @@ def gamma_by_age(n_t, p, gam):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def webm_core(z, az, gam, m, p, xb, xf, yb, yf):
+def _pair_products(xi, cxi, yi, xf, yf, lo, hi):
+    """Products over j in [lo, hi) of the q-ROFWEBM pair terms of step i (see :func:`webm_core`):
+    (Π (D + N), Π (D - N), Π D, Π F, Π (2E - F), Π E) with N = x_i x_j, D = 1 + (1 - x_i)(1 - x_j),
+    F = y_i + y_j, E = 1 + y_i y_j. A branch-free loop (vectorised by LLVM)."""
+    a1 = 1.0
+    a2 = 1.0
+    dd = 1.0
+    c3 = 1.0
+    c4 = 1.0
+    ee = 1.0
+    for j in range(lo, hi):
+        xj = xf[j]
+        nn = xi * xj
+        d = 1.0 + cxi * (1.0 - xj)
+        a1 *= d + nn
+        a2 *= d - nn
+        dd *= d
+        yj = yf[j]
+        num = yi + yj
+        den = 1.0 + yi * yj
+        c3 *= num
+        c4 *= 2.0 * den - num
+        ee *= den
+    return a1, a2, dd, c3, c4, ee
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _pair_products_o1(ui, v, lo, hi, skip):
+    """o = h = 1 form of :func:`_pair_products`, with u = 1 - x_i, v_j = 1 - x_j (= the ν sides
+    y): D + N = 2 - u - v + 2uv, D - N = F = u + v, D = E = 1 + uv, 2E - F = D + N. So the
+    Einstein-product and Einstein-sum sides share their factors: 3 products instead of 6."""
+    pa = 1.0
+    pb = 1.0
+    pd = 1.0
+    for j in range(lo, hi):           # branch-free (the skipped j gets factor 1): vectorises
+        vj = v[j]
+        sm = ui + vj
+        w = ui * vj
+        keep = j != skip
+        pa *= (2.0 - sm + 2.0 * w) if keep else 1.0
+        pb *= sm if keep else 1.0
+        pd *= (1.0 + w) if keep else 1.0
+    return pa, pb, pd
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def webm_core(z, az, gam, m, p, xb, xf, yb, yf, need_nu):
     """q-ROFWEBM of the m step pairs <z_i, (1 - z_i^q)^(1/q)> (see :func:`webm`), hot-path form.
 
     z (>= m,) float64 in [0, 1]; az (>= m,) float64 = atanh(min(z_i^q, 1)); gam (>= m,) float64
     unnormalised time-decay weights exp(-β (t - t_i)). Scratch xb, xf, yb, yf (>= m,).
-    Returns (μ, ν). Same operator as the printed equations (tested against them); the double
+    Returns (μ, ν); with need_nu False (the hot paths only use μ) the default-exponent branch
+    skips ν and returns -1.0 in its place. Same operator as the printed equations (tested against them); the double
     product over the m(m-1) pairs is done without divisions and with one log per ~100 factors.
     """
     q = p[P_Q]
@@ -219,6 +272,36 @@ def webm_core(z, az, gam, m, p, xb, xf, yb, yf):
         gsum += gam[i]
     cb = m * p[P_WBIE] / gsum
     cf = m * p[P_WBFE] / gsum
+    inv_n = 1.0 / (m * (m - 1))
+    if o == 1.0 and h == 1.0 and p[P_LITERAL] < 0.5:
+        # default exponents: x = tanh(λ atanh z^q), y = 1 - x = 2 / (e^(2λ atanh z^q) + 1)
+        # computed directly (no 1 - x cancellation), then 3 products per step (see
+        # _pair_products_o1); the ν side of the aggregate is 1 - μ'^q (tested).
+        for i in range(m):
+            yb[i] = _one_minus_tanh_pos(cb * gam[i] * az[i])
+            yf[i] = _one_minus_tanh_pos(cf * gam[i] * az[i])
+        ra = 1.0
+        rb = 1.0
+        la = 0.0
+        lb = 0.0
+        for i in range(m):
+            ui = yb[i]
+            pa, pb, pd = _pair_products_o1(ui, yf, 0, m, i)
+            ra, la = _log_acc(ra, la, pa / pd)
+            rb, lb = _log_acc(rb, lb, pb / pd)
+        la += math.log(ra)
+        lb += math.log(rb) if rb > 0.0 else -math.inf
+        a1 = math.exp(la * inv_n)
+        a2 = math.exp(lb * inv_n)
+        s = (a1 - a2) / (a1 + a2)
+        # Einstein power 1/(o+h) = 1/2 of <s, 1 - s>: 2 √s / (√(2-s) + √s) (= _power_mu(s, 0.5))
+        mu_q = 2.0 * math.sqrt(s) / (math.sqrt(2.0 - s) + math.sqrt(s)) if s > 0.0 else 0.0
+        mu = min(_pow(mu_q, 1.0 / q), 1.0)
+        if not need_nu:
+            return mu, -1.0
+        g = 2.0 * a2 / (a1 + a2)
+        nu_q = _scalar_mult_mu(g, 0.5)
+        return mu, min(_pow(nu_q, 1.0 / q), 1.0)
     for i in range(m):
         # Einstein scalar multiple λ·<μ, ν> on the q-th-power scale: with A = (1 + μ^q)^λ and
         # B = (1 - μ^q)^λ, μ'^q = (A - B)/(A + B) = tanh(λ atanh μ^q) and, because ν^q = 1 - μ^q
@@ -232,7 +315,6 @@ def webm_core(z, az, gam, m, p, xb, xf, yb, yf):
         gf = 1.0 - tf
         yb[i] = gb if o == 1.0 else math.tanh(o * math.atanh(gb))   # Einstein power of a ν
         yf[i] = gf if h == 1.0 else math.tanh(h * math.atanh(gf))
-    inv_n = 1.0 / (m * (m - 1))
     # Π_{i != j} over the pairs of: 1 + e, 1 - e with e = x_i x_j / D, D = 1 + (1-x_i)(1-x_j)
     # (Einstein product), and fn = (y_i + y_j) / E, 2 - fn, E = 1 + y_i y_j (Einstein sum):
     # per i the numerators and denominators are multiplied separately (no division per pair).
@@ -248,27 +330,14 @@ def webm_core(z, az, gam, m, p, xb, xf, yb, yf):
         xi = xb[i]
         cxi = 1.0 - xi
         yi = yb[i]
-        a1 = 1.0
-        a2 = 1.0
-        dd = 1.0
-        c3 = 1.0
-        c4 = 1.0
-        ee = 1.0
-        for j in range(m):
-            if j == i:
-                continue
-            xj = xf[j]
-            nn = xi * xj
-            d = 1.0 + cxi * (1.0 - xj)
-            a1 *= d + nn
-            a2 *= d - nn
-            dd *= d
-            yj = yf[j]
-            num = yi + yj
-            den = 1.0 + yi * yj
-            c3 *= num
-            c4 *= 2.0 * den - num
-            ee *= den
+        a1, a2, dd, c3, c4, ee = _pair_products(xi, cxi, yi, xf, yf, 0, i)
+        b1, b2, bd, b3, b4, be = _pair_products(xi, cxi, yi, xf, yf, i + 1, m)
+        a1 *= b1
+        a2 *= b2
+        dd *= bd
+        c3 *= b3
+        c4 *= b4
+        ee *= be
         r1, la = _log_acc(r1, la, a1 / dd)
         r2, lb = _log_acc(r2, lb, a2 / dd)
         r3, lc = _log_acc(r3, lc, c3 / ee)
@@ -313,7 +382,7 @@ def webm(z, tau, m, p, xb, xf, yb, yf):
     for i in range(m):
         az[i] = math.atanh(min(_pow(z[i], q), 1.0))
         gam[i] = math.exp(-beta * tau[i])
-    return webm_core(z, az, gam, m, p, xb, xf, yb, yf)
+    return webm_core(z, az, gam, m, p, xb, xf, yb, yf, True)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -328,21 +397,68 @@ def step_aggressiveness(mu_out, p):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def step_criteria(j0, j1, j2, d2, p, out):
+def _memb3(x, p, off):
+    """Scalar form of :func:`membership3`: (μ_L, μ_M, μ_H) of x (same arithmetic)."""
+    x = max(x, 0.0)
+    x = min(x, 1.0)
+    l_end = p[off]
+    m_s = p[off + 1]
+    m_p = p[off + 2]
+    m_e = p[off + 3]
+    h_s = p[off + 4]
+    lo = 1.0 - x / l_end if x < l_end else 0.0
+    if m_s < x <= m_p:
+        md = (x - m_s) / (m_p - m_s)
+    elif m_p < x <= m_e:
+        md = (m_e - x) / (m_e - m_p)
+    else:
+        md = 0.0
+    if x < h_s:
+        hi = 0.0
+    elif x < 1.0:
+        hi = (x - h_s) / (1.0 - h_s)
+    else:
+        hi = 1.0
+    return lo, md, hi
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def step_z(ri, rf, p):
+    """z of one step from the reduced normalised BIE ri and BFE rf: Appendix-D memberships, the
+    Table-3 Max-Min rules (as :func:`infer_rules_mu`), centre of the output sets (as
+    :func:`step_aggressiveness`). Scalars only (the hot path)."""
+    il, im, ih = _memb3(ri, p, P_BP_BIE)
+    fl, fm, fh = _memb3(rf, p, P_BP_BFE)
+    # Table 3 (rule_out): L <- (L,L) (L,M); M <- (L,H) (M,L) (M,M); H <- (M,H) (H,*)
+    o_l = max(min(il, fl), min(il, fm))
+    o_m = max(max(min(il, fh), min(im, fl)), min(im, fm))
+    o_h = max(max(min(im, fh), min(ih, fl)), max(min(ih, fm), min(ih, fh)))
+    num = o_l * p[P_SCORE_C] + o_m * p[P_SCORE_C + 1] + o_h * p[P_SCORE_C + 2]
+    den = o_l + o_m + o_h
+    return num / den if den > 0.0 else 0.0
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def step_criteria(j00, j01, j02, j10, j11, j12, j20, j21, j22, d2, p, out):
     """BIE/BFE, normalisation, fuzzification, rules and z of one node at one step where BIE is
-    defined (node present at t and t-1). j0, j1, j2 (3,) float64 centralities at t, t-1, t-2
-    (j2 read only if d2: BFE defined, present at t-2 too). Writes out[0:3] BIE, out[3:6] BFE
-    (0 if not d2), out[6:9], out[9:12] normalised, out[12] z (0 if not d2), out[13] atanh(z^q)
-    (0 if not d2) and uses out[14:23] as scratch; out (>= 23,) float64."""
-    dt = p[P_DT]
-    inv_dt = 1.0 / dt
+    defined (node present at t and t-1). j0k, j1k, j2k: criterion k ∈ {D, C, E} at t, t-1, t-2
+    (the t-2 values are read only if d2: BFE defined, node present at t-2 too).
+    Writes out[0:3] BIE, out[3:6] BFE (0 if not d2), out[6:9], out[9:12] normalised, out[12] z
+    and out[13] atanh(min(z^q, 1)) (both 0 if not d2); out (>= 14,) float64."""
+    inv_dt = 1.0 / p[P_DT]
     inv_dt2 = inv_dt * inv_dt
     use_max = p[P_REDUCE] > 0.5
     ri = 0.0
     rf = 0.0
     for k in range(3):
-        vi = abs(j0[k] - j1[k]) * inv_dt
-        vf = abs(j0[k] - 2.0 * j1[k] + j2[k]) * inv_dt2 if d2 else 0.0
+        if k == 0:
+            a0, a1, a2 = j00, j10, j20
+        elif k == 1:
+            a0, a1, a2 = j01, j11, j21
+        else:
+            a0, a1, a2 = j02, j12, j22
+        vi = abs(a0 - a1) * inv_dt
+        vf = abs(a0 - 2.0 * a1 + a2) * inv_dt2 if d2 else 0.0
         ni = min(vi / p[P_NORM_BIE + k], 1.0)
         nf = min(vf / p[P_NORM_BFE + k], 1.0)
         out[k] = vi
@@ -358,29 +474,23 @@ def step_criteria(j0, j1, j2, d2, p, out):
     out[12] = 0.0
     out[13] = 0.0
     if d2:
-        mi = out[14:17]
-        mf = out[17:20]
-        mo = out[20:23]
-        membership3(ri, p, P_BP_BIE, mi)
-        membership3(rf, p, P_BP_BFE, mf)
-        infer_rules_mu(mi, mf, mo)
-        z = step_aggressiveness(mo, p)
+        z = step_z(ri, rf, p)
         out[12] = z
         out[13] = math.atanh(min(_pow(z, p[P_Q]), 1.0))
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def hyperedge(mu, p, hinc):
-    """Incidence row hinc (3,) of a present node with score mu: low / medium / high."""
-    hinc[0] = 0.0
-    hinc[1] = 0.0
-    hinc[2] = 0.0
+def hyperedge(mu, p, hinc, i):
+    """Incidence row hinc[i] (hinc (N, 3)) of a present node with score mu: low/medium/high."""
+    hinc[i, 0] = 0.0
+    hinc[i, 1] = 0.0
+    hinc[i, 2] = 0.0
     if mu < p[P_S_LOW]:
-        hinc[0] = 1.0
+        hinc[i, 0] = 1.0
     elif mu < p[P_S_HIGH]:
-        hinc[1] = 1.0
+        hinc[i, 1] = 1.0
     else:
-        hinc[2] = 1.0
+        hinc[i, 2] = 1.0
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -402,7 +512,7 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
     xf = work[5 * n_t:6 * n_t]
     yb = work[6 * n_t:7 * n_t]
     yf = work[7 * n_t:8 * n_t]
-    sc = work[4 * n_t:4 * n_t + 23]     # step_criteria scratch; overlaps xb.. (free outside webm_core)
+    sc = work[4 * n_t:4 * n_t + 14]     # step_criteria scratch; overlaps xb.. (free outside webm_core)
     gamma_by_age(n_t, p, gam)
     for i in range(n_nodes):
         ever = False
@@ -436,7 +546,10 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
                     bie_n[t, i, k] = 0.0
                     bfe_n[t, i, k] = 0.0
                 continue
-            step_criteria(cent[t, i], cent[t - 1, i], cent[t - 2 if t >= 2 else 0, i], d2, p, sc)
+            t2 = t - 2 if t >= 2 else t
+            step_criteria(cent[t, i, 0], cent[t, i, 1], cent[t, i, 2],
+                          cent[t - 1, i, 0], cent[t - 1, i, 1], cent[t - 1, i, 2],
+                          cent[t2, i, 0], cent[t2, i, 1], cent[t2, i, 2], d2, p, sc)
             for k in range(3):
                 bie[t, i, k] = sc[k]
                 bfe[t, i, k] = sc[3 + k]
@@ -448,7 +561,7 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
                 azb[m] = sc[13]
                 gb[m] = gam[n_t - 1 - t]
                 m += 1
-        mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf)
+        mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf, False)
         score[i] = mu
         valid[i] = m >= 1
-        hyperedge(mu, p, hinc[i])
+        hyperedge(mu, p, hinc, i)

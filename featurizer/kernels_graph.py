@@ -170,8 +170,9 @@ def components(ab, n, comp, stack, wmin):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
-    """Perron vector of the irreducible block ab[members, members] (nc_sz >= 2 nodes).
+def perron_component(ac, nc_sz, xl, yl, zl, fac, tol, max_iter):
+    """Perron vector of the irreducible block ac[:nc_sz, :nc_sz] (nc_sz >= 2 nodes; compact,
+    symmetric, zero diagonal, weights below eig_min_weight already set to 0).
 
     Shifted inverse iteration: with x > 0 the Collatz-Wielandt bounds lo = min (Ax)_i / x_i and
     hi = max (Ax)_i / x_i bracket λ1; solving (σI - A) z = x with σ = hi (1 + 1e-10) > λ1 keeps
@@ -197,11 +198,8 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
     rowmax = 0.0
     for k in range(nc_sz):
         acc = 0.0
-        u = members[k]
         for l in range(nc_sz):
-            w = ab[u, members[l]]
-            if w >= wmin:
-                acc += w
+            acc += ac[k, l]
         rowmax = max(rowmax, acc)
     it = 0
     while True:
@@ -209,11 +207,8 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
         hi = 0.0
         for k in range(nc_sz):
             acc = 0.0
-            u = members[k]
             for l in range(nc_sz):
-                w = ab[u, members[l]]
-                if w >= wmin:
-                    acc += w * xl[l]
+                acc += ac[k, l] * xl[l]
             r = acc / xl[k]
             lo = min(lo, r)
             hi = max(hi, r)
@@ -223,10 +218,8 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
             return it, False
         sigma = min(hi, rowmax) * (1.0 + 1e-10) + 1e-300
         for k in range(nc_sz):
-            u = members[k]
             for l in range(nc_sz):
-                w = ab[u, members[l]]
-                fac[k, l] = -w if w >= wmin else 0.0
+                fac[k, l] = -ac[k, l]
             fac[k, k] = sigma
         cholesky_solve(fac, xl, nc_sz, zl)
         s = 0.0
@@ -243,11 +236,14 @@ def perron_component(ab, members, nc_sz, xl, yl, zl, fac, tol, max_iter, wmin):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, tol, max_iter, wmin):
-    """Eigenvector centrality of the compact weighted graph ab[:n, :n] with components comp.
+def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, ac, tol, max_iter, wmin):
+    """Eigenvector centrality of the compact weighted graph ab[:n, :n] with components comp
+    (of the graph restricted to weights >= wmin).
 
     x[:n]: positive start (warm) in, result out: per component the Perron vector scaled to norm
-    sqrt(|c| / n); isolated nodes 0. Returns (total iterations, all converged)."""
+    sqrt(|c| / n); isolated nodes 0. Scratch: members (N,) int64, xl, yl, zl (N,), fac, ac (N, N)
+    (ac receives each component's compact thresholded block). Returns (total iterations, all
+    converged)."""
     total = 0
     ok = True
     for c in range(nc):
@@ -261,13 +257,26 @@ def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, tol, max_iter
             continue
         for k in range(sz):
             xl[k] = x[members[k]]
-        it, conv = perron_component(ab, members, sz, xl, yl, zl, fac, tol, max_iter, wmin)
+            u = members[k]
+            for l in range(sz):
+                w = ab[u, members[l]]
+                ac[k, l] = w if w >= wmin else 0.0
+        it, conv = perron_component(ac, sz, xl, yl, zl, fac, tol, max_iter)
         total += it
         ok = ok and conv
         scale = math.sqrt(sz / n)
         for k in range(sz):
             x[members[k]] = xl[k] * scale
     return total, ok
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _find(parent, a):
+    """Union-find root of a (path halving)."""
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -278,7 +287,8 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
     p (N_PARAMS,) float64; warm (N,) float64 eigenvector start (previous step's J(E), <= 0 = none).
     Writes polar (N, 4) float64 and cent (N, 3) float64 = [J(D), J(C), J(E)], zero for absent
     nodes and for every node when the target is absent.
-    Scratch: idx (N,) int64, ab, mc (N, N) float64, vec (6N,) float64, comp, stack (N,) int64.
+    Scratch: idx (N,) int64, ab (N, N) float64 (receives the compact kernel adjacency Ā of the
+    present nodes), mc (2, N, N) float64, vec (6N,) float64, comp, stack (N,) int64.
     Returns (eigen iterations, eigen converged) -- (0, True) when there is nothing to solve.
     """
     n_nodes = state.shape[0]
@@ -300,21 +310,56 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
     xl = vec[3 * n_nodes:4 * n_nodes]
     yl = vec[4 * n_nodes:5 * n_nodes]
     zl = vec[5 * n_nodes:6 * n_nodes]
+    fac = mc[0]
+    ac = mc[1]
     r2 = p[P_R] * p[P_R]
+    wmin = p[P_EIG_WMIN]
+    # pair constants, hoisted out of the edge loop (same values as pair_weights)
+    s0 = p[P_SIG]
+    s1 = p[P_SIG + 1]
+    s2 = p[P_SIG + 2]
+    s3 = p[P_SIG + 3]
+    k0 = 2.0 * s0 * s0
+    k1 = 2.0 * s1 * s1
+    k2 = 2.0 * s2 * s2
+    k3 = 2.0 * s3 * s3
+    g0 = p[P_GAM]
+    g1 = p[P_GAM + 1]
+    g2 = p[P_GAM + 2]
+    g3 = p[P_GAM + 3]
+    e0 = p[P_ETA]
+    e1 = p[P_ETA + 1]
+    e2 = p[P_ETA + 2]
+    e3 = p[P_ETA + 3]
     for a in range(n):
         deg[a] = 0.0
         cden[a] = 0.0
+        stack[a] = a                      # union-find parents (eigenvector components)
         for b in range(n):
             ab[a, b] = 0.0
     n_edges = 0
     for a in range(n):
         i = idx[a]
+        xi = state[i, 0]
+        yi = state[i, 1]
         for b in range(a + 1, n):
             j = idx[b]
-            dx = state[i, 0] - state[j, 0]
-            dy = state[i, 1] - state[j, 1]
+            dx = xi - state[j, 0]
+            dy = yi - state[j, 1]
             if dx * dx + dy * dy <= r2:
-                abar, wbar, dbar = pair_weights(state, polar, i, j, p)
+                # = pair_weights(state, polar, i, j, p), inlined with the constants hoisted
+                drho = polar[i, 0] - polar[j, 0]
+                dth = wrapped_angle_diff(polar[i, 1], polar[j, 1])
+                dv = polar[i, 2] - polar[j, 2]
+                da = polar[i, 3] - polar[j, 3]
+                abar = math.exp(-(drho * drho / k0 + dth * dth / k1 + dv * dv / k2 + da * da / k3))
+                wbar = math.exp(-(g0 * abs(drho) + g1 * dth + g2 * abs(dv) + g3 * abs(da)))
+                dvx = state[i, 2] - state[j, 2]
+                dvy = state[i, 3] - state[j, 3]
+                dax = state[i, 4] - state[j, 4]
+                day = state[i, 5] - state[j, 5]
+                dbar = math.sqrt(e0 * drho * drho + e1 * dth * dth
+                                 + e2 * (dvx * dvx + dvy * dvy) + e3 * (dax * dax + day * day))
                 n_edges += 1
                 ab[a, b] = abar
                 ab[b, a] = abar
@@ -322,15 +367,20 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
                 deg[b] += 1.0
                 cden[a] += wbar * dbar
                 cden[b] += wbar * dbar
+                if abar >= wmin:
+                    ra = _find(stack, a)
+                    rb = _find(stack, b)
+                    if ra != rb:
+                        stack[max(ra, rb)] = min(ra, rb)
     # dynamic degree: (I + ε L̄) x = d
     eps = p[P_EPS]
     for a in range(n):
         s = 0.0
         for b in range(n):
             s += ab[a, b]
-            mc[a, b] = -eps * ab[a, b]
-        mc[a, a] = 1.0 + eps * s
-    cholesky_solve(mc, deg, n, x)
+            fac[a, b] = -eps * ab[a, b]
+        fac[a, a] = 1.0 + eps * s
+    cholesky_solve(fac, deg, n, x)
     ceps = p[P_CLOSE_EPS]
     for a in range(n):
         i = idx[a]
@@ -338,13 +388,19 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
         cent[i, 1] = deg[a] / max(cden[a], ceps) if deg[a] > 0.0 else 0.0
     if n_edges == 0:
         return 0, True
-    # eigenvector centrality
-    wmin = p[P_EIG_WMIN]
-    nc = components(ab, n, comp, stack, wmin)
+    # eigenvector centrality: components (edges >= wmin) from the union-find, labelled 0..nc-1
+    nc = 0
+    for a in range(n):
+        r = _find(stack, a)
+        if r == a:
+            comp[a] = nc
+            nc += 1
+        else:
+            comp[a] = comp[r]             # r < a: roots are the smallest members, labelled first
     for a in range(n):
         w = warm[idx[a]]
         x[a] = w if w > 0.0 else 1.0
-    it, conv = eigen_centrality(ab, n, comp, nc, x, stack, xl, yl, zl, mc, p[P_EIG_TOL],
+    it, conv = eigen_centrality(ab, n, comp, nc, x, stack, xl, yl, zl, fac, ac, p[P_EIG_TOL],
                                 int(p[P_EIG_ITERS]), wmin)
     for a in range(n):
         cent[idx[a], 2] = x[a]

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from featurizer.config import FASTMATH
-from featurizer.kernels_fuzzy import window_scores
+from featurizer.config import FASTMATH, P_S_HIGH, P_S_LOW
+from featurizer.kernels_fuzzy import gamma_by_age, step_criteria, webm_core, window_scores
 from featurizer.kernels_graph import graph_step, polar_step
 
 
@@ -19,7 +19,7 @@ from featurizer.kernels_graph import graph_step, polar_step
 def _scratch(n_t, n_nodes):
     idx = np.zeros(n_nodes, np.int64)
     ab = np.zeros((n_nodes, n_nodes), np.float64)
-    mc = np.zeros((n_nodes, n_nodes), np.float64)
+    mc = np.zeros((2, n_nodes, n_nodes), np.float64)
     vec = np.zeros(6 * n_nodes, np.float64)
     comp = np.zeros(n_nodes, np.int64)
     stack = np.zeros(n_nodes, np.int64)
@@ -127,90 +127,234 @@ def _select_neighbors(k_tgt, states, m_obj, slots, reg_lat, reg_along, k_max, nb
     return n, shed
 
 
-@njit(cache=True, parallel=True, fastmath=FASTMATH)
-def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, jring, jpres, p, k_max,
-                 reg_lat, reg_along, n_chunks, node_slots, n_shed, polar_out, cent_out, bie, bfe,
-                 bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
-    """One frame for all targets.
+# ---- streaming -----------------------------------------------------------------------------
+# Per-(target, object, ring step) cache, written once when the step is the newest and read by the
+# next T-1 frames (a step's values never change afterwards, see featurizer.streaming). Layout
+# (target, object, step, field): the T steps of one (target, object) pair are contiguous.
+#   cring (C, C, T, 5) float64: J(D), J(C), J(E), z, atanh(min(z^q, 1))
+#   oring (C, C, T, 16) float32: polar (4), BIE (3), BFE (3), BIE_n (3), BFE_n (3)  (output values)
+#   dring (C, C, T) uint8 flags: PRESENT (object in the target's node set at that step),
+#         D1 (BIE defined: also present at the step before), D2 (BFE defined: and the one before)
+# A (target, step) row is valid only while the target's own obj_pres at that step is set: the
+# frame that sets obj_pres[target, step] rewrites the whole row, so stale rows need no clearing.
+F_PRESENT = 1
+F_D1 = 2
+F_D2 = 4
 
-    pos: ring index of this frame (frame_no % T); slots (M,) int64 object slots of this frame;
-    states (M, 6) float64 road frame. Ring state (updated in place): obj_state (C, T, 6) float64,
-    obj_pres (C, T) bool, jring (C, T, C, 3) float64: [a, t, b] = centralities of object b in
-    target a's graph at ring step t; jpres (C, T, C) bool. k_max neighbours inside the box
-    |dx| <= reg_lat, |dy| <= reg_along (m). Outputs per target (leading axis M): node_slots
-    (M, N) int64 (-1 absent), n_shed (M,) int32, polar_out / cent_out / bie / ... as in featurize_batch, eig_fail (M,) int32.
-    Only the newest step's graph is solved; older centralities come from jring.
-    """
-    m_obj = slots.shape[0]
-    n_t = obj_state.shape[1]
-    n_nodes = node_slots.shape[1]
+
+@njit(cache=True, fastmath=FASTMATH)
+def _stream_begin(pos, slots, states, obj_state, obj_pres):
+    """Frame prologue: retire ring step ``pos`` (T frames old) and store this frame's states."""
     cap = obj_state.shape[0]
     for c in range(cap):
-        if obj_pres[c, pos]:
-            for b in range(cap):
-                jpres[c, pos, b] = False
         obj_pres[c, pos] = False
-    for k in range(m_obj):
+    for k in range(slots.shape[0]):
         s = slots[k]
         obj_pres[s, pos] = True
         for f in range(6):
             obj_state[s, pos, f] = states[k, f]
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring,
+                    p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed, polar_out, cent_out,
+                    bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
+    """Targets lo..hi-1 of one frame (see :func:`stream_frame`)."""
+    m_obj = slots.shape[0]
+    n_t = obj_state.shape[1]
+    n_nodes = node_slots.shape[1]
+    cap = obj_state.shape[0]
+    idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, _cent, _pres, work = _scratch(n_t, n_nodes)
+    nb_d = np.zeros(k_max, np.float64)
+    nb_slot = np.zeros(k_max, np.int64)
+    nb_k = np.zeros(k_max, np.int64)
+    present = np.zeros(n_nodes, np.bool_)
+    sc = np.zeros(14, np.float64)
+    gam = np.zeros(n_t, np.float64)
+    gamma_by_age(n_t, p, gam)
+    zs = np.zeros((n_nodes, n_t), np.float64)      # per node: the fuzzy-pair series
+    azs = np.zeros((n_nodes, n_t), np.float64)
+    gs = np.zeros((n_nodes, n_t), np.float64)
+    ms = np.zeros(n_nodes, np.int64)
+    xb = work[4 * n_t:5 * n_t]
+    xf = work[5 * n_t:6 * n_t]
+    yb = work[6 * n_t:7 * n_t]
+    yf = work[7 * n_t:8 * n_t]
     prev = (pos - 1) % n_t
+    prev2 = (pos - 2) % n_t
+    for k in range(lo, hi):
+        tgt = slots[k]
+        n_nb, shed = _select_neighbors(k, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d,
+                                       nb_slot, nb_k)
+        n_shed[k] = shed
+        n_cols = n_nb + 1
+        for a in range(n_nodes):
+            node_slots[k, a] = -1
+        node_slots[k, 0] = tgt
+        for a in range(n_nb):
+            node_slots[k, a + 1] = nb_slot[a]
+        # the target's rows at the two previous steps are valid only if it was in those frames
+        tgt_prev = frame_no >= 1 and obj_pres[tgt, prev]
+        tgt_prev2 = frame_no >= 2 and obj_pres[tgt, prev2]
+        # ---- newest step: graph on the current node set, then its criteria (cached) ----------
+        for a in range(n_cols):
+            s = node_slots[k, a]
+            present[a] = True
+            for f in range(6):
+                state[a, f] = obj_state[s, pos, f]
+            warm[a] = cring[tgt, s, prev, 2] if (tgt_prev and (dring[tgt, s, prev] & F_PRESENT)) else 0.0
+        _it, conv = graph_step(state[:n_cols], present[:n_cols], p, warm[:n_cols], polar[:n_cols],
+                               cent_t[:n_cols], idx, ab, mc, vec, comp, stack)
+        eig_fail[k] = 0 if conv else 1
+        for c in range(cap):
+            dring[tgt, c, pos] = 0
+        for a in range(n_cols):
+            s = node_slots[k, a]
+            d1 = tgt_prev and obj_pres[s, prev] and (dring[tgt, s, prev] & F_PRESENT) != 0
+            d2 = d1 and tgt_prev2 and obj_pres[s, prev2] and (dring[tgt, s, prev2] & F_PRESENT) != 0
+            for f in range(3):
+                cring[tgt, s, pos, f] = cent_t[a, f]
+            for f in range(4):
+                oring[tgt, s, pos, f] = polar[a, f]
+            if d1:
+                step_criteria(cent_t[a, 0], cent_t[a, 1], cent_t[a, 2],
+                              cring[tgt, s, prev, 0], cring[tgt, s, prev, 1], cring[tgt, s, prev, 2],
+                              cring[tgt, s, prev2, 0], cring[tgt, s, prev2, 1], cring[tgt, s, prev2, 2],
+                              d2, p, sc)
+                for f in range(12):
+                    oring[tgt, s, pos, 4 + f] = sc[f]
+                cring[tgt, s, pos, 3] = sc[12]
+                cring[tgt, s, pos, 4] = sc[13]
+            else:
+                for f in range(12):
+                    oring[tgt, s, pos, 4 + f] = 0.0
+                cring[tgt, s, pos, 3] = 0.0
+                cring[tgt, s, pos, 4] = 0.0
+            dring[tgt, s, pos] = F_PRESENT | (F_D1 if d1 else 0) | (F_D2 if d2 else 0)
+        # ---- the window from the cache: outputs (step-major: contiguous writes), series --------
+        for a in range(n_cols):
+            ms[a] = 0
+        for t in range(n_t):
+            age = n_t - 1 - t
+            r = (pos - age) % n_t
+            row_ok = age <= frame_no and obj_pres[tgt, r]
+            for a in range(n_cols):
+                s = node_slots[k, a]
+                fl = dring[tgt, s, r] if (row_ok and obj_pres[s, r]) else 0
+                if fl & F_PRESENT:
+                    for f in range(3):
+                        cent_out[k, t, a, f] = cring[tgt, s, r, f]
+                    for f in range(4):
+                        polar_out[k, t, a, f] = oring[tgt, s, r, f]
+                    if t >= 1 and (fl & F_D1):
+                        for f in range(3):
+                            bie[k, t, a, f] = oring[tgt, s, r, 4 + f]
+                            bie_n[k, t, a, f] = oring[tgt, s, r, 10 + f]
+                    else:
+                        for f in range(3):
+                            bie[k, t, a, f] = 0.0
+                            bie_n[k, t, a, f] = 0.0
+                    if t >= 2 and (fl & F_D2):
+                        for f in range(3):
+                            bfe[k, t, a, f] = oring[tgt, s, r, 7 + f]
+                            bfe_n[k, t, a, f] = oring[tgt, s, r, 13 + f]
+                        z = cring[tgt, s, r, 3]
+                        zstep[k, t, a] = z
+                        mm = ms[a]
+                        zs[a, mm] = z
+                        azs[a, mm] = cring[tgt, s, r, 4]
+                        gs[a, mm] = gam[age]
+                        ms[a] = mm + 1
+                    else:
+                        for f in range(3):
+                            bfe[k, t, a, f] = 0.0
+                            bfe_n[k, t, a, f] = 0.0
+                        zstep[k, t, a] = 0.0
+                else:
+                    for f in range(3):
+                        cent_out[k, t, a, f] = 0.0
+                        bie[k, t, a, f] = 0.0
+                        bie_n[k, t, a, f] = 0.0
+                        bfe[k, t, a, f] = 0.0
+                        bfe_n[k, t, a, f] = 0.0
+                    for f in range(4):
+                        polar_out[k, t, a, f] = 0.0
+                    zstep[k, t, a] = 0.0
+            # columns used by this output row in an earlier frame and not now: zero them
+            for a in range(n_cols, ncols[k]):
+                for f in range(3):
+                    cent_out[k, t, a, f] = 0.0
+                    bie[k, t, a, f] = 0.0
+                    bie_n[k, t, a, f] = 0.0
+                    bfe[k, t, a, f] = 0.0
+                    bfe_n[k, t, a, f] = 0.0
+                for f in range(4):
+                    polar_out[k, t, a, f] = 0.0
+                zstep[k, t, a] = 0.0
+        # ---- q-ROFWEBM per node (its weights depend on each step's age: every frame) ----------
+        for a in range(n_cols):
+            m = ms[a]
+            mu, _nu = webm_core(zs[a], azs[a], gs[a], m, p, xb, xf, yb, yf, False)
+            score[k, a] = mu
+            valid[k, a] = m >= 1
+            _set_h(hinc, k, a, mu, p)
+        for a in range(n_cols, ncols[k]):
+            score[k, a] = 0.0
+            valid[k, a] = False
+            for f in range(3):
+                hinc[k, a, f] = 0.0
+        ncols[k] = n_cols
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _set_h(hinc, k, a, mu, p):
+    """hinc[k, a] = the incidence row of score mu (as kernels_fuzzy.hyperedge, for (M, N, 3))."""
+    hinc[k, a, 0] = 0.0
+    hinc[k, a, 1] = 0.0
+    hinc[k, a, 2] = 0.0
+    if mu < p[P_S_LOW]:
+        hinc[k, a, 0] = 1.0
+    elif mu < p[P_S_HIGH]:
+        hinc[k, a, 1] = 1.0
+    else:
+        hinc[k, a, 2] = 1.0
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def stream_frame_serial(pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring, p,
+                        k_max, reg_lat, reg_along, n_chunks, ncols, node_slots, n_shed, polar_out,
+                        cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
+    """:func:`stream_frame` in the calling thread (no parallel region; n_chunks ignored)."""
+    _stream_begin(pos, slots, states, obj_state, obj_pres)
+    _stream_targets(0, slots.shape[0], pos, frame_no, slots, states, obj_state, obj_pres, cring,
+                    oring, dring, p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed,
+                    polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail)
+
+
+@njit(cache=True, parallel=True, fastmath=FASTMATH)
+def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring, p, k_max,
+                 reg_lat, reg_along, n_chunks, ncols, node_slots, n_shed, polar_out, cent_out, bie,
+                 bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
+    """One frame for all targets, parallel over ``n_chunks`` chunks of targets.
+
+    pos: ring index of this frame (frame_no % T); slots (M,) int64 object slots of this frame;
+    states (M, 6) float64 road frame. Ring state (updated in place): obj_state (C, T, 6) float64,
+    obj_pres (C, T) bool; the per-(target, object, step) cache cring / oring / dring (layout at
+    the top of this section). k_max neighbours inside the box |dx| <= reg_lat, |dy| <= reg_along
+    (m). ncols (C,) int64: node columns written per output row (columns past this frame's count
+    are zeroed). Outputs per target (leading axis M): node_slots (M, N) int64 (-1 absent),
+    n_shed (M,) int32, polar_out / cent_out / bie / ... as in featurize_batch, eig_fail (M,) int32.
+    Only the newest step's graph and criteria are computed; the older T-1 steps are read from the
+    cache and only the q-ROFWEBM (whose weights depend on each step's age) runs over the window.
+    """
+    _stream_begin(pos, slots, states, obj_state, obj_pres)
+    m_obj = slots.shape[0]
     per = (m_obj + n_chunks - 1) // n_chunks
     for ch in prange(n_chunks):
         lo = ch * per
         hi = min(m_obj, lo + per)
-        if lo >= hi:
-            continue
-        idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, cent, pres, work = _scratch(n_t, n_nodes)
-        nb_d = np.zeros(k_max, np.float64)
-        nb_slot = np.zeros(k_max, np.int64)
-        nb_k = np.zeros(k_max, np.int64)
-        present = np.zeros(n_nodes, np.bool_)
-        for k in range(lo, hi):
-            tgt = slots[k]
-            n_nb, shed = _select_neighbors(k, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d,
-                                           nb_slot, nb_k)
-            n_shed[k] = shed
-            for a in range(n_nodes):
-                node_slots[k, a] = -1
-            node_slots[k, 0] = tgt
-            for a in range(n_nb):
-                node_slots[k, a + 1] = nb_slot[a]
-            # newest step: graph on the current node set
-            for a in range(n_nodes):
-                s = node_slots[k, a]
-                present[a] = s >= 0
-                for f in range(6):
-                    state[a, f] = obj_state[s, pos, f] if s >= 0 else 0.0
-                warm[a] = jring[tgt, prev, s, 2] if (s >= 0 and jpres[tgt, prev, s]) else 0.0
-            _it, conv = graph_step(state, present, p, warm, polar, cent_t, idx, ab, mc, vec, comp, stack)
-            eig_fail[k] = 0 if conv else 1
-            for c in range(cap):
-                jpres[tgt, pos, c] = False
-            for a in range(n_nodes):
-                s = node_slots[k, a]
-                if s >= 0:
-                    jpres[tgt, pos, s] = True
-                    for f in range(3):
-                        jring[tgt, pos, s, f] = cent_t[a, f]
-            # the window: centralities from the ring, polar features recomputed from states
-            for t in range(n_t):
-                r = (pos - (n_t - 1 - t)) % n_t
-                back_ok = (n_t - 1 - t) <= frame_no
-                for a in range(n_nodes):
-                    s = node_slots[k, a]
-                    ok = s >= 0 and back_ok and obj_pres[s, r] and jpres[tgt, r, s]
-                    pres[t, a] = ok
-                    present[a] = s >= 0 and back_ok and obj_pres[s, r]
-                    for f in range(3):
-                        cent[t, a, f] = jring[tgt, r, s, f] if ok else 0.0
-                        cent_out[k, t, a, f] = cent[t, a, f]
-                    for f in range(6):
-                        state[a, f] = obj_state[s, r, f] if present[a] else 0.0
-                polar_step(state, present, p, polar)
-                for a in range(n_nodes):
-                    for f in range(4):
-                        polar_out[k, t, a, f] = polar[a, f] if pres[t, a] else 0.0
-            window_scores(cent, pres, p, bie[k], bfe[k], bie_n[k], bfe_n[k], zstep[k], score[k],
-                          valid[k], hinc[k], work)
+        if lo < hi:
+            _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, cring, oring,
+                            dring, p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed,
+                            polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc,
+                            eig_fail)

@@ -3,10 +3,11 @@
 Per frame, every object is a target. Its node set is itself + the nearest K objects (Euclidean)
 inside the box |dx| <= ``stream_region_lateral``, |dy| <= ``stream_region_along`` at this frame
 (the windows' region when lanes are unknown; ties by slot; the rest are counted in ``n_shed``).
-Only the newest step's graph (polar, DGG, the three centralities) is solved; the centralities
-of the earlier T-1 steps come from a per-(target, object) ring buffer filled by earlier frames,
-and BIE/BFE, the fuzzy inference and the score are recomputed from that ring
-(they span the window by definition).
+Only the newest step is computed: its graph (polar, DGG, the three centralities) and, for each
+node, its BIE/BFE, fuzzy inference and step score z. A step's values never change afterwards, so
+they go into a per-(target, object, step) ring cache and the earlier T-1 steps are read from it.
+Only the q-ROFWEBM runs over the whole window every frame (its weights depend on each step's age,
+which changes every frame).
 
 Equivalence with the offline windows: a step's centralities depend on the node set chosen at
 that step. Offline windows choose the node set once, at t0. The two paths therefore agree
@@ -24,6 +25,7 @@ rest runs in one njit call with preallocated state and outputs.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -31,7 +33,7 @@ import numpy as np
 
 from featurizer.api import Features, alloc_features
 from featurizer.config import Calibration, FeaturizerConfig, pack_params
-from featurizer.kernels_window import stream_frame
+from featurizer.kernels_window import stream_frame, stream_frame_serial
 from hit.errors import BudgetExceeded, DataFormatError
 
 
@@ -51,28 +53,34 @@ class StreamingFeaturizer:
 
     def __init__(self, cfg: FeaturizerConfig | None = None, calib: Calibration | None = None,
                  n_threads: int = 1):
-        """n_threads: numba threads per frame. Default 1: a frame is ~1 ms of work and on the
-        shared 2-core target the parallel region's wake-up/contention cost more than it saved
-        (measured: 24 objects 0.8 ms median with 1 thread, 8 ms with 2 under load)."""
+        """n_threads: numba threads per frame. 1 (default) runs the frame in the calling thread
+        without a parallel region; >= 2 splits the targets over that many threads. On the
+        shared 2-core target 1 thread was faster or equal (docs/featurizer.md, Speed).
+
+        Memory: the per-(target, object, step) cache is C² T (5 float64 + 16 float32 + 1 byte)
+        = 42 MB at stream_capacity C = 160, T = 16 (allocated zeroed, pages touched on use)."""
         self.cfg = cfg or FeaturizerConfig()
         self.calib = calib or Calibration.default()
         self._p = pack_params(self.cfg, self.calib)
         c, t, n = self.cfg.stream_capacity, self.cfg.hist_steps, self.cfg.n_nodes
         self._obj_state = np.zeros((c, t, 6), np.float64)
         self._obj_pres = np.zeros((c, t), np.bool_)
-        self._jring = np.zeros((c, t, c, 3), np.float64)
-        self._jpres = np.zeros((c, t, c), np.bool_)
+        self._cring = np.zeros((c, c, t, 5), np.float64)
+        self._oring = np.zeros((c, c, t, 16), np.float32)
+        self._dring = np.zeros((c, c, t), np.uint8)
+        self._ncols = np.zeros(c, np.int64)
         self._out = alloc_features(c, t, n)
         self._out.node_slots = np.full((c, n), -1, np.int64)
         self._out.n_shed = np.zeros(c, np.int32)
         self._slot_of: dict[int, int] = {}
-        self._id_of_slot = np.full(c, -1, np.int64)
+        self._id_of_slot = np.full(c + 1, -1, np.int64)    # [c] stays -1: node_slots -1 maps to it
         self._last_seen = np.full(c, -(10 ** 9), np.int64)
         self._free = list(range(c - 1, -1, -1))
         self._slots_buf = np.zeros(c, np.int64)
         self.frame_no = 0
         self._threads = max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS))
         self._n_chunks = self._threads
+        self._kernel = stream_frame_serial if self._threads == 1 else stream_frame
 
     # ---- slots ---------------------------------------------------------------------------------
     def _recycle(self):
@@ -95,8 +103,8 @@ class StreamingFeaturizer:
         self._slot_of[track_id] = s
         self._id_of_slot[s] = track_id
         self._obj_pres[s, :] = False
-        self._jpres[s, :, :] = False
-        self._jpres[:, :, s] = False
+        self._dring[s] = 0          # not needed for correctness (rows are validated by obj_pres)
+        self._dring[:, s] = 0
         return s
 
     # ---- one frame -----------------------------------------------------------------------------
@@ -113,38 +121,42 @@ class StreamingFeaturizer:
         if m > self.cfg.stream_capacity:
             raise BudgetExceeded(f"frame {self.frame_no}: {m} objects > "
                                  f"stream_capacity={self.cfg.stream_capacity}")
-        if not np.isfinite(states).all():
+        # a sum is finite iff every value is (an overflowing sum falls through to the full check)
+        if not math.isfinite(float(states.sum())) and not np.isfinite(states).all():
             raise DataFormatError("frame", f"frame {self.frame_no}: non-finite state values")
-        if len(np.unique(ids)) != m:
+        id_list = ids.tolist()
+        if len(set(id_list)) != m:
             raise DataFormatError("frame", f"frame {self.frame_no}: duplicate track ids")
         if self.frame_no % self.cfg.hist_steps == 0:
             self._recycle()
         slots = self._slots_buf[:m]
-        for k, i in enumerate(ids.tolist()):
-            s = self._slot_of.get(i)
-            if s is None:
-                s = self._alloc(i)
-            slots[k] = s
-            self._last_seen[s] = self.frame_no
+        get = self._slot_of.get
+        sl = [get(i) for i in id_list]
+        if None in sl:
+            sl = [s if s is not None else self._alloc(i) for s, i in zip(sl, id_list)]
+        slots[:] = sl
+        self._last_seen[slots] = self.frame_no
         states = np.ascontiguousarray(states)
         o = self._out
         pos = self.frame_no % self.cfg.hist_steps
-        prev_threads = numba.get_num_threads()
-        numba.set_num_threads(self._threads)
-        try:
-            stream_frame(pos, self.frame_no, slots, states, self._obj_state, self._obj_pres,
-                         self._jring, self._jpres, self._p, self.cfg.max_neighbors,
-                         self.cfg.stream_region_lateral, self.cfg.stream_region_along,
-                         self._n_chunks, o.node_slots, o.n_shed, o.polar,
-                         o.cent, o.bie, o.bfe, o.bie_n, o.bfe_n, o.step_score, o.score,
-                         o.score_valid, o.H, o.eig_fail)
-        finally:
-            numba.set_num_threads(prev_threads)
+        args = (pos, self.frame_no, slots, states, self._obj_state, self._obj_pres, self._cring,
+                self._oring, self._dring, self._p, self.cfg.max_neighbors,
+                self.cfg.stream_region_lateral, self.cfg.stream_region_along, self._n_chunks,
+                self._ncols, o.node_slots, o.n_shed, o.polar, o.cent, o.bie, o.bfe, o.bie_n,
+                o.bfe_n, o.step_score, o.score, o.score_valid, o.H, o.eig_fail)
+        if self._threads == 1:
+            self._kernel(*args)
+        else:
+            prev_threads = numba.get_num_threads()
+            numba.set_num_threads(self._threads)
+            try:
+                self._kernel(*args)
+            finally:
+                numba.set_num_threads(prev_threads)
         self.frame_no += 1
         view = Features(polar=o.polar[:m], cent=o.cent[:m], bie=o.bie[:m], bfe=o.bfe[:m],
                         bie_n=o.bie_n[:m], bfe_n=o.bfe_n[:m], step_score=o.step_score[:m],
                         score=o.score[:m], score_valid=o.score_valid[:m], H=o.H[:m],
                         eig_fail=o.eig_fail[:m], n_shed=o.n_shed[:m], node_slots=o.node_slots[:m])
-        ns = o.node_slots[:m]
-        node_ids = np.where(ns >= 0, self._id_of_slot[np.maximum(ns, 0)], -1)
+        node_ids = self._id_of_slot[o.node_slots[:m]]     # slot -1 -> the trailing -1 entry
         return StreamFrame(ids=ids.astype(np.int64), node_ids=node_ids, features=view)

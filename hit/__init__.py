@@ -2,6 +2,7 @@
 
 Import discipline: ``hit.errors``, ``hit.schema`` and everything under ``hit.data``
 use numpy only, so the runtime (``edge``, ``transports``) may import them without
-pulling in torch. Only ``hit.model`` and ``hit.train`` (and modules named in their
-docstrings) import torch.
+pulling in torch; so do ``hit.metrics`` and ``hit.baselines_kinematic`` (CV / CA).
+The torch modules are ``hit.model``, ``hit.losses``, ``hit.baselines`` (V-LSTM),
+``hit.train`` and ``hit.eval``; ``tests/test_import_discipline.py`` keeps the line.
 """

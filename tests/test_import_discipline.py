@@ -4,7 +4,8 @@ import sys
 
 import pytest
 
-TORCH_FREE = ["edge", "transports", "featurizer", "hit.schema", "hit.errors", "hit.data", "hit.cli"]
+TORCH_FREE = ["edge", "transports", "featurizer", "hit.schema", "hit.errors", "hit.data", "hit.sim", "hit.cli",
+              "hit.metrics", "hit.baselines_kinematic"]
 
 
 @pytest.mark.parametrize("module", TORCH_FREE)
