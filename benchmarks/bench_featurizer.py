@@ -4,7 +4,8 @@
         --benchmark-enable --benchmark-columns=median,iqr,ops -s
 
 Prints: streaming frame latency for 24 / 64 / 128 objects (bar: 64 objects <= 0.5 ms median),
-offline windows/s (bar: >= 20,000), the networkx-per-window baseline and the ratio, and the
+offline windows/s (bar: >= 20,000), the networkx-per-window baseline and the ratio, 1 vs 2 numba
+threads for both paths (ratios measured in the same run), the load average while it ran, and the
 warm-cache import + first call time (bar: <= 1 s). Figures depend on the machine's load.
 """
 from __future__ import annotations
@@ -28,15 +29,24 @@ N_NX = 12
 
 @pytest.fixture(scope="module", autouse=True)
 def _report():
+    load0 = os.getloadavg()
     yield
-    lines = ["", "== featurizer benchmark summary (shared 2-core machine: figures are noisy) =="]
+    load1 = os.getloadavg()
+    lines = ["", "== featurizer benchmark summary (shared 2-core machine: figures are noisy) ==",
+             f"load average (1 min) at start {load0[0]:.2f}, at end {load1[0]:.2f} on {os.cpu_count()} cores"]
     for n in (24, 64, 128):
         if f"stream_{n}" in RESULTS:
-            lines.append(f"streaming frame, {n:3d} objects: median {RESULTS[f'stream_{n}'] * 1e3:8.3f} ms"
+            lines.append(f"streaming frame, {n:3d} objects, 1 thread: median {RESULTS[f'stream_{n}'] * 1e3:8.3f} ms"
                          + ("   (bar: <= 0.5 ms)" if n == 64 else ""))
+    if "stream_64_2thr" in RESULTS and "stream_64" in RESULTS:
+        lines.append(f"streaming frame,  64 objects, 2 threads: median {RESULTS['stream_64_2thr'] * 1e3:8.3f} ms"
+                     f"   (2 threads / 1 thread = {RESULTS['stream_64_2thr'] / RESULTS['stream_64']:.2f})")
     if "offline" in RESULTS:
         lines.append(f"offline, dense windows (~20 of 25 nodes present): {RESULTS['offline']:10.0f} windows/s"
-                     "   (bar: >= 20,000)")
+                     "   (bar: >= 20,000; all numba threads)")
+    if "offline_1thr" in RESULTS and "offline" in RESULTS:
+        lines.append(f"offline, dense windows, 1 thread:               {RESULTS['offline_1thr']:10.0f} windows/s"
+                     f"   (all threads / 1 thread = {RESULTS['offline'] / RESULTS['offline_1thr']:.2f}x)")
     if "offline_protocol" in RESULTS:
         lines.append(f"offline, protocol-region windows ({RESULTS['protocol_nodes']:.1f} nodes present at t0): "
                      f"{RESULTS['offline_protocol']:10.0f} windows/s   (bar: >= 20,000)")
@@ -67,11 +77,35 @@ def test_stream_frame(benchmark, n_obj):
     RESULTS[f"stream_{n_obj}"] = benchmark.stats.stats.median
 
 
+def test_stream_frame_2_threads(benchmark):
+    """64 objects with the targets split over 2 numba threads (StreamingFeaturizer(n_threads=2))."""
+    n_warm, n_rounds = 20, 40
+    sc = make_scene(SceneConfig(n_vehicles=64, n_frames=n_warm + n_rounds + 1, spacing=14.0, seed=1))
+    s = StreamingFeaturizer(FeaturizerConfig(), n_threads=2)
+    for f in range(n_warm):
+        s.step(sc.ids, sc.states[f])
+    frame = iter(range(n_warm, n_warm + n_rounds + 1))
+
+    def one():
+        f = next(frame)
+        s.step(sc.ids, sc.states[f])
+
+    benchmark.pedantic(one, rounds=n_rounds, iterations=1, warmup_rounds=0)
+    RESULTS["stream_64_2thr"] = benchmark.stats.stats.median
+
+
 def test_offline_windows(benchmark):
     hist, mask = random_windows(N_OFFLINE, seed=0)
     featurize_windows(hist[:8], mask[:8])          # JIT / cache load outside the timing
     benchmark.pedantic(featurize_windows, args=(hist, mask), rounds=5, iterations=1)
     RESULTS["offline"] = N_OFFLINE / benchmark.stats.stats.median
+
+
+def test_offline_windows_1_thread(benchmark):
+    hist, mask = random_windows(N_OFFLINE, seed=0)
+    featurize_windows(hist[:8], mask[:8], n_threads=1)
+    benchmark.pedantic(featurize_windows, args=(hist, mask), kwargs={"n_threads": 1}, rounds=5, iterations=1)
+    RESULTS["offline_1thr"] = N_OFFLINE / benchmark.stats.stats.median
 
 
 def test_offline_windows_protocol(benchmark):

@@ -17,7 +17,12 @@ Parts:
   against each parameter and against the label);
 * ``variants`` -- principled changes, each a function ``variant_*(scene) -> (score, valid)``
   with score (W, N) float per window and node; measured on the train scenes;
-* ``heldout`` -- the default chain and the chosen variant on the held-out scenes.
+* ``scene-graph`` -- centralities on the target-independent graph of all vehicles of a frame,
+  through the same criteria and fuzzy chain, aggregated over each vehicle's whole trajectory;
+* ``sim`` -- generator variants (stronger lane-change heterogeneity, Krauss car following),
+  monkeypatched in :func:`generate_sim_variant`, us101 seeds 11 and 12;
+* ``heldout`` -- the default chain and the chosen variant on the held-out scenes (and the
+  lc-heterogeneity+krauss generator on the held-out seed).
 
 Nothing here changes ``featurizer/*`` or ``hit/sim/*``: config variants go through
 ``FeaturizerConfig`` / ``Calibration``; criterion variants feed other per-node time series
@@ -136,7 +141,7 @@ def evaluate(per_scene_values, scenes, valid=None, both=True):
     return out
 
 
-@njit(cache=True)
+@njit(cache=False)   # not cached: numba does not invalidate a cache when a callee in another module changes
 def _fuzzy_batch(series, pres, p, score, valid, zstep):
     """window_scores over windows: series (W, T, N, 3) float64 'centralities', pres (W, T, N)."""
     n_w, n_t, n_nodes, _ = series.shape
@@ -181,7 +186,7 @@ def track_kinematics(tracks) -> dict[str, dict[int, float]]:
     [m/s²], mean |jerk| [m/s³], mean |lateral speed| [m/s], lane changes per minute, median
     time headway to the leader in the same lane [s] (gap / own speed, gaps < 100 m)."""
     tr = tracks.sorted()
-    tid, t = tr.track_id, tr.t
+    t = tr.t
     v = np.hypot(tr.vx, tr.vy)
     a = np.hypot(tr.ax, tr.ay)
     # relative speed and headway, frame by frame
@@ -275,7 +280,7 @@ def part_chain(scenes, cfg=None, calib=None, out=sys.stdout):
         del f
     kin = [track_kinematics(sc.tracks) for sc in scenes]
     print("\n## The chain, step by step (train scenes pooled; per vehicle)", file=out)
-    print(f"| quantity | AUC target | ρ target | AUC all appearances | ρ all |\n|---|---|---|---|---|", file=out)
+    print("| quantity | AUC target | ρ target | AUC all appearances | ρ all |\n|---|---|---|---|---|", file=out)
     drivers = [sc.drivers for sc in scenes]
     for name in kin[0]:
         r = separation([_clean(k[name]) for k in kin], drivers)
@@ -653,7 +658,6 @@ def run_variants(variants, scenes, out=sys.stdout, title="Variants"):
     print("| variant | AUC target | ρ target | AUC all appearances | ρ all |\n|---|---|---|---|---|", file=out)
     res = {}
     for name, fn in variants:
-        t0 = time.perf_counter()
         vals, valids = [], []
         for sc in scenes:
             s, v = fn(sc)
@@ -663,7 +667,6 @@ def run_variants(variants, scenes, out=sys.stdout, title="Variants"):
         res[name] = (a0, r0, a1, r1)
         print(f"| {name} | {a0:.3f} | {r0:.3f} | {a1:.3f} | {r1:.3f} |", file=out, flush=True)
         del vals, valids
-        _ = t0
     return res
 
 
@@ -714,13 +717,19 @@ def part_heldout(out=sys.stdout):
     print("| quantity | AUC | ρ | vehicles (aggr/calm) |\n|---|---|---|---|", file=out)
     for name, (auc, rho, nv, na, nc) in rows:
         print(f"| {name} | {auc:.3f} | {rho:.3f} | {nv} ({na}/{nc}) |", file=out)
+    d = generate_sim_variant("lc-heterogeneity+krauss", "us101", HELDOUT_SCENES[0][1])
+    n, rows = check([d])
+    print(f"\n### Held out, generator variant lc-heterogeneity+krauss ({d.name}; {n} windows)", file=out)
+    print("| quantity | AUC | ρ | vehicles (aggr/calm) |\n|---|---|---|---|", file=out)
+    for name, (auc, rho, nv, na, nc) in rows:
+        print(f"| {name} | {auc:.3f} | {rho:.3f} | {nv} ({na}/{nc}) |", file=out)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calibration.behavior_study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", choices=("chain", "visibility", "variants", "scene-graph", "sim", "heldout", "all"),
-                    default="all")
+                    default="all", help="which measurement to run (default %(default)s, ~6-8 min)")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     if a.part not in ("heldout", "sim"):

@@ -58,7 +58,7 @@ class StreamingFeaturizer:
         shared 2-core target 1 thread was faster or equal (docs/featurizer.md, Speed).
 
         Memory: the per-(target, object, step) cache is C² T (5 float64 + 16 float32 + 1 byte)
-        = 42 MB at stream_capacity C = 160, T = 16 (allocated zeroed, pages touched on use)."""
+        = 43 MB at stream_capacity C = 160, T = 16 (allocated zeroed, pages touched on use)."""
         self.cfg = cfg or FeaturizerConfig()
         self.calib = calib or Calibration.default()
         self._p = pack_params(self.cfg, self.calib)

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("hit.train", "train HiT (S), its -BA ablation or V-LSTM on windows files"),
     "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE/minADE, NLL, maneuver accuracy of checkpoints and CV/CA"),
     "calibrate": ("calibration.featurizer_calib", "fit featurizer constants: `hit-edge calibrate featurizer --data W.npz --out calib-vN.json`"),
+    "behavior": ("calibration.behavior_check", "does the aggressiveness score mean anything? AUC / Spearman vs SUMO driver labels"),
 }
 
 
