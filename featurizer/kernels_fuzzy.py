@@ -257,8 +257,9 @@ def webm_core(z, az, gam, m, p, xb, xf, yb, yf, need_nu):
     z (>= m,) float64 in [0, 1]; az (>= m,) float64 = atanh(min(z_i^q, 1)); gam (>= m,) float64
     unnormalised time-decay weights exp(-β (t - t_i)). Scratch xb, xf, yb, yf (>= m,).
     Returns (μ, ν); with need_nu False (the hot paths only use μ) the default-exponent branch
-    skips ν and returns -1.0 in its place. Same operator as the printed equations (tested against them); the double
-    product over the m(m-1) pairs is done without divisions and with one log per ~100 factors.
+    skips ν and returns -1.0 in its place. Same operator as the printed equations (tested
+    against them); the double product over the m(m-1) pairs is done without divisions per pair
+    and with one log per ~100 factors.
     """
     q = p[P_Q]
     o = p[P_O]

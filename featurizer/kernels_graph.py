@@ -241,7 +241,7 @@ def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, ac, tol, max_
     (of the graph restricted to weights >= wmin).
 
     x[:n]: positive start (warm) in, result out: per component the Perron vector scaled to norm
-    sqrt(|c| / n); isolated nodes 0. Scratch: members (N,) int64, xl, yl, zl (N,), fac, ac (N, N)
+    sqrt(|c| / n); isolated nodes 0; a 2-node component gets its exact vector (no iteration). Scratch: members (N,) int64, xl, yl, zl (N,), fac, ac (N, N)
     (ac receives each component's compact thresholded block). Returns (total iterations, all
     converged)."""
     total = 0
@@ -254,6 +254,13 @@ def eigen_centrality(ab, n, comp, nc, x, members, xl, yl, zl, fac, ac, tol, max_
                 sz += 1
         if sz < 2:
             x[members[0]] = 0.0
+            continue
+        if sz == 2:
+            # [[0, w], [w, 0]], w >= wmin > 0: the Perron vector is exactly (1, 1)/√2 (what the
+            # iteration converges to within eig_tol); scaled to norm sqrt(2 / n)
+            v = math.sqrt(1.0 / n)
+            x[members[0]] = v
+            x[members[1]] = v
             continue
         for k in range(sz):
             xl[k] = x[members[k]]

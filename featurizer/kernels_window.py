@@ -1,6 +1,6 @@
 """njit drivers: the same step kernels run offline (all windows, prange over windows) and in
-streaming (one frame for all targets, only the newest step's graph solved, earlier centralities
-from ring buffers).
+streaming (one frame for all targets: only the newest step's graph and criteria computed, the
+earlier steps read from a per-(target, object, step) cache; only the q-ROFWEBM spans the window).
 
 Scratch is allocated once per parallel chunk, never per window or per target; outputs are
 preallocated by the caller (``featurizer.api`` / ``featurizer.streaming``).
@@ -11,8 +11,13 @@ import numpy as np
 from numba import njit, prange
 
 from featurizer.config import FASTMATH, P_S_HIGH, P_S_LOW
-from featurizer.kernels_fuzzy import gamma_by_age, step_criteria, webm_core, window_scores
-from featurizer.kernels_graph import graph_step, polar_step
+from featurizer.kernels_fuzzy import (
+    gamma_by_age,
+    step_criteria,
+    webm_core,
+    window_scores,
+)
+from featurizer.kernels_graph import graph_step
 
 
 @njit(cache=True, fastmath=FASTMATH)

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE/minADE, NLL, maneuver accuracy of checkpoints and CV/CA"),
     "calibrate": ("calibration.featurizer_calib", "fit featurizer constants: `hit-edge calibrate featurizer --data W.npz --out calib-vN.json`"),
     "behavior": ("calibration.behavior_check", "does the aggressiveness score mean anything? AUC / Spearman vs SUMO driver labels"),
+    "run": ("edge.cli", "the streaming runtime: `hit-edge run --source zenoh|can|replay:PATH --sink zenoh|stdout|file:PATH`"),
 }
 
 

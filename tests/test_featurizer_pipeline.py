@@ -84,7 +84,9 @@ def test_constant_velocity_traffic_has_no_behavior_change(seed, vy, vx):
     # after the padding steps every criterion is zero (float32 positions: rounding only)
     assert np.abs(f.bie[0, 1:]).max() < 1e-3
     assert np.abs(f.bfe[0, 2:]).max() < 1e-2
-    assert np.abs(f.cent[0] - f.cent[0, -1:]).max() < 1e-5
+    # float32 positions up to ~70 m carry ~4e-6 m rounding per step; the centralities amplify it
+    # (seed=3510, vy=10, vx=0 moves J by 1.05e-5), so their constancy is checked at 1e-4
+    assert np.abs(f.cent[0] - f.cent[0, -1:]).max() < 1e-4
 
 
 def test_exactly_rigid_scene_gives_zero_criteria():

@@ -1,0 +1,236 @@
+"""Per-track ring buffers resampled onto the model's 5 Hz grid, from any input rate.
+
+The grid: instants ``k * dt`` on the source clock (tick k, an integer; dt = 0.2 s), so every
+track of a source shares the same instants and the featurizer sees one frame per tick.
+
+Method (linear interpolation between consecutive samples of one track, causal):
+
+- A frame at time ``t`` *finalises* every tick k with ``last_t_frame < k*dt <= t`` (at most
+  ``hist_steps + 1`` of them after a long silence; older ones are skipped and counted --
+  nothing could continue across them anyway). A tick, once finalised, never changes.
+- A track seen at ``t`` whose previous sample was at ``t_prev`` (a *continuation*: ``0 <
+  t - t_prev <= max_gap_s`` and the jump ``|p - p_prev| / (t - t_prev) <= max_speed``) gets,
+  at every finalised tick in ``(t_prev, t]``, the linear interpolation of all six state
+  columns ``x, y, vx, vy, ax, ay`` between the two samples: ``s = s_prev + w (s - s_prev)``,
+  ``w = (k*dt - t_prev) / (t - t_prev)``. This equals ``np.interp`` of each column over the
+  track's samples (tested at 10 Hz and 13 Hz input). Positions and velocities are
+  interpolated independently (no kinematic smoothing).
+- Ticks in ``(t_prev, t]`` that were already finalised by earlier frames in which the track
+  was missing stay *absent* for it (a dropout shows as absent steps; no extrapolation, no
+  back-filling).
+- Gaps: samples further apart than ``max_gap_s`` are not interpolated across: the track
+  *restarts* -- a new instance with an empty history, counted in ``restarts["gap"]``.
+- Id reuse: a source may give a freed id to a new object. A jump faster than ``max_speed``
+  is taken as that: a restart counted in ``restarts["jump"]``. A track unseen for more than
+  ``max_gap_s`` is forgotten (its slot freed), so a later object with the same id is new.
+- A new instance's first sample lands on the grid only if it is within ``time_eps_s`` of a
+  tick; otherwise its history starts at the first tick after it.
+
+Each track *instance* gets a ``key`` (int64, increasing, never reused within one
+``TrackBuffers``): the featurizer and the loop use keys, not source ids, so a restarted
+or reused id never inherits an old history.
+
+Storage: fixed pools of ``capacity`` slots: ``ring (C, T, 6) float64`` indexed by ``tick % T``
+with ``ring_tick (C, T) int64`` saying which tick a cell holds (a cell is present at tick k
+iff ``ring_tick == k``), and each slot's last raw sample (``last_t``, ``last_state``).
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from hit.errors import BudgetExceeded, DataFormatError
+
+from .config import GridConfig
+
+_NO_TICK = np.iinfo(np.int64).min
+
+
+@dataclass
+class IngestResult:
+    """What one frame did to the buffers.
+
+    ticks: (K,) int64 ticks finalised by this frame, ascending (may be empty);
+    slots: (M,) int64 slot of each input object (-1 where rejected); keys: (M,) int64 track
+    instance key (-1 where rejected); skipped_ticks: ticks of a long silence not stepped.
+    """
+
+    ticks: np.ndarray
+    slots: np.ndarray
+    keys: np.ndarray
+    skipped_ticks: int = 0
+
+
+class TrackBuffers:
+    """Ring buffers of ``capacity`` track instances on the ``cfg.dt`` grid (see module doc)."""
+
+    def __init__(self, cfg: GridConfig | None = None, capacity: int = 320):
+        self.cfg = cfg or GridConfig()
+        c, t = int(capacity), self.cfg.hist_steps
+        self.capacity = c
+        self.ring = np.zeros((c, t, 6), np.float64)
+        self.ring_tick = np.full((c, t), _NO_TICK, np.int64)
+        self.last_t = np.full(c, -np.inf, np.float64)
+        self.last_state = np.zeros((c, 6), np.float64)
+        self.key = np.full(c, -1, np.int64)
+        self.track_id = np.full(c, -1, np.int64)
+        self._slot_of_id: dict[int, int] = {}
+        self._slot_of_key: dict[int, int] = {}
+        self._free = list(range(c - 1, -1, -1))
+        self._next_key = 0
+        self.last_frame_t: float | None = None
+        self.last_tick: int | None = None
+        self.restarts: Counter = Counter()
+
+    # ---- grid -------------------------------------------------------------------------------
+    def tick_of(self, t: float) -> int:
+        """The last tick at or before ``t`` seconds (within ``time_eps_s``)."""
+        return int(np.floor((t + self.cfg.time_eps_s) / self.cfg.dt))
+
+    def tick_time(self, k) -> np.ndarray | float:
+        """Time of tick(s) ``k``, seconds."""
+        return np.asarray(k, np.float64) * self.cfg.dt
+
+    # ---- slots ------------------------------------------------------------------------------
+    def _forget_stale(self, t: float, keep: set) -> None:
+        stale = [tid for tid, s in self._slot_of_id.items()
+                 if t - self.last_t[s] > self.cfg.max_gap_s and tid not in keep]
+        for tid in stale:
+            self._release(self._slot_of_id.pop(tid))
+
+    def _release(self, s: int) -> None:
+        self._slot_of_key.pop(int(self.key[s]), None)
+        self.key[s] = -1
+        self.track_id[s] = -1
+        self.ring_tick[s] = _NO_TICK
+        self.last_t[s] = -np.inf
+        self._free.append(s)
+
+    def _new_instance(self, tid: int) -> int:
+        if not self._free:
+            raise BudgetExceeded(f"track buffers: more than {self.capacity} track instances seen within "
+                                 f"max_gap_s={self.cfg.max_gap_s} s; raise the buffer capacity")
+        s = self._free.pop()
+        self._slot_of_id[tid] = s
+        self.key[s] = self._next_key
+        self._slot_of_key[self._next_key] = s
+        self._next_key += 1
+        self.track_id[s] = tid
+        self.ring_tick[s] = _NO_TICK
+        return s
+
+    def slot_of_key(self, key: int) -> int:
+        """Slot of a live track instance key (-1 if it is gone)."""
+        return self._slot_of_key.get(int(key), -1)
+
+    # ---- ingest -----------------------------------------------------------------------------
+    def ingest(self, t: float, ids: np.ndarray, states: np.ndarray) -> IngestResult:
+        """Add one frame: ``t`` seconds, ``ids (M,) int64`` distinct source track ids,
+        ``states (M, 6) float64`` finite x, y [m], vx, vy [m/s], ax, ay [m/s²].
+
+        Raises ``DataFormatError`` if ``t`` is not after the previous frame's time (the
+        caller counts that frame as invalid)."""
+        t = float(t)
+        ids = np.asarray(ids, np.int64)
+        states = np.asarray(states, np.float64)
+        m = ids.shape[0]
+        if states.shape != (m, 6):
+            raise DataFormatError("frame", f"states must be (M, 6) with M = {m}, got {states.shape}")
+        if self.last_frame_t is not None and not t > self.last_frame_t:
+            raise DataFormatError("frame", f"frame time {t!r} s is not after the previous frame's "
+                                           f"{self.last_frame_t!r} s")
+        k_new = self.tick_of(t)
+        k_first = k_new if self.last_tick is None else self.last_tick + 1
+        skipped = 0
+        if k_new - k_first + 1 > self.cfg.hist_steps + 1:
+            skipped = k_new - k_first + 1 - (self.cfg.hist_steps + 1)
+            k_first = k_new - self.cfg.hist_steps
+        ticks = np.arange(k_first, k_new + 1, dtype=np.int64)
+        id_list = ids.tolist()
+        self._forget_stale(t, set(id_list))
+
+        # continuation or new instance, per object
+        slots = np.empty(m, np.int64)
+        cont = np.zeros(m, bool)
+        get = self._slot_of_id.get
+        for i, tid in enumerate(id_list):
+            s = get(tid)
+            if s is not None:
+                dt_s = t - self.last_t[s]
+                jump = float(np.hypot(*(states[i, :2] - self.last_state[s, :2])))
+                reason = ("gap" if dt_s > self.cfg.max_gap_s
+                          else "jump" if jump > self.cfg.max_speed * dt_s else None)
+                if reason is None:
+                    cont[i] = True
+                else:
+                    self.restarts[reason] += 1
+                    self._slot_of_id.pop(tid)
+                    self._release(s)
+                    s = None
+            if s is None:
+                s = self._new_instance(tid)
+            slots[i] = s
+
+        # write the finalised ticks
+        if ticks.size and m:
+            tau = ticks.astype(np.float64) * self.cfg.dt          # (K,)
+            t_prev = self.last_t[slots]                            # (M,)
+            s_prev = self.last_state[slots]                        # (M, 6)
+            eps = self.cfg.time_eps_s
+            span = np.where(cont, t - t_prev, 1.0)
+            w = (tau[None, :] - t_prev[:, None]) / span[:, None]  # (M, K)
+            in_cont = cont[:, None] & (tau[None, :] > t_prev[:, None] + eps) & (tau[None, :] <= t + eps)
+            on_new = ~cont[:, None] & (np.abs(tau[None, :] - t) <= eps)
+            write = in_cont | on_new
+            w = np.where(on_new, 1.0, np.clip(w, 0.0, 1.0))
+            oi, ki = np.nonzero(write)
+            if oi.size:
+                vals = s_prev[oi] + w[oi, ki, None] * (states[oi] - s_prev[oi])
+                cells = ticks[ki] % self.cfg.hist_steps
+                self.ring[slots[oi], cells] = vals
+                self.ring_tick[slots[oi], cells] = ticks[ki]
+        self.last_t[slots] = t
+        self.last_state[slots] = states
+        self.last_frame_t = t
+        if ticks.size:
+            self.last_tick = int(ticks[-1])
+        return IngestResult(ticks=ticks, slots=slots, keys=self.key[slots].copy(), skipped_ticks=skipped)
+
+    # ---- queries ----------------------------------------------------------------------------
+    def tick_members(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Track instances present at tick ``k``: (keys (P,) int64, states (P, 6) float64),
+        ascending slot order."""
+        cell = k % self.cfg.hist_steps
+        slots = np.nonzero(self.ring_tick[:, cell] == k)[0]
+        return self.key[slots], self.ring[slots, cell]
+
+    def present(self, slots: np.ndarray, k: int) -> np.ndarray:
+        """(S, T) bool: slot present at ticks k-T+1 .. k (slot -1: never)."""
+        slots = np.asarray(slots, np.int64)
+        ticks = np.arange(k - self.cfg.hist_steps + 1, k + 1, dtype=np.int64)
+        cells = ticks % self.cfg.hist_steps
+        safe = np.maximum(slots, 0)
+        out = self.ring_tick[safe[:, None], cells[None, :]] == ticks[None, :]
+        out &= (slots >= 0)[:, None]
+        return out
+
+    def history(self, node_slots: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Windows ending at tick ``k`` for node slots ``(B, N) int64`` (-1 absent):
+        ``hist (B, T, N, 6) float64`` (source frame, untranslated; 0 where absent) and
+        ``hist_mask (B, T, N) bool``."""
+        node_slots = np.asarray(node_slots, np.int64)
+        b, n = node_slots.shape
+        T = self.cfg.hist_steps
+        ticks = np.arange(k - T + 1, k + 1, dtype=np.int64)
+        cells = ticks % T
+        safe = np.maximum(node_slots, 0)
+        mask = self.ring_tick[safe[:, None, :], cells[None, :, None]] == ticks[None, :, None]   # (B,T,N)
+        mask &= (node_slots >= 0)[:, None, :]
+        hist = self.ring[safe[:, None, :], cells[None, :, None]]                                 # (B,T,N,6)
+        hist = np.where(mask[..., None], hist, 0.0)
+        return hist, mask
+
+    def __len__(self) -> int:
+        return len(self._slot_of_id)

@@ -1,0 +1,150 @@
+"""`hit-edge run`: the streaming runtime -- track frames in, multimodal predictions out.
+
+    hit-edge run --source zenoh|can|replay:PATH --sink zenoh|stdout|file:PATH [--config FILE]
+
+Sources: ``zenoh`` subscribes to ``hit/tracks/**`` (as a client of the router at
+``--connect``, or a peer); ``can`` reads an ARS408 radar on a python-can bus
+(``--can-interface``, ``--can-channel``); ``replay:PATH`` plays a recording (NGSIM CSV,
+.npz tracks, SUMO FCD, ARS408 CAN log) as fast as possible, every frame answered, or at
+the recorded pace with ``--realtime`` (then, like live sources, only the newest waiting frame
+is answered). Sinks: ``zenoh`` publishes on ``hit/predictions/<source>`` and
+``hit/diagnostics/<node>``; ``stdout`` writes JSON lines; ``file:PATH`` writes wire messages
+(``.jsonl`` JSON lines, otherwise length-prefixed binary; see docs/wire-format.md).
+
+The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.export_fp32``),
+else the config's ``model`` part, else ``hit/weights/hit-s.onnx`` if present, else constant
+velocity for every object (said on stderr). A summary goes to stderr at the end.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from hit.errors import ConfigError
+
+from .config import EdgeConfig, ModelConfig, load_config
+
+DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit-s.onnx"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--source", required=True, metavar="zenoh|can|replay:PATH", help="where track frames come from")
+    p.add_argument("--sink", required=True, metavar="zenoh|stdout|file:PATH", help="where predictions go")
+    p.add_argument("--config", metavar="FILE", help="JSON edge config (parts budget/grid/model/cv/loop)")
+    p.add_argument("--model", metavar="FILE.onnx", help="ONNX model (overrides the config)")
+    p.add_argument("--cv", action="store_true", help="constant velocity for every object (no model)")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint tcp/127.0.0.1:PORT")
+    p.add_argument("--zenoh-mode", choices=("client", "peer"), default="client")
+    p.add_argument("--wire-format", choices=("binary", "json"), default="binary", help="zenoh payloads")
+    p.add_argument("--can-interface", default="virtual", help="python-can interface (virtual, slcan, ...)")
+    p.add_argument("--can-channel", default="hit-ars408", help="python-can channel")
+    p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
+    p.add_argument("--speed", type=float, default=1.0, help="replay pace factor with --realtime")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after answering this many frames")
+    p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+                   help="stop after S seconds without a frame (live sources)")
+    p.add_argument("--deadline-ms", type=float, default=None, help="per-frame deadline (overrides the config)")
+    p.add_argument("--no-diagnostics", action="store_true", help="do not publish per-frame diagnostics")
+
+
+def build_source(spec: str, args):
+    """A (not opened) transports Source for ``spec``; returns (source, is_fast_replay)."""
+    from transports.base import make_source
+
+    if spec.startswith("replay:"):
+        path = spec[len("replay:"):]
+        if not path:
+            raise ConfigError("--source replay:PATH needs a path")
+        return make_source("replay", path=path, realtime=args.realtime, speed=args.speed), not args.realtime
+    if spec == "zenoh":
+        from transports.zenoh_io import ZenohConfig
+
+        zc = ZenohConfig(mode=args.zenoh_mode, connect=(args.connect,), listen=(), wire_format=args.wire_format)
+        return make_source("zenoh", config=zc), False
+    if spec == "can":
+        return make_source("can", interface=args.can_interface, channel=args.can_channel), False
+    raise ConfigError(f"--source {spec!r}: choose zenoh, can or replay:PATH")
+
+
+def build_sink(spec: str, args, node: str):
+    from transports.base import make_sink
+
+    if spec.startswith("file:"):
+        path = spec[len("file:"):]
+        if not path:
+            raise ConfigError("--sink file:PATH needs a path")
+        return make_sink("file", path=path)
+    if spec == "stdout":
+        return make_sink("stdout")
+    if spec == "zenoh":
+        from transports.zenoh_io import ZenohConfig
+
+        zc = ZenohConfig(mode=args.zenoh_mode, connect=(args.connect,), listen=(), wire_format=args.wire_format,
+                         node=node)
+        return make_sink("zenoh", config=zc)
+    raise ConfigError(f"--sink {spec!r}: choose zenoh, stdout or file:PATH")
+
+
+def resolve_config(args) -> EdgeConfig:
+    cfg = load_config(args.config) if args.config else EdgeConfig()
+    if args.cv:
+        cfg = replace(cfg, model=ModelConfig(kind="cv"))
+    elif args.model:
+        cfg = replace(cfg, model=replace(cfg.model, kind="onnx", onnx_path=str(args.model)))
+    elif cfg.model.kind == "cv" and not args.config and DEFAULT_ONNX.is_file():
+        cfg = replace(cfg, model=replace(cfg.model, kind="onnx", onnx_path=str(DEFAULT_ONNX)))
+    loop = cfg.loop
+    if args.deadline_ms is not None:
+        loop = replace(loop, deadline_ms=args.deadline_ms)
+    if args.idle_timeout is not None:
+        loop = replace(loop, idle_timeout_s=args.idle_timeout)
+    return replace(cfg, loop=loop)
+
+
+def summary(loop) -> str:
+    """One paragraph: frames, objects, latency p50/p99/max, deadline misses, drops."""
+    s = loop.stats
+    lat = np.array([d.processing_time_ms for d in loop.diagnostics], np.float64)
+    p50, p99, mx = (np.percentile(lat, [50, 99, 100]) if lat.size else (np.nan,) * 3)
+    rt = loop.runtime.stats
+    return (f"answered {s['frames answered']} of {s['frames received']} frames "
+            f"({s['stale frames dropped']} stale dropped), objects received {s['objects received']}, "
+            f"predicted {s['objects predicted']} (model {rt['model predictions']}, cv {rt['cv predictions']}); "
+            f"processing ms p50 {p50:.2f} p99 {p99:.2f} max {mx:.2f}; deadline misses {s['deadline misses']}; "
+            f"answers dropped (slow sink) {s['answers dropped: sink slow']}; track restarts "
+            f"{dict(loop.runtime.buffers.restarts) or 'none'}")
+
+
+def main(cfg: EdgeConfig, source, sink, *, max_frames: int | None = None, send_diagnostics: bool = True):
+    """Run the loop over open-able ``source`` and ``sink``; returns the finished ``StreamingLoop``."""
+    from .loop import StreamingLoop
+    from .runtime import EdgeRuntime
+
+    runtime = EdgeRuntime(cfg)
+    with source, sink:
+        loop = StreamingLoop(source, sink, runtime, max_frames=max_frames, send_diagnostics=send_diagnostics)
+        try:
+            loop.run()
+        except KeyboardInterrupt:
+            pass
+    return loop
+
+
+def run(args) -> int:
+    cfg = resolve_config(args)
+    if cfg.model.kind == "cv":
+        print("hit-edge run: no model given (--model FILE.onnx); constant velocity for every object",
+              file=sys.stderr)
+    source, fast_replay = build_source(args.source, args)
+    if fast_replay:
+        cfg = replace(cfg, loop=replace(cfg.loop, answer="every"))
+    sink = build_sink(args.sink, args, cfg.loop.node)
+    loop = main(cfg, source, sink, max_frames=args.max_frames, send_diagnostics=not args.no_diagnostics)
+    print(f"hit-edge run: {summary(loop)}", file=sys.stderr)
+    if source.dropped:
+        print(f"hit-edge run: source dropped {dict(source.dropped)}", file=sys.stderr)
+    return 0

@@ -1,0 +1,221 @@
+"""Configuration of the edge runtime: frozen dataclasses with working defaults.
+
+``EdgeConfig`` composes the parts; ``load_config(path)`` reads a JSON file whose top-level
+keys are the part names (``budget``, ``grid``, ``model``, ``cv``, ``loop``) and whose values
+override the defaults field by field (unknown keys raise ``ConfigError``)::
+
+    {"budget": {"max_targets": 32}, "model": {"onnx_path": "hit-s.onnx", "intra_op_threads": 2}}
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from hit.errors import ConfigError
+
+
+def _bad(owner: str, name: str, value, why: str):
+    raise ConfigError(f"{owner}.{name}={value!r}: {why}")
+
+
+@dataclass(frozen=True)
+class BudgetConfig:
+    """Fixed per-frame budget.
+
+    max_targets (N): objects predicted per frame, nearest to ``reference_xy`` first; the rest
+    are shed (counted as ``shed["target budget"]``). max_neighbors (K): neighbours per target
+    in the featurizer / model (N_nodes = K + 1 must equal the model's node axis).
+    max_objects: objects tracked at once (the streaming featurizer's ``stream_capacity``);
+    past it the farthest objects of a frame are shed (``shed["object capacity"]``).
+    reference_xy: metres, source frame; "nearest" is Euclidean distance to this point (the
+    sensor origin for a radar; for road data any point of interest, default the origin).
+    """
+
+    max_targets: int = 64
+    max_neighbors: int = 24
+    max_objects: int = 160
+    reference_xy: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "reference_xy", tuple(float(v) for v in self.reference_xy))
+        for name in ("max_targets", "max_neighbors", "max_objects"):
+            if int(getattr(self, name)) < 1:
+                _bad("BudgetConfig", name, getattr(self, name), "must be >= 1")
+        if self.max_targets > self.max_objects:
+            _bad("BudgetConfig", "max_targets", self.max_targets, f"exceeds max_objects={self.max_objects}")
+        if len(self.reference_xy) != 2:
+            _bad("BudgetConfig", "reference_xy", self.reference_xy, "must be (x, y) metres")
+
+    @property
+    def n_nodes(self) -> int:
+        return self.max_neighbors + 1
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The model's time grid and the resampling rules (``edge.buffers``).
+
+    dt: grid spacing, s (5 Hz, the model's); hist_steps: T grid steps of history a target
+    needs for a model prediction (fewer -> constant-velocity fallback); max_gap_s: two
+    consecutive samples of one track further apart than this are not interpolated across
+    -- the track restarts (a new history) at the later sample; max_speed: m/s, a jump between
+    consecutive samples faster than this is taken as id reuse (a new object, history
+    restarts); time_eps_s: a sample within this of a grid instant counts as on it.
+    """
+
+    dt: float = 0.2
+    hist_steps: int = 16
+    max_gap_s: float = 0.5
+    max_speed: float = 80.0
+    time_eps_s: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "max_gap_s", "max_speed", "time_eps_s"):
+            if not float(getattr(self, name)) > 0:
+                _bad("GridConfig", name, getattr(self, name), "must be > 0")
+        if int(self.hist_steps) < 3:
+            _bad("GridConfig", "hist_steps", self.hist_steps, "must be >= 3 (the featurizer's BFE needs 3)")
+        if self.max_gap_s < self.dt / 2:
+            _bad("GridConfig", "max_gap_s", self.max_gap_s, f"must be >= dt/2 = {self.dt / 2} s")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The predictor. kind: "onnx" (needs ``onnx_path``) or "cv" (constant velocity for every
+    object, no model file). intra_op_threads / inter_op_threads: ONNX Runtime session
+    threads; max_modes: modes reported per object (most probable first, <= 9); min_prob:
+    modes below this probability are not reported (the most probable one always is)."""
+
+    kind: str = "cv"
+    onnx_path: str | None = None
+    intra_op_threads: int = 1
+    inter_op_threads: int = 1
+    max_modes: int = 9
+    min_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("onnx", "cv"):
+            _bad("ModelConfig", "kind", self.kind, "choose 'onnx' or 'cv'")
+        if self.kind == "onnx" and not self.onnx_path:
+            _bad("ModelConfig", "onnx_path", self.onnx_path, "kind 'onnx' needs the path of the .onnx file")
+        for name in ("intra_op_threads", "inter_op_threads"):
+            if int(getattr(self, name)) < 1:
+                _bad("ModelConfig", name, getattr(self, name), "must be >= 1")
+        if not 1 <= int(self.max_modes) <= 9:
+            _bad("ModelConfig", "max_modes", self.max_modes, "must be in 1..9")
+        if not 0.0 <= self.min_prob < 1.0:
+            _bad("ModelConfig", "min_prob", self.min_prob, "must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class CVConfig:
+    """Constant-velocity prediction and its uncertainty (``edge.predictor.cv_points``).
+
+    Per axis a (x, y) in the source frame, the standard deviation at horizon t seconds is
+    σ(t) = sqrt(σ0² + (σ_v·t)² + (½·σ_a·t²)²): position noise σ0 [m], an unknown velocity
+    error σ_v [m/s] and an unmodelled constant acceleration σ_a [m/s²]; ρ = 0. Defaults
+    assume road data (x lateral, y along travel): along-track errors grow faster.
+    """
+
+    sigma0: tuple[float, float] = (0.3, 0.5)
+    sigma_vel: tuple[float, float] = (0.3, 0.8)
+    sigma_acc: tuple[float, float] = (0.3, 1.0)
+
+    def __post_init__(self) -> None:
+        for name in ("sigma0", "sigma_vel", "sigma_acc"):
+            v = tuple(float(a) for a in getattr(self, name))
+            if len(v) != 2 or min(v) < 0:
+                _bad("CVConfig", name, getattr(self, name), "must be two values >= 0 (x, y)")
+            object.__setattr__(self, name, v)
+        if self.sigma0[0] <= 0 or self.sigma0[1] <= 0:
+            _bad("CVConfig", "sigma0", self.sigma0, "must be > 0 (a σ of 0 is not a distribution)")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The streaming loop (``edge.loop``).
+
+    node: diagnostics node name; deadline_ms: the per-frame processing budget behind
+    ``is_processing_in_time``; answer: "newest" (live: when several frames wait, all are
+    ingested into the buffers but only the newest is answered, the others counted as
+    ``stale``) or "every" (replays as fast as possible: every frame answered);
+    recv_timeout_s: how long one receive waits; idle_timeout_s: stop after this long without
+    a frame (None: run until stopped or the source is exhausted); publish_queue: frames
+    waiting for the sink thread (the oldest is dropped past it, counted); featurizer_threads:
+    numba threads of the streaming featurizer; warmup: compile / warm the featurizer and the
+    model before the first frame.
+    """
+
+    node: str = "hit-edge"
+    deadline_ms: float = 100.0
+    answer: str = "newest"
+    recv_timeout_s: float = 0.1
+    idle_timeout_s: float | None = None
+    publish_queue: int = 16
+    featurizer_threads: int = 1
+    warmup: bool = True
+
+    def __post_init__(self) -> None:
+        if self.answer not in ("newest", "every"):
+            _bad("LoopConfig", "answer", self.answer, "choose 'newest' or 'every'")
+        if not self.deadline_ms > 0:
+            _bad("LoopConfig", "deadline_ms", self.deadline_ms, "must be > 0")
+        if not self.recv_timeout_s > 0:
+            _bad("LoopConfig", "recv_timeout_s", self.recv_timeout_s, "must be > 0")
+        if self.idle_timeout_s is not None and not self.idle_timeout_s > 0:
+            _bad("LoopConfig", "idle_timeout_s", self.idle_timeout_s, "must be > 0 or None")
+        if int(self.publish_queue) < 1:
+            _bad("LoopConfig", "publish_queue", self.publish_queue, "must be >= 1")
+        if int(self.featurizer_threads) < 1:
+            _bad("LoopConfig", "featurizer_threads", self.featurizer_threads, "must be >= 1")
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    """The whole runtime configuration (one of each part)."""
+
+    budget: BudgetConfig = field(default_factory=BudgetConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    cv: CVConfig = field(default_factory=CVConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_PARTS = {"budget": BudgetConfig, "grid": GridConfig, "model": ModelConfig, "cv": CVConfig, "loop": LoopConfig}
+
+
+def config_from_dict(d: dict, base: EdgeConfig | None = None) -> EdgeConfig:
+    """``base`` (default ``EdgeConfig()``) with the parts' fields in ``d`` overridden."""
+    base = base or EdgeConfig()
+    if not isinstance(d, dict):
+        raise ConfigError(f"edge config must be a JSON object of parts {sorted(_PARTS)}, got {type(d).__name__}")
+    unknown = set(d) - set(_PARTS)
+    if unknown:
+        raise ConfigError(f"edge config: unknown parts {sorted(unknown)}; known: {sorted(_PARTS)}")
+    parts = {}
+    for name, klass in _PARTS.items():
+        over = d.get(name, {})
+        if not isinstance(over, dict):
+            raise ConfigError(f"edge config part {name!r} must be an object, got {over!r}")
+        known = {f.name for f in fields(klass)}
+        bad = set(over) - known
+        if bad:
+            raise ConfigError(f"edge config part {name!r}: unknown keys {sorted(bad)}; known: {sorted(known)}")
+        parts[name] = replace(getattr(base, name), **over)
+    return EdgeConfig(**parts)
+
+
+def load_config(path) -> EdgeConfig:
+    """An ``EdgeConfig`` from a JSON file (see the module docstring)."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: edge config file not found") from exc
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
+    return config_from_dict(d)

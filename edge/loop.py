@@ -1,0 +1,185 @@
+"""The streaming loop: source -> ``EdgeRuntime`` -> sink, never blocked by a slow consumer.
+
+``StreamingLoop(source, sink, runtime)`` owns one publisher thread (like python-can's
+``Notifier``: it keeps the thread's exception and re-raises it from ``run``/``stop``):
+
+- The loop thread receives a frame, then takes whatever else has *already* arrived
+  (``recv(timeout=0)``). With ``answer="newest"`` (live sources) every waiting frame but the
+  newest is ingested into the buffers (history stays complete) and not answered, counted in
+  ``stats["stale frames dropped"]``; the newest is answered. With ``answer="every"``
+  (replays as fast as possible) each frame is answered.
+- Answers (a ``PredictionFrame`` and its ``Diagnostics``) go to a bounded queue
+  (``loop.publish_queue``) read by the publisher thread, which calls ``sink.send``. When the
+  queue is full the *oldest* answer is dropped (``stats["answers dropped: sink slow"]``), so
+  a slow sink never stalls processing.
+- ``processing_time_ms`` runs from the moment the frame was received to the moment its
+  answer is queued for publishing; ``cyclic_time_ms`` is the time between the starts of two
+  answered frames.
+
+``run()`` blocks until the source is exhausted, ``idle_timeout_s`` passes without a frame,
+``max_frames`` frames are answered, or ``stop()`` is called from another thread;
+``start()`` / ``stop()`` run it in a background thread instead. Both return / keep
+``stats`` (a Counter) and ``diagnostics`` (the last ``keep_diagnostics`` of them).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+
+from hit.errors import HitEdgeError
+from transports.base import Sink, Source
+
+from .runtime import EdgeRuntime
+
+
+class _Publisher:
+    """A thread sending queued answers to ``sink``; keeps its failure."""
+
+    def __init__(self, sink: Sink, maxsize: int, stats: Counter):
+        self.sink, self.maxsize, self.stats = sink, maxsize, stats
+        self._items: deque = deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="hit-edge-publisher", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, items: tuple) -> None:
+        with self._cond:
+            if len(self._items) >= self.maxsize:
+                self._items.popleft()
+                self.stats["answers dropped: sink slow"] += 1
+            self._items.append(items)
+            self._cond.notify()
+
+    def _run(self) -> None:
+        try:
+            while True:
+                with self._cond:
+                    while not self._items and not self._stop:
+                        self._cond.wait(0.5)
+                    if not self._items and self._stop:
+                        return
+                    items = self._items.popleft()
+                for frame in items:
+                    self.sink.send(frame)
+                self.stats["answers published"] += 1
+        except BaseException as exc:  # kept and re-raised by the loop
+            self.error = exc
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Flush what is queued, then stop."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            self.stats["publisher did not stop"] += 1
+
+
+class StreamingLoop:
+    """See the module docstring. ``source`` and ``sink`` must be open; ``send_diagnostics``:
+    also publish each frame's ``Diagnostics`` (after its prediction frame)."""
+
+    def __init__(self, source: Source, sink: Sink, runtime: EdgeRuntime, *, max_frames: int | None = None,
+                 send_diagnostics: bool = True, keep_diagnostics: int = 100_000, on_answer=None):
+        self.source, self.sink, self.runtime = source, sink, runtime
+        self.cfg = runtime.cfg.loop
+        self.max_frames = max_frames
+        self.send_diagnostics = send_diagnostics
+        self.on_answer = on_answer
+        self.stats: Counter = Counter()
+        self.diagnostics: deque = deque(maxlen=keep_diagnostics)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    # ---- control ------------------------------------------------------------------------------
+    def start(self) -> "StreamingLoop":
+        """Run in a background thread; ``stop()`` ends it and re-raises its failure."""
+        if self._thread is not None:
+            raise HitEdgeError("StreamingLoop already started")
+
+        def target():
+            try:
+                self.run()
+            except BaseException as exc:
+                self._error = exc
+
+        self._thread = threading.Thread(target=target, name="hit-edge-loop", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> Counter:
+        """Ask the loop to stop, wait for it, re-raise a worker's failure; returns stats."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        if self._error is not None:
+            raise self._error
+        return self.stats
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for a started loop to end by itself; True if it has."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def run(self) -> Counter:
+        """Process frames until a stop condition (module docstring); returns ``stats``."""
+        if self.cfg.warmup:
+            self.runtime.warmup()
+        pub = _Publisher(self.sink, self.cfg.publish_queue, self.stats)
+        pub.start()
+        last_frame = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                if self.max_frames is not None and self.stats["frames answered"] >= self.max_frames:
+                    break
+                if pub.error is not None:
+                    break
+                frame = self.source.recv(timeout=self.cfg.recv_timeout_s)
+                if frame is None:
+                    if self.source.exhausted:
+                        break
+                    idle = self.cfg.idle_timeout_s
+                    if idle is not None and time.monotonic() - last_frame > idle:
+                        self.stats["stopped: idle"] += 1
+                        break
+                    continue
+                t_start = time.perf_counter()
+                last_frame = time.monotonic()
+                self.stats["frames received"] += 1
+                if self.cfg.answer == "newest":
+                    while True:
+                        newer = self.source.recv(timeout=0)
+                        if newer is None:
+                            break
+                        self.stats["frames received"] += 1
+                        self.stats["stale frames dropped"] += 1
+                        self.runtime.ingest(frame)
+                        frame = newer
+                        t_start = time.perf_counter()
+                self._answer(frame, t_start, pub)
+        finally:
+            pub.close()
+        if pub.error is not None:
+            raise HitEdgeError(f"publisher thread failed: {type(pub.error).__name__}: {pub.error}") from pub.error
+        return self.stats
+
+    def _answer(self, frame, t_start: float, pub: _Publisher) -> None:
+        pred, diag = self.runtime.process(frame, t_start)
+        pub.put((pred, diag) if self.send_diagnostics else (pred,))
+        self.diagnostics.append(diag)
+        self.stats["frames answered"] += 1
+        self.stats["objects received"] += diag.received
+        self.stats["objects predicted"] += diag.predicted
+        if not diag.is_processing_in_time:
+            self.stats["deadline misses"] += 1
+        if self.on_answer is not None:
+            self.on_answer(pred, diag)

@@ -1,0 +1,141 @@
+"""Predictors: one small interface, an ONNX Runtime implementation and constant velocity.
+
+``Predictor.predict(inputs) -> (traj, probs)``: inputs are the model's numpy arrays
+(``edge.assemble.model_inputs_np``, names ``INPUT_NAMES``, batch B, in the model's frame:
+origin = the target at t0); traj ``(B, M, F, 5) float32`` = μx, μy, σx, σy [m], ρ per mode
+and future step ``t0 + dt·(1..F)``, same frame; probs ``(B, M) float32`` summing to 1.
+
+- ``OnnxPredictor(path, intra_op_threads, inter_op_threads)``: an ONNX file exported from a
+  ``hit.model`` checkpoint (``quant/export_fp32.py``: inputs ``INPUT_NAMES`` with a dynamic
+  batch axis, outputs ``traj (B,9,25,5)`` and ``mode_logp (B,9)``). The ONNX file is the
+  model boundary: ``edge`` never imports torch.
+- ``CVPredictor(cv, dt, fut_steps)``: one mode, probability 1, from the target's state at t0
+  (``hist[:, -1, 0]``), σ growing with the horizon as ``CVConfig`` documents.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from pathlib import Path
+
+import numpy as np
+
+from hit.errors import ConfigError, ModelLoadError
+
+from .assemble import INPUT_NAMES
+from .config import CVConfig
+
+FUT_STEPS = 25
+
+
+def cv_points(p0: np.ndarray, v0: np.ndarray, cv: CVConfig, dt: float = 0.2,
+              fut_steps: int = FUT_STEPS) -> np.ndarray:
+    """Constant-velocity points ``(B, F, 5) float32``: μ = p0 + v0·t, σ per axis
+    ``sqrt(σ0² + (σ_v t)² + (½ σ_a t²)²)``, ρ = 0, at t = dt·(1..F) s.
+
+    p0 (B, 2) metres, v0 (B, 2) m/s, any frame (the result is in the same frame)."""
+    p0 = np.asarray(p0, np.float64)
+    v0 = np.asarray(v0, np.float64)
+    t = dt * np.arange(1, fut_steps + 1, dtype=np.float64)                 # (F,)
+    mu = p0[:, None, :] + v0[:, None, :] * t[None, :, None]                # (B,F,2)
+    s0, sv, sa = (np.asarray(a, np.float64) for a in (cv.sigma0, cv.sigma_vel, cv.sigma_acc))
+    sig = np.sqrt(s0 ** 2 + (sv * t[:, None]) ** 2 + (0.5 * sa * t[:, None] ** 2) ** 2)   # (F,2)
+    out = np.zeros(p0.shape[:1] + (fut_steps, 5), np.float64)
+    out[..., 0:2] = mu
+    out[..., 2:4] = sig[None]
+    return out.astype(np.float32)
+
+
+class Predictor(ABC):
+    """Maps model inputs (batch B) to multimodal trajectories; see the module docstring."""
+
+    #: modes this predictor returns
+    n_modes: int = 9
+    #: nodes per window it expects (None: any)
+    n_nodes: int | None = None
+
+    @abstractmethod
+    def predict(self, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        ...
+
+    def warmup(self, n_nodes: int, hist_steps: int = 16) -> None:
+        """Run once on a zero batch of 2 so first-frame costs (allocation, kernel selection)
+        do not count against a frame's budget."""
+        b, t, n = 2, hist_steps, self.n_nodes or n_nodes
+        inputs = {"hist": np.zeros((b, t, n, 6), np.float32), "hist_mask": np.zeros((b, t, n), bool),
+                  "node_mask": np.zeros((b, n), bool), "polar": np.zeros((b, t, n, 4), np.float32),
+                  "bie": np.zeros((b, t, n, 3), np.float32), "bfe": np.zeros((b, t, n, 3), np.float32),
+                  "H": np.zeros((b, n, 3), np.float32)}
+        inputs["hist_mask"][:, :, 0] = True
+        inputs["node_mask"][:, 0] = True
+        self.predict(inputs)
+
+
+class CVPredictor(Predictor):
+    """Constant velocity from the target's state at t0 (one mode)."""
+
+    n_modes = 1
+
+    def __init__(self, cv: CVConfig | None = None, dt: float = 0.2, fut_steps: int = FUT_STEPS):
+        self.cv, self.dt, self.fut_steps = cv or CVConfig(), dt, fut_steps
+
+    def predict(self, inputs):
+        hist = np.asarray(inputs["hist"])
+        s = hist[:, -1, 0, :].astype(np.float64)                            # (B,6)
+        traj = cv_points(s[:, 0:2], s[:, 2:4], self.cv, self.dt, self.fut_steps)[:, None]   # (B,1,F,5)
+        return traj, np.ones((hist.shape[0], 1), np.float32)
+
+
+class OnnxPredictor(Predictor):
+    """ONNX Runtime session on a ``quant/export_fp32.py`` export (CPU, threads from config)."""
+
+    def __init__(self, path, intra_op_threads: int = 1, inter_op_threads: int = 1):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ModelLoadError(f"{self.path}: ONNX model not found (export one with "
+                                 "`python -m quant.export_fp32 CHECKPOINT OUT.onnx`)")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(intra_op_threads)
+        opts.inter_op_num_threads = int(inter_op_threads)
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ModelLoadError(f"{self.path}: ONNX Runtime cannot load the model ({exc})") from exc
+        names = tuple(i.name for i in self.session.get_inputs())
+        if set(names) != set(INPUT_NAMES):
+            raise ModelLoadError(f"{self.path}: model inputs {names}, expected {INPUT_NAMES}")
+        outs = [o.name for o in self.session.get_outputs()]
+        for need in ("traj", "mode_logp"):
+            if need not in outs:
+                raise ModelLoadError(f"{self.path}: model has no output {need!r} (outputs {outs})")
+        shape = {i.name: i.shape for i in self.session.get_inputs()}["hist"]
+        self.n_nodes = shape[2] if isinstance(shape[2], int) else None
+        self.hist_steps = shape[1] if isinstance(shape[1], int) else None
+        self._bool_inputs = {i.name for i in self.session.get_inputs() if i.type == "tensor(bool)"}
+
+    def predict(self, inputs):
+        feed = {}
+        for name in INPUT_NAMES:
+            arr = np.asarray(inputs[name])
+            want = np.bool_ if name in self._bool_inputs else np.float32
+            feed[name] = np.ascontiguousarray(arr, dtype=want)
+        n = feed["hist"].shape[2]
+        if self.n_nodes is not None and n != self.n_nodes:
+            raise ConfigError(f"{self.path}: the model takes {self.n_nodes} nodes per window, got {n} "
+                              f"(set budget.max_neighbors = {self.n_nodes - 1})")
+        traj, logp = self.session.run(["traj", "mode_logp"], feed)
+        probs = np.exp(logp.astype(np.float64))
+        probs /= probs.sum(axis=1, keepdims=True)
+        return traj.astype(np.float32, copy=False), probs.astype(np.float32)
+
+
+def make_predictor(model_cfg, cv: CVConfig, dt: float = 0.2) -> Predictor:
+    """The predictor a ``ModelConfig`` names."""
+    if model_cfg.kind == "onnx":
+        return OnnxPredictor(model_cfg.onnx_path, model_cfg.intra_op_threads, model_cfg.inter_op_threads)
+    if model_cfg.kind == "cv":
+        return CVPredictor(cv, dt)
+    raise ConfigError(f"unknown predictor kind {model_cfg.kind!r}")

@@ -1,0 +1,219 @@
+"""One frame in, one prediction frame and its diagnostics out: buffers -> featurizer -> predictor.
+
+``EdgeRuntime.process(frame)`` (single-threaded; ``edge.loop`` drives it):
+
+1. *Validate*: objects with a non-finite x, y, vx or vy are ``invalid["non-finite state"]``;
+   a non-finite ax / ay is taken as 0 (counted in ``stats["acceleration missing"]``). A frame
+   whose time is not after the previous one is wholly ``invalid["time not increasing"]``.
+2. *Capacity*: past ``budget.max_objects`` the farthest objects (from ``reference_xy``) are
+   ``shed["object capacity"]``: they are neither tracked nor predicted.
+3. *Resample* (``edge.buffers``) onto the 5 Hz grid; every grid tick the frame finalises is
+   one ``StreamingFeaturizer.step`` over the track instances present at that tick (the
+   featurizer is keyed by instance key, so restarts and id reuse start fresh).
+4. *Targets*: the nearest ``budget.max_targets`` objects are answered, the rest
+   ``shed["target budget"]``. Neighbours past K per target are counted (summed over targets)
+   in ``shed["neighbour budget"]`` -- those objects may still be targets themselves.
+5. *Predict*: a target present at all T ticks of the window ending at the newest tick gets
+   the model (``edge.assemble``: the featurizer's node set, the buffers' history, the numpy
+   twin of ``hit.model.model_inputs``), anchored at that tick (``t_obj`` = tick time, which
+   is at most one grid step before the frame time). A model prediction is computed once per
+   tick and reused by later frames before the next tick (10 Hz input: every other frame).
+   Any other target (too little history, not on the newest tick) gets constant velocity
+   from its latest raw sample (``t_obj`` = that sample's time), flagged ``cv_fallback``.
+   Output points are translated back to the source frame; modes are sorted by probability,
+   cut at ``model.max_modes`` and ``model.min_prob`` (the most probable mode is kept).
+
+Invariant (tested): ``received == predicted + shed["object capacity"] + shed["target
+budget"] + sum(invalid)``.
+"""
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+import numpy as np
+
+from featurizer.config import FeaturizerConfig
+from featurizer.streaming import StreamingFeaturizer
+from hit.errors import ConfigError, DataFormatError
+from transports.frames import DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, PredictionFrame, TrackFrame
+
+from .assemble import model_inputs_np, nearest_first, translate_to_target
+from .buffers import TrackBuffers
+from .config import EdgeConfig
+from .predictor import CVPredictor, Predictor, cv_points, make_predictor
+
+_STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
+
+
+class EdgeRuntime:
+    """The per-frame pipeline (see the module docstring). Not thread-safe: one caller."""
+
+    def __init__(self, cfg: EdgeConfig | None = None, predictor: Predictor | None = None,
+                 featurizer_cfg: FeaturizerConfig | None = None):
+        self.cfg = cfg = cfg or EdgeConfig()
+        if abs(cfg.grid.dt - DT_S) > 1e-12:
+            raise ConfigError(f"grid.dt={cfg.grid.dt} s: the prediction frame format fixes {DT_S} s")
+        fcfg = featurizer_cfg or FeaturizerConfig()
+        self.featurizer_cfg = FeaturizerConfig(**{**vars(fcfg), "hist_steps": cfg.grid.hist_steps,
+                                                  "max_neighbors": cfg.budget.max_neighbors,
+                                                  "dt": cfg.grid.dt, "stream_capacity": cfg.budget.max_objects})
+        self.predictor = predictor if predictor is not None else make_predictor(cfg.model, cfg.cv, cfg.grid.dt)
+        if self.predictor.n_nodes is not None and self.predictor.n_nodes != cfg.budget.n_nodes:
+            raise ConfigError(f"the model takes {self.predictor.n_nodes} nodes per window but budget.max_neighbors="
+                              f"{cfg.budget.max_neighbors} gives {cfg.budget.n_nodes}; set max_neighbors = "
+                              f"{self.predictor.n_nodes - 1}")
+        self.use_model = not isinstance(self.predictor, CVPredictor)
+        self.buffers = TrackBuffers(cfg.grid, capacity=2 * cfg.budget.max_objects)
+        self.featurizer = StreamingFeaturizer(self.featurizer_cfg, n_threads=cfg.loop.featurizer_threads)
+        self._feat = None            # StreamFrame of the newest tick (valid until the next step)
+        self._feat_row: dict[int, int] = {}
+        self._feat_tick: int | None = None
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # key -> (probs (M,), points (M,F,5))
+        self.stats: Counter = Counter()
+        self._last_start: float | None = None
+
+    def warmup(self) -> None:
+        """Compile the featurizer kernels (numba cache) and run the predictor once, on
+        throw-away state, so no frame pays for it."""
+        small = FeaturizerConfig(**{**vars(self.featurizer_cfg), "stream_capacity": 4})
+        f = StreamingFeaturizer(small, n_threads=self.cfg.loop.featurizer_threads)
+        st = np.zeros((2, 6))
+        st[1, 1] = 5.0
+        for k in range(3):
+            st[:, 1] += 2.0
+            f.step(np.array([1, 2]), st)
+        self.predictor.warmup(self.cfg.budget.n_nodes, self.cfg.grid.hist_steps)
+
+    # ---- the pipeline -------------------------------------------------------------------------
+    def process(self, frame: TrackFrame, t_start: float | None = None) -> tuple[PredictionFrame, Diagnostics]:
+        """Answer ``frame``. ``t_start``: ``time.perf_counter()`` when it was received (for
+        ``processing_time_ms``; default now)."""
+        t_start = time.perf_counter() if t_start is None else t_start
+        shed: Counter = Counter()
+        invalid: Counter = Counter()
+        answered = self._answer(frame, shed, invalid, ingest_only=False)
+        pred = answered
+        t_end = time.perf_counter()
+        cyc = 0.0 if self._last_start is None else (t_start - self._last_start) * 1e3
+        self._last_start = t_start
+        proc = (t_end - t_start) * 1e3
+        diag = Diagnostics(node=self.cfg.loop.node, source=frame.source, seq=frame.seq, t=frame.t,
+                           processing_time_ms=proc, cyclic_time_ms=cyc,
+                           is_processing_in_time=proc <= self.cfg.loop.deadline_ms,
+                           received=len(frame), predicted=len(pred), shed=dict(shed), invalid=dict(invalid))
+        self.stats["frames"] += 1
+        return pred, diag
+
+    def ingest(self, frame: TrackFrame) -> None:
+        """Take ``frame`` into the buffers and the featurizer without answering it (a stale
+        frame the loop skips: history must stay complete)."""
+        self._answer(frame, Counter(), Counter(), ingest_only=True)
+        self.stats["frames ingested only"] += 1
+
+    def _states(self, frame: TrackFrame, invalid: Counter) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        tr = frame.tracks
+        st = np.stack([getattr(tr, c) for c in _STATE_COLS], axis=1).astype(np.float64)   # (M,6)
+        ok = np.isfinite(st[:, :4]).all(axis=1)
+        if not ok.all():
+            invalid["non-finite state"] += int((~ok).sum())
+        acc_bad = ok & ~np.isfinite(st[:, 4:6]).all(axis=1)
+        if acc_bad.any():
+            self.stats["acceleration missing"] += int(acc_bad.sum())
+            st[:, 4:6] = np.where(np.isfinite(st[:, 4:6]), st[:, 4:6], 0.0)
+        idx = np.nonzero(ok)[0]
+        return idx, tr.track_id[idx].astype(np.int64), st[idx]
+
+    def _answer(self, frame: TrackFrame, shed: Counter, invalid: Counter, ingest_only: bool) -> PredictionFrame:
+        b = self.cfg.budget
+        idx, ids, st = self._states(frame, invalid)
+        if len(idx) > b.max_objects:
+            kept, lost = nearest_first(st[:, :2], b.reference_xy, b.max_objects)
+            shed["object capacity"] += len(lost)
+            kept = np.sort(kept)
+            idx, ids, st = idx[kept], ids[kept], st[kept]
+        try:
+            res = self.buffers.ingest(frame.t, ids, st)
+        except DataFormatError:
+            invalid["time not increasing"] += len(idx)
+            return PredictionFrame.empty(frame.source, frame.t, frame.seq)
+        if res.skipped_ticks:
+            self.stats["silent ticks skipped"] += res.skipped_ticks
+        for k in res.ticks.tolist():
+            keys, states = self.buffers.tick_members(k)
+            self._feat = self.featurizer.step(keys, states)
+            self._feat_row = {key: i for i, key in enumerate(keys.tolist())}
+            self._feat_tick = k
+            self._cache.clear()
+            self.stats["ticks"] += 1
+        if ingest_only:
+            return PredictionFrame.empty(frame.source, frame.t, frame.seq)
+        if self._feat is not None and res.ticks.size:
+            shed_nb = int(self._feat.features.n_shed.sum())
+            if shed_nb:
+                shed["neighbour budget"] += shed_nb
+
+        targets, lost = nearest_first(st[:, :2], b.reference_xy, b.max_targets)
+        if len(lost):
+            shed["target budget"] += len(lost)
+        targets = np.sort(targets)                               # answer in input order
+        keys = res.keys[targets]
+        slots = res.slots[targets]
+        use_model = np.zeros(len(targets), bool)
+        if self.use_model and self._feat_tick is not None:
+            full = self.buffers.present(slots, self._feat_tick).all(axis=1)
+            in_feat = np.array([k in self._feat_row for k in keys.tolist()], bool)
+            use_model = full & in_feat
+        need = [i for i in np.nonzero(use_model)[0].tolist() if int(keys[i]) not in self._cache]
+        if need:
+            self._run_model(keys[need])
+        n = len(targets)
+        probs = np.zeros((n, MAX_MODES), np.float32)
+        points = np.zeros((n, MAX_MODES, HORIZON, N_FIELDS), np.float32)
+        n_modes = np.zeros(n, np.int64)
+        t_obj = np.full(n, frame.t, np.float64)
+        cv_idx = np.nonzero(~use_model)[0]
+        for i in np.nonzero(use_model)[0].tolist():
+            p, q = self._cache[int(keys[i])]
+            m = p.shape[0]
+            probs[i, :m], points[i, :m], n_modes[i] = p, q, m
+            t_obj[i] = float(self.buffers.tick_time(self._feat_tick))
+        if cv_idx.size:
+            s = self.buffers.last_state[slots[cv_idx]]
+            points[cv_idx, 0] = cv_points(s[:, 0:2], s[:, 2:4], self.cfg.cv, self.cfg.grid.dt, HORIZON)
+            probs[cv_idx, 0] = 1.0
+            n_modes[cv_idx] = 1
+            t_obj[cv_idx] = self.buffers.last_t[slots[cv_idx]]
+        self.stats["model predictions"] += int(use_model.sum())
+        self.stats["cv predictions"] += int(cv_idx.size)
+        return PredictionFrame(frame.source, frame.t, frame.seq, track_id=ids[targets], t_obj=t_obj,
+                               cv_fallback=~use_model, n_modes=n_modes, probs=probs, points=points)
+
+    def window_inputs(self, keys: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of
+        ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame)."""
+        rows = np.array([self._feat_row[int(k)] for k in keys], np.int64)
+        node_keys = self._feat.node_ids[rows]                                   # (B,N) keys, -1 absent
+        node_slots = np.array([[self.buffers.slot_of_key(k) if k >= 0 else -1 for k in row]
+                               for row in node_keys.tolist()], np.int64)
+        hist, mask = self.buffers.history(node_slots, self._feat_tick)
+        hist, origin = translate_to_target(hist, mask)
+        f = self._feat.features
+        feats = {"polar": f.polar[rows], "bie": f.bie[rows], "bfe": f.bfe[rows], "H": f.H[rows]}
+        return model_inputs_np({"hist": hist, "hist_mask": mask}, feats), origin
+
+    def _run_model(self, keys: np.ndarray) -> None:
+        inputs, origin = self.window_inputs(keys)
+        traj, probs = self.predictor.predict(inputs)
+        traj = traj.astype(np.float64)
+        traj[..., 0:2] += origin[:, None, None, :]
+        order = np.argsort(-probs, axis=1, kind="stable")
+        mc = self.cfg.model
+        for b, key in enumerate(keys.tolist()):
+            o = order[b, :mc.max_modes]
+            p = probs[b, o]
+            keep = np.ones(len(o), bool)
+            keep[1:] = p[1:] >= mc.min_prob
+            o, p = o[keep], p[keep]
+            self._cache[int(key)] = (p.astype(np.float32), traj[b, o].astype(np.float32))
+        self.stats["model batches"] += 1

@@ -1,0 +1,118 @@
+"""edge.buffers: resampling onto the 5 Hz grid against np.interp; gaps, id reuse, dropouts."""
+import numpy as np
+import pytest
+
+from edge.buffers import TrackBuffers
+from edge.config import GridConfig
+from hit.errors import DataFormatError
+
+
+def _tracks(rng, n_tracks, times):
+    """Smooth random trajectories: (n_tracks, len(times), 6) float64."""
+    t = times[None, :, None]
+    a = rng.normal(size=(n_tracks, 1, 6))
+    b = rng.normal(size=(n_tracks, 1, 6)) * 3
+    c = rng.normal(size=(n_tracks, 1, 6))
+    return a * 20 + b * (t - times[0]) + c * np.sin(1.3 * t)
+
+
+def _feed(buf, times, ids, states, present=None):
+    """Feed frames; returns {tick: {track_id: state}} of every finalised tick."""
+    got = {}
+    for j, t in enumerate(times):
+        sel = np.ones(len(ids), bool) if present is None else present[:, j]
+        res = buf.ingest(t, ids[sel], states[sel, j])
+        for k in res.ticks.tolist():
+            keys, st = buf.tick_members(k)
+            tids = [int(buf.track_id[buf.slot_of_key(key)]) for key in keys]
+            got[k] = dict(zip(tids, st))
+    return got
+
+
+@pytest.mark.parametrize("rate_hz,jitter", [(10.0, 0.0), (13.0, 0.004)])
+def test_resampling_equals_np_interp(rate_hz, jitter):
+    rng = np.random.default_rng(int(rate_hz))
+    t0 = 1118846985.2 if rate_hz == 10 else 1719236579.013   # epoch-scale clocks (NGSIM, radar)
+    n = 60
+    times = t0 + np.arange(n) / rate_hz + rng.uniform(-jitter, jitter, n)
+    ids = np.array([3, 7, 11, 250], np.int64)
+    states = _tracks(rng, len(ids), times - t0)
+    states[:, :, 1] *= 0.05                     # keep jumps below max_speed
+    states[:, :, 0] *= 0.05
+    buf = TrackBuffers(GridConfig(max_speed=1e4))
+    got = _feed(buf, times, ids, states)
+    dt = 0.2
+    grid_k = [k for k in got if times[0] <= k * dt <= times[-1]]
+    assert len(grid_k) >= int((times[-1] - times[0]) / dt) - 1
+    checked = 0
+    for k in grid_k:
+        for i, tid in enumerate(ids.tolist()):
+            ref = np.array([np.interp(k * dt, times, states[i, :, c]) for c in range(6)])
+            # the first frame only lands on the grid within time_eps
+            if k * dt < times[0] + 1e-6:
+                continue
+            np.testing.assert_allclose(got[k][tid], ref, rtol=0, atol=1e-6)
+            checked += 1
+    assert checked >= 4 * (len(grid_k) - 1)
+
+
+def test_history_window_matches_interp_and_mask():
+    rng = np.random.default_rng(5)
+    times = 100.0 + np.arange(50) * 0.1
+    ids = np.array([1, 2], np.int64)
+    states = _tracks(rng, 2, times - 100.0) * 0.05
+    present = np.ones((2, 50), bool)
+    present[1, 20:24] = False                   # a dropout of 0.4 s (< max_gap) on track 2
+    buf = TrackBuffers(GridConfig())
+    _feed(buf, times, ids, states, present)
+    k = buf.last_tick
+    slots = np.array([[buf._slot_of_id[1], buf._slot_of_id[2]]])
+    hist, mask = buf.history(slots, k)
+    ticks = np.arange(k - 15, k + 1)
+    for j, kk in enumerate(ticks):
+        for n, i in enumerate((0, 1)):
+            tt = kk * 0.2
+            keep = present[i]
+            # ticks finalised while track 2 was missing stay absent (no back-filling)
+            missing = not keep[np.searchsorted(times, tt - 1e-9)]
+            assert mask[0, j, n] == (not missing)
+            if mask[0, j, n]:
+                ref = [np.interp(tt, times[keep], states[i, keep, c]) for c in range(6)]
+                np.testing.assert_allclose(hist[0, j, n], ref, atol=1e-6)
+            else:
+                assert np.all(hist[0, j, n] == 0)
+    assert not mask[0, :, 1].all() and mask[0, :, 0].all()
+
+
+def test_gap_and_id_reuse_restart_with_new_keys():
+    cfg = GridConfig(max_gap_s=0.5, max_speed=60.0)
+    buf = TrackBuffers(cfg)
+    st = np.zeros((1, 6))
+    keys = []
+    t = 10.0
+    for j in range(10):                           # 1 s of track 5 at 10 Hz
+        st[0, 1] = 2.0 * j
+        keys.append(int(buf.ingest(t + 0.1 * j, np.array([5]), st.copy()).keys[0]))
+    assert len(set(keys)) == 1
+    # same id 0.1 s later but 100 m away: id reuse -> a new instance
+    st[0, 1] = 120.0
+    k2 = int(buf.ingest(t + 1.0, np.array([5]), st.copy()).keys[0])
+    assert k2 != keys[0] and buf.restarts["jump"] == 1
+    # 0.8 s of silence (> max_gap_s): restart on the gap
+    st[0, 1] = 121.0
+    k3 = int(buf.ingest(t + 1.8, np.array([5]), st.copy()).keys[0])
+    assert k3 not in (keys[0], k2) and buf.restarts["gap"] == 1
+    # the new instance has no history before its first sample
+    pres = buf.present(np.array([buf.slot_of_key(k3)]), buf.last_tick)
+    assert pres.sum() == 1
+
+
+def test_time_must_increase_and_long_silence_is_bounded():
+    buf = TrackBuffers(GridConfig())
+    st = np.zeros((1, 6))
+    buf.ingest(5.0, np.array([1]), st)
+    with pytest.raises(DataFormatError, match="not after"):
+        buf.ingest(5.0, np.array([1]), st)
+    res = buf.ingest(500.0, np.array([1]), st)
+    assert len(res.ticks) == 17 and res.skipped_ticks > 0
+    assert res.ticks[-1] == buf.tick_of(500.0)
