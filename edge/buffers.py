@@ -23,6 +23,8 @@ Method (linear interpolation between consecutive samples of one track, causal):
 - Id reuse: a source may give a freed id to a new object. A jump faster than ``max_speed``
   is taken as that: a restart counted in ``restarts["jump"]``. A track unseen for more than
   ``max_gap_s`` is forgotten (its slot freed), so a later object with the same id is new.
+  When every slot is taken (heavy id churn) the least recently seen track not in the frame
+  is evicted, counted in ``restarts["evicted: buffer full"]``.
 - A new instance's first sample lands on the grid only if it is within ``time_eps_s`` of a
   tick; otherwise its history starts at the first tick after it.
 
@@ -108,10 +110,17 @@ class TrackBuffers:
         self.last_t[s] = -np.inf
         self._free.append(s)
 
-    def _new_instance(self, tid: int) -> int:
+    def _new_instance(self, tid: int, t: float) -> int:
         if not self._free:
-            raise BudgetExceeded(f"track buffers: more than {self.capacity} track instances seen within "
-                                 f"max_gap_s={self.cfg.max_gap_s} s; raise the buffer capacity")
+            # evict the least recently seen instance not in this frame (counted)
+            cand = np.nonzero((self.key >= 0) & (self.last_t < t))[0]
+            if cand.size == 0:
+                raise BudgetExceeded(f"track buffers: more than {self.capacity} objects in one frame; "
+                                     "raise the buffer capacity")
+            old = int(cand[np.argmin(self.last_t[cand])])
+            self._slot_of_id.pop(int(self.track_id[old]), None)
+            self._release(old)
+            self.restarts["evicted: buffer full"] += 1
         s = self._free.pop()
         self._slot_of_id[tid] = s
         self.key[s] = self._next_key
@@ -170,7 +179,7 @@ class TrackBuffers:
                     self._release(s)
                     s = None
             if s is None:
-                s = self._new_instance(tid)
+                s = self._new_instance(tid, t)
             slots[i] = s
 
         # write the finalised ticks

@@ -5,7 +5,8 @@
 Sources: ``zenoh`` subscribes to ``hit/tracks/**`` (as a client of the router at
 ``--connect``, or a peer); ``can`` reads an ARS408 radar on a python-can bus
 (``--can-interface``, ``--can-channel``); ``replay:PATH`` plays a recording (NGSIM CSV,
-.npz tracks, SUMO FCD, ARS408 CAN log) as fast as possible, every frame answered, or at
+.npz tracks, SUMO FCD, ARS408 CAN log) as fast as possible, every frame answered and
+published (the loop waits for the sink), or at
 the recorded pace with ``--realtime`` (then, like live sources, only the newest waiting frame
 is answered). Sinks: ``zenoh`` publishes on ``hit/predictions/<source>`` and
 ``hit/diagnostics/<node>``; ``stdout`` writes JSON lines; ``file:PATH`` writes wire messages
@@ -136,12 +137,12 @@ def main(cfg: EdgeConfig, source, sink, *, max_frames: int | None = None, send_d
 
 def run(args) -> int:
     cfg = resolve_config(args)
+    source, fast_replay = build_source(args.source, args)
     if cfg.model.kind == "cv":
         print("hit-edge run: no model given (--model FILE.onnx); constant velocity for every object",
               file=sys.stderr)
-    source, fast_replay = build_source(args.source, args)
     if fast_replay:
-        cfg = replace(cfg, loop=replace(cfg.loop, answer="every"))
+        cfg = replace(cfg, loop=replace(cfg.loop, answer="every", publish_full="wait"))
     sink = build_sink(args.sink, args, cfg.loop.node)
     loop = main(cfg, source, sink, max_frames=args.max_frames, send_diagnostics=not args.no_diagnostics)
     print(f"hit-edge run: {summary(loop)}", file=sys.stderr)

@@ -141,8 +141,10 @@ class LoopConfig:
     ingested into the buffers but only the newest is answered, the others counted as
     ``stale``) or "every" (replays as fast as possible: every frame answered);
     recv_timeout_s: how long one receive waits; idle_timeout_s: stop after this long without
-    a frame (None: run until stopped or the source is exhausted); publish_queue: frames
-    waiting for the sink thread (the oldest is dropped past it, counted); featurizer_threads:
+    a frame, counted from the first frame (None: run until stopped or the source is exhausted); publish_queue: answers
+    waiting for the sink thread; publish_full: what a full queue does -- "drop_oldest" (live:
+    the oldest answer is dropped, counted; the loop never waits for a slow consumer) or
+    "wait" (offline replays: the loop waits, nothing is dropped); featurizer_threads:
     numba threads of the streaming featurizer; warmup: compile / warm the featurizer and the
     model before the first frame.
     """
@@ -153,12 +155,15 @@ class LoopConfig:
     recv_timeout_s: float = 0.1
     idle_timeout_s: float | None = None
     publish_queue: int = 16
+    publish_full: str = "drop_oldest"
     featurizer_threads: int = 1
     warmup: bool = True
 
     def __post_init__(self) -> None:
         if self.answer not in ("newest", "every"):
             _bad("LoopConfig", "answer", self.answer, "choose 'newest' or 'every'")
+        if self.publish_full not in ("drop_oldest", "wait"):
+            _bad("LoopConfig", "publish_full", self.publish_full, "choose 'drop_oldest' or 'wait'")
         if not self.deadline_ms > 0:
             _bad("LoopConfig", "deadline_ms", self.deadline_ms, "must be > 0")
         if not self.recv_timeout_s > 0:

@@ -11,12 +11,14 @@
 - Answers (a ``PredictionFrame`` and its ``Diagnostics``) go to a bounded queue
   (``loop.publish_queue``) read by the publisher thread, which calls ``sink.send``. When the
   queue is full the *oldest* answer is dropped (``stats["answers dropped: sink slow"]``), so
-  a slow sink never stalls processing.
+  a slow sink never stalls processing. With ``publish_full="wait"`` (offline replays) the loop
+  waits for room instead and nothing is dropped.
 - ``processing_time_ms`` runs from the moment the frame was received to the moment its
   answer is queued for publishing; ``cyclic_time_ms`` is the time between the starts of two
   answered frames.
 
-``run()`` blocks until the source is exhausted, ``idle_timeout_s`` passes without a frame,
+``run()`` blocks until the source is exhausted, ``idle_timeout_s`` passes without a frame
+(counted from the first frame: waiting for a first frame is normal for a live source),
 ``max_frames`` frames are answered, or ``stop()`` is called from another thread;
 ``start()`` / ``stop()`` run it in a background thread instead. Both return / keep
 ``stats`` (a Counter) and ``diagnostics`` (the last ``keep_diagnostics`` of them).
@@ -36,8 +38,8 @@ from .runtime import EdgeRuntime
 class _Publisher:
     """A thread sending queued answers to ``sink``; keeps its failure."""
 
-    def __init__(self, sink: Sink, maxsize: int, stats: Counter):
-        self.sink, self.maxsize, self.stats = sink, maxsize, stats
+    def __init__(self, sink: Sink, maxsize: int, stats: Counter, wait: bool = False):
+        self.sink, self.maxsize, self.stats, self.wait = sink, maxsize, stats, wait
         self._items: deque = deque()
         self._cond = threading.Condition()
         self._stop = False
@@ -49,6 +51,9 @@ class _Publisher:
 
     def put(self, items: tuple) -> None:
         with self._cond:
+            while self.wait and len(self._items) >= self.maxsize and self.error is None \
+                    and self._thread.is_alive():
+                self._cond.wait(0.1)
             if len(self._items) >= self.maxsize:
                 self._items.popleft()
                 self.stats["answers dropped: sink slow"] += 1
@@ -64,6 +69,7 @@ class _Publisher:
                     if not self._items and self._stop:
                         return
                     items = self._items.popleft()
+                    self._cond.notify_all()
                 for frame in items:
                     self.sink.send(frame)
                 self.stats["answers published"] += 1
@@ -134,9 +140,9 @@ class StreamingLoop:
         """Process frames until a stop condition (module docstring); returns ``stats``."""
         if self.cfg.warmup:
             self.runtime.warmup()
-        pub = _Publisher(self.sink, self.cfg.publish_queue, self.stats)
+        pub = _Publisher(self.sink, self.cfg.publish_queue, self.stats, wait=self.cfg.publish_full == "wait")
         pub.start()
-        last_frame = time.monotonic()
+        last_frame = None                      # idle time counts from the first frame
         try:
             while not self._stop.is_set():
                 if self.max_frames is not None and self.stats["frames answered"] >= self.max_frames:
@@ -148,7 +154,7 @@ class StreamingLoop:
                     if self.source.exhausted:
                         break
                     idle = self.cfg.idle_timeout_s
-                    if idle is not None and time.monotonic() - last_frame > idle:
+                    if idle is not None and last_frame is not None and time.monotonic() - last_frame > idle:
                         self.stats["stopped: idle"] += 1
                         break
                     continue

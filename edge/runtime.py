@@ -15,13 +15,18 @@
    in ``shed["neighbour budget"]`` -- those objects may still be targets themselves.
 5. *Predict*: a target present at all T ticks of the window ending at the newest tick gets
    the model (``edge.assemble``: the featurizer's node set, the buffers' history, the numpy
-   twin of ``hit.model.model_inputs``), anchored at that tick (``t_obj`` = tick time, which
+   twin of ``hit.model.model_inputs``; the node axis trimmed to the nodes present when the
+   model allows it), anchored at that tick (``t_obj`` = tick time, which
    is at most one grid step before the frame time). A model prediction is computed once per
    tick and reused by later frames before the next tick (10 Hz input: every other frame).
    Any other target (too little history, not on the newest tick) gets constant velocity
    from its latest raw sample (``t_obj`` = that sample's time), flagged ``cv_fallback``.
    Output points are translated back to the source frame; modes are sorted by probability,
    cut at ``model.max_modes`` and ``model.min_prob`` (the most probable mode is kept).
+
+If the featurizer's capacity is exceeded (more track instances within T ticks than
+``max_objects``, possible only with heavy id churn) it is restarted, counted in
+``stats["featurizer reset: capacity"]``.
 
 Invariant (tested): ``received == predicted + shed["object capacity"] + shed["target
 budget"] + sum(invalid)``.
@@ -35,7 +40,7 @@ import numpy as np
 
 from featurizer.config import FeaturizerConfig
 from featurizer.streaming import StreamingFeaturizer
-from hit.errors import ConfigError, DataFormatError
+from hit.errors import BudgetExceeded, ConfigError, DataFormatError
 from transports.frames import DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, PredictionFrame, TrackFrame
 
 from .assemble import model_inputs_np, nearest_first, translate_to_target
@@ -141,7 +146,14 @@ class EdgeRuntime:
             self.stats["silent ticks skipped"] += res.skipped_ticks
         for k in res.ticks.tolist():
             keys, states = self.buffers.tick_members(k)
-            self._feat = self.featurizer.step(keys, states)
+            try:
+                self._feat = self.featurizer.step(keys, states)
+            except BudgetExceeded:
+                # more track instances within T ticks than its capacity (heavy id churn):
+                # start the featurizer afresh (its history is lost, counted) and step again
+                self.stats["featurizer reset: capacity"] += 1
+                self.featurizer = StreamingFeaturizer(self.featurizer_cfg, n_threads=self.cfg.loop.featurizer_threads)
+                self._feat = self.featurizer.step(keys, states)
             self._feat_row = {key: i for i, key in enumerate(keys.tolist())}
             self._feat_tick = k
             self._cache.clear()
@@ -189,17 +201,29 @@ class EdgeRuntime:
         return PredictionFrame(frame.source, frame.t, frame.seq, track_id=ids[targets], t_obj=t_obj,
                                cv_fallback=~use_model, n_modes=n_modes, probs=probs, points=points)
 
-    def window_inputs(self, keys: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    def window_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of
-        ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame)."""
+        ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame).
+
+        trim: cut the node axis after the last node present in any window of the batch
+        (exact: absent nodes contribute nothing to HiT; the ONNX export has a dynamic node
+        axis). Default: trim when the predictor takes any node count."""
+        if trim is None:
+            trim = self.predictor.n_nodes is None
         rows = np.array([self._feat_row[int(k)] for k in keys], np.int64)
         node_keys = self._feat.node_ids[rows]                                   # (B,N) keys, -1 absent
+        n_keep = node_keys.shape[1]
+        if trim:
+            used = np.nonzero((node_keys >= 0).any(axis=0))[0]
+            n_keep = int(used[-1]) + 1 if used.size else 1
+            node_keys = node_keys[:, :n_keep]
         node_slots = np.array([[self.buffers.slot_of_key(k) if k >= 0 else -1 for k in row]
                                for row in node_keys.tolist()], np.int64)
         hist, mask = self.buffers.history(node_slots, self._feat_tick)
         hist, origin = translate_to_target(hist, mask)
         f = self._feat.features
-        feats = {"polar": f.polar[rows], "bie": f.bie[rows], "bfe": f.bfe[rows], "H": f.H[rows]}
+        feats = {"polar": f.polar[rows, :, :n_keep], "bie": f.bie[rows, :, :n_keep],
+                 "bfe": f.bfe[rows, :, :n_keep], "H": f.H[rows, :n_keep]}
         return model_inputs_np({"hist": hist, "hist_mask": mask}, feats), origin
 
     def _run_model(self, keys: np.ndarray) -> None:

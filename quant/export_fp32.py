@@ -3,12 +3,15 @@ GRU-unrolled NPU export replaces it).
 
 ``export_fp32(checkpoint, out)`` writes an ONNX file with inputs ``hit.model.INPUT_NAMES``
 (``hist (B,T,N,6) float32, hist_mask (B,T,N) bool, node_mask (B,N) bool, polar (B,T,N,4),
-bie (B,T,N,3), bfe (B,T,N,3), H (B,N,3)``), a dynamic batch axis B (T and N fixed by the
-checkpoint's config), and outputs ``traj (B,9,25,5)`` and ``mode_logp (B,9)``. It is traced
+bie (B,T,N,3), bfe (B,T,N,3), H (B,N,3)``), a dynamic batch axis B and a dynamic node axis N
+(T fixed by the checkpoint's config; N may be below the config's ``n_nodes``: the model is
+permutation invariant and absent nodes contribute exactly nothing, so the runtime trims a batch
+to the nodes present -- as training does), and outputs ``traj (B,9,25,5)`` and
+``mode_logp (B,9)``. It is traced
 with a batch of ``batch`` >= 2 random windows (a batch of 1 lets the tracer fold the batch
 size into reshapes) via ``torch.onnx.export(dynamo=False, opset_version=17)``, and checked
 against PyTorch on fresh inputs (``parity``, max abs difference of ``traj`` and
-``mode_logp``; ``ModelLoadError`` past ``tol``).
+``mode_logp``, at the config's N and at N = 7; ``ModelLoadError`` past ``tol``).
 
     python -m quant.export_fp32 hit/weights/hit-s.pt hit-s.onnx
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +64,7 @@ def torch_outputs(model: HiT, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray
     return out.traj.numpy(), out.mode_logp.numpy()
 
 
-def export_model(model: HiT, out, batch: int = 4, seed: int = 0) -> Path:
+def export_model(model: HiT, out, batch: int = 4, seed: int = 0, dynamic_nodes: bool = True) -> Path:
     """Export ``model`` (eval mode) to ``out``; see the module docstring."""
     if batch < 2:
         raise ConfigError(f"export batch must be >= 2 (got {batch}): batch 1 gets folded into the graph")
@@ -70,6 +74,11 @@ def export_model(model: HiT, out, batch: int = 4, seed: int = 0) -> Path:
     x = random_inputs(model.cfg, batch, np.random.default_rng(seed))
     args = tuple(torch.from_numpy(x[k]) for k in INPUT_NAMES)
     dyn = {k: {0: "batch"} for k in (*INPUT_NAMES, *OUTPUT_NAMES)}
+    if dynamic_nodes:
+        for k in ("hist", "hist_mask", "polar", "bie", "bfe"):
+            dyn[k][2] = "nodes"
+        for k in ("node_mask", "H"):
+            dyn[k][1] = "nodes"
     with torch.no_grad():
         torch.onnx.export(_Exportable(model), args, str(out), input_names=list(INPUT_NAMES),
                           output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, opset_version=17,
@@ -77,11 +86,13 @@ def export_model(model: HiT, out, batch: int = 4, seed: int = 0) -> Path:
     return out
 
 
-def parity(model: HiT, onnx_path, batch: int = 3, seed: int = 1) -> float:
-    """Max abs difference between PyTorch and ONNX Runtime on ``batch`` random windows."""
+def parity(model: HiT, onnx_path, batch: int = 3, seed: int = 1, n_nodes: int | None = None) -> float:
+    """Max abs difference between PyTorch and ONNX Runtime on ``batch`` random windows
+    (``n_nodes`` nodes each; default the config's)."""
     import onnxruntime as ort
 
-    x = random_inputs(model.cfg, batch, np.random.default_rng(seed))
+    cfg = model.cfg if n_nodes is None else replace(model.cfg, n_nodes=n_nodes)
+    x = random_inputs(cfg, batch, np.random.default_rng(seed))
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     traj, logp = sess.run(list(OUTPUT_NAMES), {k: x[k] for k in INPUT_NAMES})
     t_traj, t_logp = torch_outputs(model, x)
@@ -94,7 +105,7 @@ def export_fp32(checkpoint, out, batch: int = 4, tol: float = 1e-5) -> Path:
     if not isinstance(model, HiT):
         raise ModelLoadError(f"{checkpoint}: only HiT checkpoints are exported, got {type(model).__name__}")
     path = export_model(model, out, batch)
-    err = parity(model, path)
+    err = max(parity(model, path), parity(model, path, batch=5, n_nodes=7, seed=2))
     if err > tol:
         raise ModelLoadError(f"{path}: ONNX differs from PyTorch by {err:.2e} > {tol:.0e}")
     return path

@@ -1,5 +1,5 @@
 """Ship the weights trained by scripts/train_all.sh: copy the best checkpoints into
-hit/weights/ and write hit/weights/MODEL_CARD.md (data, seed, command, metrics, commit,
+hit/weights/, export HiT (S) to fp32 ONNX for the runtime, and write hit/weights/MODEL_CARD.md (data, seed, command, metrics, commit,
 sha256 of each artifact).
 
     .venv/bin/python scripts/model_card.py [RUN_DIR]      (default runs/train)
@@ -32,6 +32,11 @@ def main(run_dir: Path) -> int:
         hist = json.loads((run_dir / name / "history.json").read_text())
         epochs = len(hist["history"])
         rows.append(f"| `{fname}` | {name} | {dst.stat().st_size / 1024:.0f} KiB | {epochs} | `{sha256(dst)}` |")
+    # the runtime's model boundary: fp32 ONNX of HiT (S), parity-checked against PyTorch at export
+    from quant.export_fp32 import export_fp32  # noqa: PLC0415 (torch only here)
+    onnx_path = export_fp32(out / "hit-s.pt", out / "hit-s.onnx")
+    rows.append(f"| `{onnx_path.name}` | hit (fp32 ONNX, opset 17, parity <= 1e-5) | "
+                f"{onnx_path.stat().st_size / 1024:.0f} KiB | - | `{sha256(onnx_path)}` |")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     wall = (run_dir / "wall_time.txt").read_text().strip() if (run_dir / "wall_time.txt").exists() else "?"
     card = f"""# Model card: HiT (S), -BA and V-LSTM (first shipped weights)

@@ -118,3 +118,86 @@ def test_translate_to_target_matches_windows_convention(us101_windows):
     out, origin = translate_to_target(np.where(w.hist_mask[..., None], hist, 0.0), w.hist_mask)
     np.testing.assert_allclose(origin, w.hist[:, -1, 0, 0:2] + shift, atol=1e-9)
     np.testing.assert_allclose(out, w.hist, atol=1e-5)
+
+
+def test_runtime_windows_equal_training_windows_on_us101(us101_path):
+    """The runtime's resampled, translated history of a target and its neighbours equals the
+    offline training window (hit.data.windows) of the same vehicle at the same t0, for every
+    vehicle both contain (the neighbour *sets* may differ: windows use lanes when known)."""
+    from hit.data.loaders import load
+    from hit.data.windows import make_windows
+    from transports.replay import open_replay
+
+    tracks, _ = load(us101_path)
+    w = make_windows(tracks, progress=False)
+    rt = EdgeRuntime(EdgeConfig(loop=LoopConfig(warmup=False)))
+    with open_replay(us101_path, max_frames=161) as src:
+        for frame in src:
+            rt.process(frame)
+    t_end = frame.t
+    k = rt._feat_tick
+    assert abs(k * 0.2 - t_end) < 1e-6                      # the last frame is on a grid instant
+    sel = np.nonzero(np.abs(w.t0 - t_end) < 1e-3)[0]
+    assert len(sel) >= 5
+    keys, rows = [], []
+    for i in sel.tolist():
+        s = rt.buffers._slot_of_id.get(int(w.node_ids[i, 0]))
+        if s is not None and rt.buffers.present(np.array([s]), k).all():
+            keys.append(int(rt.buffers.key[s]))
+            rows.append(i)
+    assert len(rows) >= 5
+    inputs, _ = rt.window_inputs(np.array(keys))
+    node_keys = rt._feat.node_ids[[rt._feat_row[kk] for kk in keys]]
+    compared = 0
+    for b, i in enumerate(rows):
+        ids_rt = [int(rt.buffers.track_id[rt.buffers.slot_of_key(kk)]) if kk >= 0 else -1 for kk in node_keys[b]]
+        for n_w, tid in enumerate(w.node_ids[i].tolist()):
+            if tid < 0 or tid not in ids_rt:
+                continue
+            n_r = ids_rt.index(tid)
+            np.testing.assert_array_equal(inputs["hist_mask"][b, :, n_r], w.hist_mask[i, :, n_w])
+            m = w.hist_mask[i, :, n_w]
+            np.testing.assert_allclose(inputs["hist"][b, m, n_r], w.hist[i, m, n_w], atol=2e-4)
+            compared += 1
+        assert ids_rt[0] == w.node_ids[i, 0]
+    assert compared > len(rows)                             # neighbours compared too
+
+
+def test_empty_frames_and_silence_keep_the_grid_going():
+    rt = EdgeRuntime(EdgeConfig(loop=LoopConfig(warmup=False)))
+    for j in range(20):
+        rt.process(_frame(20.0 + 0.1 * j, j, [0.0, 3.0], [1.0 * j, 5.0 + j]))
+    pred, diag = rt.process(_frame(22.0, 20, [], []))
+    assert len(pred) == 0 and diag.received == 0 and diag.predicted == 0
+    pred, diag = rt.process(_frame(22.1, 21, [0.0], [21.0]))      # back after 0.2 s: continues
+    assert len(pred) == 1 and rt.buffers.restarts == {}
+    pred, diag = rt.process(_frame(30.0, 22, [0.0], [21.0]))      # 8 s of silence: restart
+    assert rt.buffers.restarts["gap"] == 1 and bool(pred.cv_fallback[0])
+
+
+def test_config_file_overrides_and_rejects_unknown_keys(tmp_path):
+    import json
+
+    from edge.config import load_config
+    from hit.errors import ConfigError
+
+    p = tmp_path / "edge.json"
+    p.write_text(json.dumps({"budget": {"max_targets": 7}, "loop": {"deadline_ms": 25.0}}))
+    cfg = load_config(p)
+    assert cfg.budget.max_targets == 7 and cfg.loop.deadline_ms == 25.0 and cfg.grid == EdgeConfig().grid
+    p.write_text(json.dumps({"budget": {"max_target": 7}}))
+    with pytest.raises(ConfigError, match="max_target"):
+        load_config(p)
+    p.write_text(json.dumps({"model": {"kind": "onnx"}}))
+    with pytest.raises(ConfigError, match="onnx_path"):
+        load_config(p)
+
+
+def test_id_churn_past_featurizer_capacity_restarts_it_counted():
+    cfg = EdgeConfig(budget=BudgetConfig(max_targets=4, max_objects=4), loop=LoopConfig(warmup=False))
+    rt = EdgeRuntime(cfg)
+    for j in range(12):                           # 4 brand-new ids every 0.2 s
+        pred, diag = rt.process(_frame(40.0 + 0.2 * j, j, [0.0, 3.0, -3.0, 0.0], [0.0, 10.0, 20.0, 30.0],
+                                       ids=np.arange(4) + 4 * j))
+        assert diag.predicted == 4 and bool(pred.cv_fallback.all())
+    assert rt.stats["featurizer reset: capacity"] > 0

@@ -122,3 +122,10 @@ def test_onnx_predictor_equals_pytorch_on_runtime_windows(onnx_model, us101_path
     ref[..., 0:2] += origin[0]
     np.testing.assert_allclose(q_pub, ref, atol=2e-3)      # float32 at ~1e2-m source coordinates
     assert pred.cv_fallback.sum() < len(pred)
+    # trimming the node axis to the nodes present changes nothing
+    assert inputs["hist"].shape[2] < 25
+    full, _ = rt.window_inputs(np.array(keys), trim=False)
+    assert full["hist"].shape[2] == 25
+    traj_f, probs_f = pred_onnx.predict(full)
+    np.testing.assert_allclose(traj_f, traj, atol=1e-5)
+    np.testing.assert_allclose(probs_f, probs, atol=1e-6)

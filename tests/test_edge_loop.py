@@ -1,0 +1,164 @@
+"""edge.loop over the in-process transport with a replay of the real US-101 extract; stale
+frames, a slow sink, diagnostics; `hit-edge run` end to end."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from edge.config import EdgeConfig, LoopConfig, ModelConfig
+from edge.loop import StreamingLoop
+from edge.runtime import EdgeRuntime
+from transports.base import Sink
+from transports.frames import Diagnostics, PredictionFrame
+from transports.inproc import InprocChannel, InprocSink, InprocSource
+from transports.publish import publish
+from transports.replay import open_replay
+
+N_FRAMES = 100
+
+
+@pytest.fixture(scope="module")
+def onnx_path(tmp_path_factory):
+    import torch
+
+    from hit.model import HiT, save_checkpoint
+    from quant.export_fp32 import export_fp32
+
+    torch.manual_seed(1)
+    d = tmp_path_factory.mktemp("edge_loop")
+    return export_fp32(save_checkpoint(d / "hit-s.pt", HiT().eval()), d / "hit-s.onnx")
+
+
+@pytest.fixture(scope="module")
+def us101_frames(us101_path):
+    with open_replay(us101_path, max_frames=N_FRAMES) as src:
+        return list(src)
+
+
+def _drain(channel):
+    out = []
+    while len(channel):
+        out.append(channel.get(0))
+    return out
+
+
+def test_loop_answers_every_frame_of_us101_replay(onnx_path, us101_path, us101_frames):
+    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(onnx_path)),
+                     loop=LoopConfig(answer="every", deadline_ms=50.0, warmup=False))
+    rt = EdgeRuntime(cfg)
+    tracks_in, preds_out = InprocChannel(4 * N_FRAMES), InprocChannel(4 * N_FRAMES)
+    rt.warmup()
+    # a replay publisher thread at 10x the recorded pace -> in-process channel -> the loop
+    with open_replay(us101_path, max_frames=N_FRAMES, realtime=True, speed=10.0) as rep, \
+            InprocSink(tracks_in, wire_format="binary") as pub_sink, InprocSource(tracks_in) as src, \
+            InprocSink(preds_out) as sink:
+        pub = threading.Thread(target=publish, args=(rep, pub_sink), daemon=True)
+        pub.start()
+        loop = StreamingLoop(src, sink, rt, max_frames=N_FRAMES)
+        stats = loop.run()
+        pub.join(10)
+    out = _drain(preds_out)
+    preds = [x for x in out if isinstance(x, PredictionFrame)]
+    diags = [x for x in out if isinstance(x, Diagnostics)]
+    assert stats["frames answered"] == N_FRAMES == len(preds) == len(diags)
+    assert stats["stale frames dropped"] == 0 and stats["answers dropped: sink slow"] == 0
+    for frame, pred, diag in zip(us101_frames, preds, diags):
+        assert (pred.source, pred.seq, pred.t) == (frame.source, frame.seq, frame.t)
+        assert sorted(pred.track_id.tolist()) == sorted(frame.tracks.track_id.tolist())
+        assert (diag.seq, diag.received, diag.predicted) == (frame.seq, len(frame), len(pred))
+        assert diag.processing_time_ms > 0 and diag.cyclic_time_ms >= 0
+        assert diag.is_processing_in_time == (diag.processing_time_ms <= 50.0)
+        assert diag.received == diag.predicted + diag.shed.get("target budget", 0) + \
+            diag.shed.get("object capacity", 0) + diag.invalid_total
+        assert np.all(np.isfinite(pred.points)) and np.all(pred.points[..., 2:4][pred.probs > 0] > 0)
+    # frames arrive every ~10 ms at 10x: cyclic time is the pace, not the processing time
+    cyc = np.array([d.cyclic_time_ms for d in diags[1:]])
+    assert 3.0 < np.median(cyc) < 40.0
+    # the extract's first tracks reach 16 grid steps (3 s) within these 10 s: both kinds appear
+    assert rt.stats["model predictions"] > 0 and rt.stats["cv predictions"] > 0
+    last = preds[-1]
+    assert (~last.cv_fallback).any() and np.all(last.n_modes[~last.cv_fallback] == 9)
+
+
+def test_newest_frame_answered_stale_ones_ingested_and_counted(us101_frames):
+    cfg = EdgeConfig(loop=LoopConfig(answer="newest", warmup=False, idle_timeout_s=0.3))
+    rt = EdgeRuntime(cfg)
+    ch, out = InprocChannel(1000), InprocChannel(1000)
+    for f in us101_frames[:40]:
+        ch.put(f)
+    with InprocSource(ch) as src, InprocSink(out) as sink:
+        loop = StreamingLoop(src, sink, rt, send_diagnostics=False)
+        stats = loop.run()
+    preds = _drain(out)
+    assert stats["frames received"] == 40
+    assert stats["frames answered"] + stats["stale frames dropped"] == 40
+    assert stats["stale frames dropped"] >= 39 - 1 and preds[-1].seq == us101_frames[39].seq
+    # stale frames still fed the history: 40 frames at 10 Hz = 20 grid ticks
+    assert rt.stats["ticks"] == 20
+
+
+class _SlowSink(Sink):
+    """A real sink that takes 30 ms per message (a slow consumer)."""
+
+    def __init__(self):
+        super().__init__("slow")
+        self.got = []
+
+    def _send(self, frame):
+        time.sleep(0.03)
+        self.got.append(frame)
+
+
+def test_slow_sink_never_blocks_the_loop(us101_frames):
+    cfg = EdgeConfig(loop=LoopConfig(answer="every", warmup=False, publish_queue=2))
+    ch = InprocChannel(1000)
+    for f in us101_frames[:30]:
+        ch.put(f)
+    sink = _SlowSink()
+    with InprocSource(ch) as src, sink:
+        loop = StreamingLoop(src, sink, EdgeRuntime(cfg), max_frames=30, send_diagnostics=False)
+        t0 = time.monotonic()
+        stats = loop.run()
+        elapsed = time.monotonic() - t0
+    assert stats["frames answered"] == 30
+    assert stats["answers dropped: sink slow"] > 0
+    assert stats["answers published"] + stats["answers dropped: sink slow"] == 30
+    assert len(sink.got) == stats["answers published"]
+    assert elapsed < 30 * 0.03                       # did not wait for the sink per frame
+    assert sink.got[-1].seq == us101_frames[29].seq  # the newest answer got through
+
+
+class _FailingSink(Sink):
+    def __init__(self):
+        super().__init__("failing")
+
+    def _send(self, frame):
+        raise RuntimeError("sink exploded")
+
+
+def test_publisher_failure_is_reraised(us101_frames):
+    ch = InprocChannel(100)
+    for f in us101_frames[:5]:
+        ch.put(f)
+    from hit.errors import HitEdgeError
+    with InprocSource(ch) as src, _FailingSink() as sink:
+        loop = StreamingLoop(src, sink, EdgeRuntime(EdgeConfig(loop=LoopConfig(warmup=False, idle_timeout_s=0.5))))
+        with pytest.raises(HitEdgeError, match="sink exploded"):
+            loop.run()
+
+
+def test_cli_run_replay_to_file(onnx_path, us101_path, tmp_path):
+    from hit.cli import main
+    from transports.file_io import read_frames
+
+    out = tmp_path / "pred.bin"
+    rc = main(["run", "--source", f"replay:{us101_path}", "--sink", f"file:{out}", "--model", str(onnx_path),
+               "--max-frames", "40"])
+    assert rc == 0
+    frames = list(read_frames(out))
+    preds = [f for f in frames if isinstance(f, PredictionFrame)]
+    diags = [f for f in frames if isinstance(f, Diagnostics)]
+    assert len(preds) == len(diags) == 40
+    assert [p.seq for p in preds] == list(range(40))
+    assert all(d.predicted == len(p) for p, d in zip(preds, diags))
