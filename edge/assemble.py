@@ -29,7 +29,6 @@ def nearest_first(xy: np.ndarray, reference: tuple[float, float], limit: int) ->
     """Budget selection. xy (M, 2) metres; returns (kept (<=limit,) int64 indices into xy,
     nearest first; shed (M - kept,) int64 indices, in input order)."""
     xy = np.asarray(xy, np.float64)
-    m = xy.shape[0]
     d2 = (xy[:, 0] - reference[0]) ** 2 + (xy[:, 1] - reference[1]) ** 2
     order = np.argsort(d2, kind="stable")
     kept = order[:limit].astype(np.int64)

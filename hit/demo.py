@@ -17,10 +17,11 @@ import time
 from pathlib import Path
 
 from hit import metrics, paths
-from hit.baselines_kinematic import KINEMATIC_BASELINES
-from hit.data.cli import stats_main
+from hit.baselines_kinematic import KINEMATIC_BASELINES, KinematicConfig
+from hit.data import stats
 from hit.data.loaders import load
-from hit.data.windows import WindowConfig, make_windows
+from hit.data.split import TEST
+from hit.data.windows import WindowConfig, Windows, make_windows
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,17 +34,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="real recording to evaluate on (default: the shared US-101 extract)")
 
 
-def baseline_table(path: Path, cfg: WindowConfig) -> list[str]:
-    """Markdown rows of the kinematic baselines on the test split of one file."""
-    tracks, _ = load(path)
-    w = make_windows(tracks, cfg, progress=False)
-    test = w.take(w.split == 2)
+def baseline_rows(name: str, w: Windows, dt: float) -> list[str]:
+    """Markdown rows of the kinematic baselines on the test split of windows ``w``."""
+    test = w.take(w.split == TEST)
     rows = []
-    for name, fn in KINEMATIC_BASELINES.items():
-        pred = fn(test.hist)
-        r = metrics.rmse_at(pred, test.fut)
+    for model, fn in KINEMATIC_BASELINES.items():
+        pred = fn(test.hist, KinematicConfig(dt=dt, fut_steps=test.fut.shape[1]))
+        r = metrics.rmse_at(pred, test.fut, dt=dt)
         cells = " | ".join(f"{r[h]:.2f}" for h in metrics.HORIZONS_S)
-        rows.append(f"| {path.name} | {name} | {len(test)} | {cells} | "
+        rows.append(f"| {name} | {model} | {len(test)} | {cells} | "
                     f"{metrics.ade(pred, test.fut):.2f} | {metrics.fde(pred, test.fut):.2f} |")
     return rows
 
@@ -62,15 +61,16 @@ def run(args: argparse.Namespace) -> int:
     print(f"      {scene.tracks_path}: {len(scene.tracks)} rows, {scene.tracks.n_tracks()} vehicles")
 
     print("[2/3] windows (3 s history, 5 s horizon, 5 Hz):")
-    from hit.data.stats import format_text
-    for block in stats_main([real, scene.tracks_path], cfg)["files"]:
-        print(format_text(block))
+    table = []
+    for path in (Path(real), scene.tracks_path):
+        tracks, report = load(path)
+        w = make_windows(tracks, cfg, progress=False)
+        print(stats.format_text(stats.to_dict(stats.summarize(path, tracks, report, w, cfg.dt, cfg.time_tol))))
+        table += baseline_rows(path.name, w, cfg.dt)
 
     print("[3/3] kinematic baselines on the test split (RMSE in m):")
     print("| data | model | windows | 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for p in (real, scene.tracks_path):
-        for row in baseline_table(Path(p), cfg):
-            print(row)
+    print("\n".join(table))
     print(f"demo finished in {time.perf_counter() - t_start:.1f} s")
     return 0

@@ -49,9 +49,13 @@ def test_unknown_formats_raise_naming_file_and_expectation(tmp_path):
         load(odd)
     assert str(odd) in str(err.value) and err.value.line == 1
     assert "native NGSIM" in err.value.reason and "highD" in err.value.reason
+    (tmp_path / "thing.parquet").write_bytes(b"PAR1")
     with pytest.raises(DataFormatError) as err:
         load(tmp_path / "thing.parquet")
     assert "unknown file type '.parquet'" in err.value.reason
+    with pytest.raises(DataFormatError) as err:
+        load(tmp_path / "missing.csv")
+    assert err.value.reason == "no such file" and "missing.csv" in str(err.value)
     hd = write_highd(tmp_path, _truth())
     renamed = hd.with_name("tracks_01.csv")
     hd.rename(renamed)

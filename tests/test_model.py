@@ -14,7 +14,7 @@ from hit.model import (
     HiT, HiTConfig, HiTOutput, HypergraphConv, cv_anchor, load_checkpoint, most_likely,
     parameter_breakdown, save_checkpoint, sinusoidal_encoding,
 )
-from test_model_inputs import F, N, T, fill_absent_with_garbage, permute_neighbours, random_inputs
+from test_model_inputs import F, N, fill_absent_with_garbage, permute_neighbours, random_inputs
 
 torch.set_num_threads(1)
 PAPER_PARAMS = 102_400

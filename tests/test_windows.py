@@ -436,13 +436,7 @@ def test_bad_config_and_bad_file(tmp_path):
 # --------------------------------------------------------------------------------------
 # the real US-101 extract
 def load_us101(path) -> Tracks:
-    """The shared loader when it exists; else a minimal numpy read of the extract's columns."""
-    try:
-        from hit.data.loaders import load  # noqa: PLC0415
-    except ImportError:  # the loader registry is being written in parallel
-        a = np.genfromtxt(path, delimiter=",", skip_header=1, usecols=(0, 3, 4, 5, 6, 7))
-        return Tracks.from_columns(sources=("us101",), track_id=a[:, 0].astype(np.int64), t=a[:, 1] / 1000.0,
-                                   x=a[:, 2], y=a[:, 3], vy=a[:, 4], ay=a[:, 5]).sorted()
+    from hit.data.loaders import load  # noqa: PLC0415
     tracks, _report = load(path)
     return tracks
 

@@ -14,17 +14,73 @@ python-can's interface table does).
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import threading
+import time
 from abc import ABC, abstractmethod
-from collections import Counter
-from collections.abc import Iterator
+from collections import Counter, deque
+from collections.abc import Iterator, Mapping
+from typing import TypeVar
 
-from hit.errors import ConfigError, HitEdgeError, TransportUnavailable
+from hit.errors import ConfigError, DecodeError, HitEdgeError, TransportUnavailable
 
+from . import wire
 from .frames import Diagnostics, PredictionFrame, TrackFrame
 
 OutFrame = PredictionFrame | Diagnostics | TrackFrame
+_Cfg = TypeVar("_Cfg")
+
+
+def checked_replace(cfg: _Cfg, overrides: Mapping[str, object], where: str) -> _Cfg:
+    """``dataclasses.replace(cfg, **overrides)`` for a (frozen) config dataclass instance, but
+    an override that is not a field of ``cfg`` raises ``ConfigError`` naming it, ``where``
+    (who was given it) and the valid field names, instead of a bare TypeError."""
+    known = [f.name for f in dataclasses.fields(cfg)]
+    bad = sorted(set(overrides) - set(known))
+    if bad:
+        raise ConfigError(f"{where}: unknown option{'s' if len(bad) > 1 else ''} {bad} for "
+                          f"{type(cfg).__name__}; valid: {sorted(known)}")
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
+
+class DropOldestQueue:
+    """A bounded, thread-safe FIFO (at most ``maxsize`` items) that never blocks a producer:
+    ``put`` on a full queue drops the *oldest* item (in a streaming loop the newest state
+    matters) and returns False so the caller can count the drop; ``get(timeout)`` waits on
+    a condition up to a deadline. ``what`` names the queue in errors."""
+
+    def __init__(self, maxsize: int = 256, what: str = "DropOldestQueue"):
+        if maxsize < 1:
+            raise ConfigError(f"{what} maxsize must be >= 1, got {maxsize}")
+        self.maxsize = maxsize
+        self._items: deque = deque()
+        self._cond = threading.Condition()
+
+    def put(self, item) -> bool:
+        """Append; returns False if the oldest item had to be dropped to make room."""
+        with self._cond:
+            lost = len(self._items) >= self.maxsize
+            if lost:
+                self._items.popleft()
+            self._items.append(item)
+            self._cond.notify()
+            return not lost
+
+    def get(self, timeout: float | None):
+        """The oldest item, or None after ``timeout`` s (None: wait forever; 0: poll)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while not self._items:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self._items.popleft()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
 
 
 class _Endpoint:
@@ -112,6 +168,34 @@ class Source(_Endpoint, ABC):
     @abstractmethod
     def _recv(self, timeout: float | None) -> TrackFrame | None:
         ...
+
+    def _accept(self, item) -> TrackFrame | None:
+        """``item`` (a frame object or wire bytes) as a track frame, or None after counting
+        why it was dropped: "undecodable payload" (bytes that ``wire.decode`` rejects; the
+        first error is kept in ``drop_examples``) or "not a track frame" (another kind)."""
+        if isinstance(item, (bytes, bytearray, memoryview)):
+            try:
+                item = wire.decode(item)
+            except DecodeError as exc:
+                self.drop("undecodable payload", detail=str(exc))
+                return None
+        if isinstance(item, TrackFrame):
+            return item
+        self.drop("not a track frame", detail=type(item).__name__)
+        return None
+
+    def _recv_from(self, queue: DropOldestQueue, timeout: float | None) -> TrackFrame | None:
+        """The next acceptable track frame from ``queue`` within ``timeout`` s (see
+        ``_accept``), or None."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            item = queue.get(left)
+            if item is None:
+                return None
+            frame = self._accept(item)
+            if frame is not None:
+                return frame
 
     def __iter__(self) -> Iterator[TrackFrame]:
         """Frames until the source is exhausted (blocks on live sources)."""

@@ -60,8 +60,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter, deque
-from dataclasses import dataclass, field, fields, replace
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +70,7 @@ from hit import paths
 from hit.errors import ConfigError, DecodeError, HitEdgeError, TransportUnavailable
 from hit.schema import ObjectClass, Tracks
 
-from .base import Source
+from .base import DropOldestQueue, Source, checked_replace
 from .frames import TrackFrame
 
 ID_STATUS, ID_GENERAL, ID_QUALITY, ID_EXTENDED = 0x60A, 0x60B, 0x60C, 0x60D
@@ -157,18 +157,21 @@ class _Pending:
 class Ars408Decoder:
     """Feeds ``can.Message``s, returns complete ``RadarCycle``s (see the module docstring).
 
-    ``dropped``: Counter of dropped cycles / messages by reason; ``ignored_ids``: Counter of
-    non-ARS408 ids; ``stats``: Counter of cycles emitted, partial quality/extended, ego.
+    ``dropped``: Counter of dropped cycles / messages by reason (with the first detail per
+    reason in ``drop_examples``); ``ignored_ids``: Counter of non-ARS408 ids; ``stats``:
+    Counter of cycles emitted, partial quality/extended, ego. A source passes its own
+    ``dropped`` / ``drop_examples`` so the decoder counts straight into them (one counter).
     """
 
-    def __init__(self, config: Ars408Config = Ars408Config(), db=None):
+    def __init__(self, config: Ars408Config = Ars408Config(), db=None, *,
+                 dropped: Counter | None = None, drop_examples: dict[str, str] | None = None):
         self.config = config
         self.db = db if db is not None else load_dbc(config.dbc_path)
         self._msgs = {fid: self.db.get_message_by_frame_id(fid)
                       for fid in (ID_STATUS, *OBJECT_IDS, ID_RADAR_STATE, ID_SPEED, ID_YAW_RATE)
                       if _has(self.db, fid)}
-        self.dropped: Counter = Counter()
-        self.drop_examples: dict[str, str] = {}
+        self.dropped: Counter = Counter() if dropped is None else dropped
+        self.drop_examples: dict[str, str] = {} if drop_examples is None else drop_examples
         self.ignored_ids: Counter = Counter()
         self.stats: Counter = Counter()
         self.meas_counter_steps: Counter = Counter()
@@ -393,6 +396,25 @@ def _wrap(a: float) -> float:
 # =========================================================================================
 # the CAN source
 # =========================================================================================
+class CycleQueue(DropOldestQueue):
+    """Decoded ``RadarCycle``s waiting for ``recv`` (shared by ``CanSource`` and the CAN log
+    replay): at most ``maxsize``; past it the oldest cycle is dropped and counted on
+    ``owner`` (a Source) as "cycle dropped: source queue full (consumer too slow), oldest
+    dropped"."""
+
+    FULL = "cycle dropped: source queue full (consumer too slow), oldest dropped"
+
+    def __init__(self, owner: Source, maxsize: int):
+        super().__init__(maxsize, what=f"{owner.name} cycle queue")
+        self._owner = owner
+
+    def extend(self, cycles: list[RadarCycle]) -> None:
+        """Queue ``cycles`` in order, counting any oldest one dropped to make room."""
+        for cyc in cycles:
+            if not self.put(cyc):
+                self._owner.drop(self.FULL)
+
+
 @dataclass(frozen=True)
 class CanConfig:
     """Which python-can bus to read. ``bus_kwargs`` go to ``can.Bus`` (e.g.
@@ -412,22 +434,16 @@ class CanSource(Source):
     ``CanSource(interface="slcan", channel="/dev/pts/3")`` or ``CanSource(CanConfig(...))``;
     keyword fields override the config's. ``bus``: an already open python-can bus to use
     (not shut down on close). Frames: source = ``radar.source``, t = the 0x60A timestamp,
-    seq = 0, 1, 2, ... per emitted cycle. ``dropped`` is the decoder's Counter.
+    seq = 0, 1, 2, ... per emitted cycle. The decoder counts its drops into this source's
+    ``dropped`` / ``drop_examples``.
     """
 
     def __init__(self, config: CanConfig | None = None, *, bus=None, **overrides):
-        config = config or CanConfig()
-        known = {f.name for f in fields(CanConfig)}
-        bad = set(overrides) - known
-        if bad:
-            raise ConfigError(f"CanSource: unknown options {sorted(bad)}; known: {sorted(known)}")
-        self.config = replace(config, **overrides)
+        self.config = checked_replace(config or CanConfig(), overrides, "CanSource")
         super().__init__(f"can:{self.config.interface}:{self.config.channel}")
-        self.decoder = Ars408Decoder(self.config.radar)
-        self.dropped = self.decoder.dropped
-        self.drop_examples = self.decoder.drop_examples
+        self.decoder = Ars408Decoder(self.config.radar, dropped=self.dropped, drop_examples=self.drop_examples)
         self._bus, self._own_bus = bus, bus is None
-        self._ready: deque[RadarCycle] = deque()
+        self._ready = CycleQueue(self, self.config.max_ready_cycles)
         self._seq = 0
         self._last_wall = time.monotonic()
 
@@ -456,13 +472,6 @@ class CanSource(Source):
         if self._bus is not None and self._own_bus:
             self._bus.shutdown()
 
-    def _push(self, cycles: list[RadarCycle]) -> None:
-        for cyc in cycles:
-            if len(self._ready) >= self.config.max_ready_cycles:
-                self._ready.popleft()
-                self.decoder._drop("cycle dropped: source queue full (consumer too slow), oldest dropped")
-            self._ready.append(cyc)
-
     def _frame(self, cyc: RadarCycle) -> TrackFrame:
         f = TrackFrame(self.config.radar.source, cyc.t, self._seq, cyc.tracks)
         self._seq += 1
@@ -476,10 +485,10 @@ class CanSource(Source):
         first = True
         while True:
             if self._ready:
-                return self._frame(self._ready.popleft())
+                return self._frame(self._ready.get(0))
             now = time.monotonic()
             if self.decoder.pending and now - self._last_wall >= quiet:
-                self._push(self.decoder.close_cycle("bus silence"))
+                self._ready.extend(self.decoder.close_cycle("bus silence"))
                 continue
             left = None if deadline is None else max(0.0, deadline - now)
             if left == 0.0 and not first:
@@ -495,4 +504,4 @@ class CanSource(Source):
                 raise HitEdgeError(f"CAN source {self.name}: receive failed: {exc}") from exc
             if msg is not None:
                 self._last_wall = time.monotonic()
-                self._push(self.decoder.feed(msg))
+                self._ready.extend(self.decoder.feed(msg))

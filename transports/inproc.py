@@ -8,51 +8,19 @@ the sink counts it as ``dropped["channel full: oldest dropped"]``; the sink neve
 """
 from __future__ import annotations
 
-import threading
-import time
-from collections import deque
-
-from hit.errors import ConfigError, DecodeError
+from hit.errors import ConfigError
 
 from . import wire
-from .base import OutFrame, Sink, Source
+from .base import DropOldestQueue, OutFrame, Sink, Source
 from .frames import TrackFrame
 
 
-class InprocChannel:
-    """A bounded, thread-safe FIFO of frames or wire bytes (at most ``maxsize`` items)."""
+class InprocChannel(DropOldestQueue):
+    """A bounded, thread-safe FIFO of frames or wire bytes (at most ``maxsize`` items); a
+    ``DropOldestQueue``."""
 
     def __init__(self, maxsize: int = 256):
-        if maxsize < 1:
-            raise ConfigError(f"InprocChannel maxsize must be >= 1, got {maxsize}")
-        self.maxsize = maxsize
-        self._items: deque = deque()
-        self._cond = threading.Condition()
-
-    def put(self, item) -> bool:
-        """Append; returns False if the oldest item had to be dropped to make room."""
-        with self._cond:
-            lost = len(self._items) >= self.maxsize
-            if lost:
-                self._items.popleft()
-            self._items.append(item)
-            self._cond.notify()
-            return not lost
-
-    def get(self, timeout: float | None):
-        """The oldest item, or None after ``timeout`` s (None: wait forever)."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            while not self._items:
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    return None
-                self._cond.wait(left)
-            return self._items.popleft()
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
+        super().__init__(maxsize, what="InprocChannel")
 
 
 class InprocSink(Sink):
@@ -80,18 +48,4 @@ class InprocSource(Source):
         self.channel = channel
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            item = self.channel.get(left)
-            if item is None:
-                return None
-            if isinstance(item, (bytes, bytearray, memoryview)):
-                try:
-                    item = wire.decode(item)
-                except DecodeError as exc:
-                    self.drop("undecodable payload", detail=str(exc))
-                    continue
-            if isinstance(item, TrackFrame):
-                return item
-            self.drop("not a track frame", detail=type(item).__name__)
+        return self._recv_from(self.channel, timeout)

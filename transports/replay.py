@@ -26,8 +26,8 @@ import numpy as np
 from hit.errors import ConfigError, DataFormatError
 from hit.schema import Tracks
 
-from .base import Source
-from .can_ars408 import Ars408Config, Ars408Decoder, RadarCycle
+from .base import Source, checked_replace
+from .can_ars408 import Ars408Config, Ars408Decoder, CycleQueue
 from .frames import TrackFrame
 
 CAN_LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc")
@@ -91,7 +91,7 @@ class TracksReplaySource(Source):
                  fmt: str = "auto", loader_options: dict | None = None, **overrides):
         if (path is None) == (tracks is None):
             raise ConfigError("TracksReplaySource needs exactly one of path or tracks")
-        self.config = ReplayConfig(**{**(vars(config) if config else {}), **overrides})
+        self.config = checked_replace(config or ReplayConfig(), overrides, "TracksReplaySource")
         super().__init__(f"replay:{path}" if path is not None else "replay:tracks")
         self.path = None if path is None else Path(path)
         self._tracks, self._fmt, self._loader_options = tracks, fmt, dict(loader_options or {})
@@ -155,24 +155,26 @@ class TracksReplaySource(Source):
 class CanLogReplaySource(Source):
     """Frames from an ARS408 CAN log (``can.LogReader``), one per complete radar cycle.
 
-    ``decoder`` is the ``Ars408Decoder`` (its ``dropped`` / ``stats`` are this source's).
-    Cycles are closed by the next 0x60A, by ``cycle_timeout_s`` of silence in the log's
-    clock, or at the end of the log.
+    ``decoder`` is the ``Ars408Decoder`` (it counts its drops into this source's
+    ``dropped``; its ``stats`` are this source's). Cycles are closed by the next 0x60A, by
+    ``cycle_timeout_s`` of silence in the log's clock, or at the end of the log. Decoded
+    cycles wait in a ``CycleQueue`` of ``READY_CYCLES`` (``recv`` drains it before reading
+    more of the log, so it holds at most 2 and never drops in practice).
     """
+
+    READY_CYCLES = 64
 
     def __init__(self, path, *, radar: Ars408Config | None = None, config: ReplayConfig | None = None,
                  **overrides):
-        self.config = ReplayConfig(**{**(vars(config) if config else {}), **overrides})
+        self.config = checked_replace(config or ReplayConfig(), overrides, "CanLogReplaySource")
         super().__init__(f"replay:{path}")
         self.path = Path(path)
-        self.decoder = Ars408Decoder(radar or Ars408Config())
-        self.dropped = self.decoder.dropped
-        self.drop_examples = self.decoder.drop_examples
+        self.decoder = Ars408Decoder(radar or Ars408Config(), dropped=self.dropped, drop_examples=self.drop_examples)
         self._pacer = _Pacer(self.config)
         self._reader = None
         self._iter = None
         self._held = None
-        self._ready: list[RadarCycle] = []
+        self._ready = CycleQueue(self, self.READY_CYCLES)
         self._eof = False
         self._seq = 0
 
@@ -213,16 +215,16 @@ class CanLogReplaySource(Source):
             msg = self._next_message()
             if msg is None:
                 self._eof = True
-                self._ready += self.decoder.close_cycle("end of log")
+                self._ready.extend(self.decoder.close_cycle("end of log"))
                 break
             if not self._pacer.ready(msg.timestamp, deadline):
                 self._held = msg
                 return None
-            self._ready += self.decoder.expire(msg.timestamp)
-            self._ready += self.decoder.feed(msg)
+            self._ready.extend(self.decoder.expire(msg.timestamp))
+            self._ready.extend(self.decoder.feed(msg))
         if not self._ready or self.exhausted:
             return None
-        cyc = self._ready.pop(0)
+        cyc = self._ready.get(0)
         frame = TrackFrame(self.decoder.config.source, cyc.t, self._seq, cyc.tracks)
         self._seq += 1
         return frame

@@ -29,15 +29,13 @@ from __future__ import annotations
 import json
 import re
 import socket
-import threading
 import time
-from collections import deque
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 
-from hit.errors import ConfigError, DecodeError, TransportUnavailable
+from hit.errors import ConfigError, TransportUnavailable
 
 from . import wire
-from .base import OutFrame, Sink, Source
+from .base import DropOldestQueue, OutFrame, Sink, Source, checked_replace
 from .frames import Diagnostics, PredictionFrame, TrackFrame
 
 MODES = ("peer", "client", "router")
@@ -179,36 +177,21 @@ class EmbeddedRouter:
         self.close()
 
 
-def _with_overrides(config: ZenohConfig | None, overrides: dict) -> ZenohConfig:
-    config = config or ZenohConfig()
-    known = {f.name for f in fields(ZenohConfig)}
-    bad = set(overrides) - known
-    if bad:
-        raise ConfigError(f"zenoh transport: unknown options {sorted(bad)}; known: {sorted(known)}")
-    return replace(config, **overrides)
-
-
 class ZenohSource(Source):
     """Track frames from ``tracks_key``. ``session``: share an open session (not closed
     here); otherwise one is opened from the config. Payloads that do not decode or are not
     track frames are dropped and counted by reason."""
 
     def __init__(self, config: ZenohConfig | None = None, *, session=None, **overrides):
-        self.config = _with_overrides(config, overrides)
+        self.config = checked_replace(config or ZenohConfig(), overrides, "ZenohSource")
         super().__init__(f"zenoh:{self.config.tracks_key}")
         self._session, self._own = session, session is None
         self._sub = None
-        self._queue: deque = deque()
-        self._cond = threading.Condition()
+        self._queue = DropOldestQueue(self.config.queue_size, what="ZenohConfig.queue_size")
 
     def _on_sample(self, sample) -> None:  # runs on a zenoh thread: copy and queue only
-        payload = sample.payload.to_bytes()
-        with self._cond:
-            if len(self._queue) >= self.config.queue_size:
-                self._queue.popleft()
-                self.drop("receive queue full: oldest dropped")
-            self._queue.append(payload)
-            self._cond.notify()
+        if not self._queue.put(sample.payload.to_bytes()):
+            self.drop("receive queue full: oldest dropped")
 
     def _open(self) -> None:
         if self._session is None:
@@ -222,23 +205,7 @@ class ZenohSource(Source):
             self._session.close()
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            with self._cond:
-                while not self._queue:
-                    left = None if deadline is None else deadline - time.monotonic()
-                    if left is not None and left <= 0:
-                        return None
-                    self._cond.wait(left)
-                payload = self._queue.popleft()
-            try:
-                frame = wire.decode(payload)
-            except DecodeError as exc:
-                self.drop("undecodable payload", detail=str(exc))
-                continue
-            if isinstance(frame, TrackFrame):
-                return frame
-            self.drop("not a track frame", detail=type(frame).__name__)
+        return self._recv_from(self._queue, timeout)
 
 
 class ZenohSink(Sink):
@@ -247,7 +214,7 @@ class ZenohSink(Sink):
     Publishers are declared once per key and kept."""
 
     def __init__(self, config: ZenohConfig | None = None, *, session=None, **overrides):
-        self.config = _with_overrides(config, overrides)
+        self.config = checked_replace(config or ZenohConfig(), overrides, "ZenohSink")
         super().__init__(f"zenoh:{self.config.node}")
         self._session, self._own = session, session is None
         self._pubs: dict[str, object] = {}

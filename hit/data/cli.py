@@ -23,9 +23,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from hit.data import stats as stats_mod
+from hit.data.loaders import load
 from hit.data.windows import WindowConfig, Windows, make_windows, save_windows
-from hit.errors import ConfigError, DataFormatError
-from hit.schema import LoadReport, Tracks
+from hit.errors import ConfigError
 
 
 def add_window_arguments(p: argparse.ArgumentParser) -> None:
@@ -65,27 +65,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_window_arguments(pw)
 
 
-def load_any(path, fmt: str = "auto") -> tuple[Tracks, LoadReport]:
-    """A hit-edge tracks ``.npz`` via ``hit.data.store``; anything else via ``hit.data.loaders.load``."""
-    path = Path(path)
-    if not path.exists():
-        raise DataFormatError(path, "no such file")
-    if path.suffix == ".npz" and fmt in ("auto", "npz", "tracks"):
-        from hit.data.store import load_tracks  # noqa: PLC0415
-        tracks = load_tracks(path)
-        return tracks, LoadReport(path=str(path), rows_read=len(tracks), rows_kept=len(tracks))
-    try:
-        from hit.data.loaders import load  # noqa: PLC0415 (lazy: only this command needs loaders)
-    except ImportError as exc:
-        raise ConfigError(f"{path}: no loader available (hit.data.loaders.load: {exc})") from exc
-    return load(path, fmt=fmt)
-
-
 def stats_main(paths: list, cfg: WindowConfig, fmt: str = "auto") -> dict:
     """Load each path, cut windows, return ``{"files": [...], "total": {...}, "config": {...}}``."""
     summaries = []
     for p in tqdm(paths, desc="files", unit="file", disable=None if len(paths) > 1 else True):
-        tracks, report = load_any(p, fmt)
+        tracks, report = load(p, fmt=fmt)
         w = make_windows(tracks, cfg)
         summaries.append(stats_mod.summarize(p, tracks, report, w, cfg.dt, cfg.time_tol))
         del w
@@ -100,7 +84,7 @@ def stats_main(paths: list, cfg: WindowConfig, fmt: str = "auto") -> dict:
 def windows_main(paths: list, cfg: WindowConfig, out: Path, fmt: str = "auto") -> Windows:
     parts = []
     for p in paths:
-        tracks, _report = load_any(p, fmt)
+        tracks, _report = load(p, fmt=fmt)
         parts.append(make_windows(tracks, cfg))
     w = Windows.concat(parts)
     save_windows(out, w)

@@ -90,6 +90,8 @@ def load(path, fmt: str = "auto", **options) -> tuple[Tracks, SourceLoadReport]:
 
     Options go to the loader. Returns (Tracks sorted, report).
     """
+    if not Path(path).exists():
+        raise DataFormatError(path, "no such file")
     if fmt == "auto":
         fmt = detect_format(path)
     loader = FORMATS.get(fmt)
