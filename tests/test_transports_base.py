@@ -109,3 +109,124 @@ def test_stdout_sink_writes_json_lines():
     with pytest.raises(HitEdgeError, match="cannot send"):
         with FileSink("/dev/null") as s:
             s.send("not a frame")
+
+
+def test_drop_oldest_queue_bounds_and_deadline():
+    import threading
+    import time
+
+    q = base.DropOldestQueue(maxsize=2)
+    assert [q.put(k) for k in range(4)] == [True, True, False, False]
+    assert len(q) == 2 and q.get(0) == 2 and q.get(0) == 3
+    t0 = time.monotonic()
+    assert q.get(0.05) is None and time.monotonic() - t0 >= 0.045   # waited to the deadline
+    threading.Timer(0.05, q.put, args=("late",)).start()
+    assert q.get(5.0) == "late"                                      # woken by put, not the timeout
+    with pytest.raises(ConfigError, match="InprocChannel maxsize must be >= 1"):
+        InprocChannel(0)
+
+
+def test_checked_replace_names_the_unknown_key():
+    from transports.zenoh_io import ZenohConfig, ZenohSource
+
+    cfg = ZenohConfig()
+    assert base.checked_replace(cfg, {}, "x") is cfg
+    assert base.checked_replace(cfg, {"node": "n2"}, "x").node == "n2"
+    with pytest.raises(ConfigError, match=r"ZenohSource: unknown option \['qeue_size'\].*'queue_size'"):
+        ZenohSource(qeue_size=3)
+
+
+def test_publish_sends_an_already_received_first_frame():
+    from transports.publish import publish
+
+    src_ch, out_ch = InprocChannel(16), InprocChannel(16)
+    for k in range(5):
+        src_ch.put(_frame(k))
+    with InprocSource(src_ch) as src, InprocSink(out_ch) as sink:
+        first = src.recv(timeout=0.1)
+        counts = publish(src, sink, first=first, max_frames=3, idle_timeout_s=0.0)
+    assert counts == {"frames": 3, "objects": 6}
+    assert [out_ch.get(0) for _ in range(4)] == [_frame(0), _frame(1), _frame(2), None]
+    assert len(src_ch) == 2                     # frames 3 and 4 were not taken
+
+
+def _prediction_arrays(n: int = 3, seed: int = 0):
+    from transports.frames import HORIZON, MAX_MODES, N_FIELDS
+
+    rng = np.random.default_rng(seed)
+    n_modes = np.array([2, 0, MAX_MODES][:n], np.int64)
+    probs = rng.random((n, MAX_MODES)).astype(np.float32)
+    points = rng.standard_normal((n, MAX_MODES, HORIZON, N_FIELDS)).astype(np.float32)
+    return dict(track_id=np.arange(n, dtype=np.int64) + 7, t_obj=np.full(n, 1.5), cv_fallback=np.zeros(n, bool),
+                n_modes=n_modes, probs=probs, points=points)
+
+
+def _reference_pad(arrays):
+    """Slow reference: padding past n_modes zeroed, object by object."""
+    probs, points = arrays["probs"].copy(), arrays["points"].copy()
+    for i, m in enumerate(arrays["n_modes"]):
+        probs[i, m:] = 0.0
+        points[i, m:] = 0.0
+    return probs, points
+
+
+def test_prediction_frame_never_changes_or_freezes_a_callers_writeable_arrays():
+    a = _prediction_arrays()
+    before = {k: v.copy() for k, v in a.items()}
+    f = PredictionFrame("cam", 2.0, 5, **a)
+    probs, points = _reference_pad(before)
+    np.testing.assert_array_equal(f.probs, probs)
+    np.testing.assert_array_equal(f.points, points)
+    for k, v in a.items():
+        assert v.flags.writeable, k                          # the caller's array is not frozen
+        np.testing.assert_array_equal(v, before[k])          # nor changed (its padding is not zeroed)
+        assert not np.shares_memory(getattr(f, k), v), k     # the frame holds a copy
+        assert not getattr(f, k).flags.writeable, k
+    a["points"][0, 0] += 1.0
+    a["track_id"][0] = 99
+    np.testing.assert_array_equal(f.points, points)          # later changes do not reach the frame
+    assert f.track_id[0] == 7
+
+
+def test_prediction_frame_keeps_handed_over_arrays_without_a_copy():
+    from transports.frames import hand_over
+
+    a = _prediction_arrays()
+    a["probs"], a["points"] = _reference_pad(a)
+    f = PredictionFrame("cam", 2.0, 5, **hand_over(**a))
+    for k in ("track_id", "t_obj", "cv_fallback", "probs", "points"):
+        assert np.shares_memory(getattr(f, k), a[k]), k
+    # same content whichever way the arrays came in (handed over dirty, or writeable)
+    assert (PredictionFrame("cam", 2.0, 5, **hand_over(**_prediction_arrays()))
+            == PredictionFrame("cam", 2.0, 5, **_prediction_arrays()) == f)
+
+
+def test_prediction_frame_copies_handed_over_arrays_with_dirty_padding_or_a_writeable_base():
+    from transports.frames import hand_over
+
+    a = _prediction_arrays()
+    clean_probs, clean_points = _reference_pad(a)
+    a["points"][1, 0, 0, 0] = -0.0                           # object 1 has no modes: all padding
+    a["points"][1, 1:] = 0.0
+    a["probs"][1] = 0.0
+    a["probs"][1, 3] = np.nan
+    raw = {k: v.copy() for k, v in a.items()}
+    f = PredictionFrame("cam", 2.0, 5, **hand_over(**a))
+    np.testing.assert_array_equal(f.probs, clean_probs)
+    assert not np.signbit(f.points[1]).any()                 # -0.0 padding became +0.0
+    assert not np.shares_memory(f.points, a["points"]) and not np.shares_memory(f.probs, a["probs"])
+    assert np.array_equal(a["probs"], raw["probs"], equal_nan=True)   # the handed-over input is untouched
+    assert np.signbit(a["points"][1, 0, 0, 0])
+    # a read-only view of a writeable array is not given up: copied
+    b = _prediction_arrays()
+    b["probs"], b["points"] = _reference_pad(b)
+    view = b["points"].view()
+    view.setflags(write=False)
+    g = PredictionFrame("cam", 2.0, 5, **{**b, "points": view})
+    assert not np.shares_memory(g.points, b["points"])
+    b["points"][0, 0, 0, 0] += 1.0
+    np.testing.assert_array_equal(g.points, clean_points)
+    # a dtype conversion is the frame's own array already
+    h = PredictionFrame("cam", 2.0, 5, **{**b, "probs": b["probs"].astype(np.float64)})
+    np.testing.assert_array_equal(h.probs, b["probs"])
+

@@ -317,3 +317,34 @@ def test_slcan_across_processes_with_can_player(pty_pair, log_path, expected_cyc
     # slcan carries no timestamps: frame times are receive times, so t is not compared
     _check_frames_against_log(frames, expected_cycles, check_t=False)
     assert sum(source.dropped.values()) == 0, source.dropped
+
+
+def test_source_counts_decoder_and_queue_drops_in_one_counter():
+    """The decoder counts into the source's ``dropped``; a full cycle queue drops the oldest
+    cycle, counted there too. One 0x60A with 0 objects closes the open cycle and emits an empty
+    one in the same feed: with max_ready_cycles=1 the first is dropped."""
+    from transports.can_ars408 import CycleQueue
+
+    db = cantools.database.load_file(str(default_dbc_path()), encoding="latin-1", strict=False)
+    channel = f"ars408-{uuid.uuid4().hex}"
+    radar = Ars408Config(cycle_timeout_s=5.0, require_quality=True, require_extended=True)
+    with CanSource(interface="virtual", channel=channel, radar=radar, max_ready_cycles=1) as source:
+        assert source.decoder.dropped is source.dropped
+        with can.Bus(interface="virtual", channel=channel) as sender:
+            general = dict(Obj_ID=3, Obj_DistLong=10.0, Obj_DistLat=-1.0, Obj_VrelLong=0.0, Obj_VrelLat=0.0,
+                           Obj_DynProp=1, Obj_RCS=0.0)
+            sender.send(_msg(db, 0x60B, **general))                       # no open cycle: dropped
+            sender.send(_msg(db, 0x60A, Obj_NofObjects=1, Obj_MeasCounter=7, Obj_InterfaceVersion=0))
+            sender.send(_msg(db, 0x60B, **general))                       # waits for 0x60C/0x60D
+            sender.send(_msg(db, 0x60A, Obj_NofObjects=0, Obj_MeasCounter=8, Obj_InterfaceVersion=0))
+            f = source.recv(timeout=2.0)
+    assert f is not None and len(f) == 0 and f.seq == 0                  # the empty cycle survived
+    assert source.dropped == {"message dropped: 0x60b with no open cycle (no 0x60A before it)": 1,
+                              CycleQueue.FULL: 1}
+
+
+def test_can_source_misspelt_option():
+    from hit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"CanSource: unknown option \['max_ready_cycle'\].*'max_ready_cycles'"):
+        CanSource(max_ready_cycle=3)

@@ -108,3 +108,17 @@ def test_missing_files_raise_clear_errors(tmp_path):
         CanLogReplaySource(tmp_path / "nothing.log").open()
     with pytest.raises(DataFormatError):
         TracksReplaySource(tmp_path / "nothing.csv").open()
+
+
+def test_misspelt_option_is_a_config_error_naming_it():
+    from hit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"TracksReplaySource: unknown option \['realtme'\].*valid: "
+                                          r"\['max_frames', 'realtime', 'speed'\]"):
+        TracksReplaySource("x.csv", realtme=True)
+    with pytest.raises(ConfigError, match=r"CanLogReplaySource: unknown option \['sped'\]"):
+        open_replay("x.log", sped=2.0)
+    # a valid override still applies on top of a given config
+    from transports.replay import ReplayConfig
+    src = TracksReplaySource("x.csv", config=ReplayConfig(realtime=True, speed=3.0), max_frames=2)
+    assert src.config == ReplayConfig(realtime=True, speed=3.0, max_frames=2)

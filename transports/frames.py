@@ -47,6 +47,43 @@ def _check_t(t: float) -> float:
     return t
 
 
+def _given_up(arr: np.ndarray) -> bool:
+    """True when no writeable reference to ``arr``'s memory can remain with the caller: ``arr``
+    and every array it is a view of are read-only, and the memory they end in (if not an
+    array) is a read-only buffer such as ``bytes``."""
+    a = arr
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    if a is None:
+        return True
+    try:
+        return memoryview(a).readonly
+    except TypeError:
+        return False
+
+
+def _frame_array(value, dtype) -> tuple[np.ndarray, bool]:
+    """``value`` as a C-contiguous ``dtype`` array, and whether the frame may keep it as is
+    (a new array from a conversion, or one the caller gave up, see ``_given_up``); otherwise
+    the frame must copy it before keeping it. Non-arrays (lists, array-likes) are always
+    converted into a new array."""
+    if not isinstance(value, np.ndarray):
+        return np.array(value, dtype=dtype, order="C"), True
+    arr = np.asarray(value, dtype=dtype, order="C")
+    return arr, not np.may_share_memory(arr, value) or _given_up(arr)
+
+
+def hand_over(**arrays: np.ndarray) -> dict[str, np.ndarray]:
+    """Mark freshly built arrays read-only so a ``PredictionFrame`` keeps them without a copy
+    (see its "Array ownership"); the caller must keep no other writeable view. Returns
+    ``arrays``."""
+    for arr in arrays.values():
+        arr.setflags(write=False)
+    return arrays
+
+
 def _check_seq(seq: int) -> int:
     seq = int(seq)
     if not 0 <= seq < 2**64:
@@ -137,6 +174,14 @@ class PredictionFrame:
     ======================  =============================  ===================================
 
     Padding past ``n_modes`` is forced to 0 so that equality and the wire round trip are exact.
+
+    **Array ownership.** The frame's arrays are read-only. An input array is kept without a
+    copy when the frame can own it: it needed a dtype/layout conversion anyway (the result
+    is new), or the caller handed it over read-only (the array, every array it views, and
+    the buffer under them are not writeable -- e.g. ``arr.setflags(write=False)`` on a fresh
+    array, or ``np.frombuffer`` of ``bytes``) and, for ``probs`` / ``points``, its padding
+    is already 0. Otherwise (a writeable array the caller may still change, or padding to
+    zero) it is copied first, so a caller's array is never modified or frozen by the frame.
     """
 
     source: str
@@ -153,7 +198,8 @@ class PredictionFrame:
         _check_source(self.source)
         object.__setattr__(self, "t", _check_t(self.t))
         object.__setattr__(self, "seq", _check_seq(self.seq))
-        tid = np.ascontiguousarray(self.track_id, dtype=np.int64)
+        tid, owned = _frame_array(self.track_id, np.int64)
+        tid = np.atleast_1d(tid if owned else tid.copy())   # as np.ascontiguousarray did
         if tid.ndim != 1:
             raise FrameError(f"PredictionFrame.track_id must be (N,), got shape {tid.shape}")
         n = tid.shape[0]
@@ -162,18 +208,28 @@ class PredictionFrame:
         specs = {"t_obj": ((n,), np.float64), "cv_fallback": ((n,), np.bool_), "n_modes": ((n,), np.int64),
                  "probs": ((n, MAX_MODES), np.float32), "points": ((n, MAX_MODES, HORIZON, N_FIELDS), np.float32)}
         arrays = {"track_id": tid}
+        owned = {}
         for name, (shape, dtype) in specs.items():
-            arr = np.array(getattr(self, name), dtype=dtype, copy=True)
+            arr, owned[name] = _frame_array(getattr(self, name), dtype)
             if arr.shape != shape:
                 raise FrameError(f"PredictionFrame.{name} must have shape {shape}, got {arr.shape}")
             arrays[name] = arr
         nm = arrays["n_modes"]
         if n and (nm.min() < 0 or nm.max() > MAX_MODES):
             raise FrameError(f"PredictionFrame.n_modes must be in [0, {MAX_MODES}], got {nm.min()}..{nm.max()}")
-        arrays["n_modes"] = nm.astype(np.uint8)
+        arrays["n_modes"] = nm.astype(np.uint8)         # always a new (N,) array
         pad = np.arange(MAX_MODES)[None, :] >= nm[:, None]  # (N, MAX_MODES)
-        arrays["probs"][pad] = 0.0
-        arrays["points"][pad] = 0.0
+        for name in ("probs", "points"):
+            arr = arrays[name]
+            dirty = bool(arr[pad].view(np.uint32).any())  # any bit set: NaN and -0.0 count too
+            if dirty or not owned[name]:
+                arr = arr.copy()
+                if dirty:
+                    arr[pad] = 0.0
+                arrays[name] = arr
+        for name in ("t_obj", "cv_fallback"):
+            if not owned[name]:
+                arrays[name] = arrays[name].copy()
         for name, arr in arrays.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -220,11 +276,11 @@ class PredictionFrame:
                 raise FrameError(f"object {o.track_id}: probs {p.shape} / points {q.shape} do not match "
                                  f"(M,) and (M, {HORIZON}, {N_FIELDS}) with M <= {MAX_MODES}")
             probs[i, :m], points[i, :m], n_modes[i] = p, q, m
-        return klass(source, t, seq,
-                     track_id=np.array([o.track_id for o in objects], np.int64),
-                     t_obj=np.array([o.t for o in objects], np.float64),
-                     cv_fallback=np.array([o.cv_fallback for o in objects], np.bool_),
-                     n_modes=n_modes, probs=probs, points=points)
+        return klass(source, t, seq, n_modes=n_modes, **hand_over(
+            track_id=np.array([o.track_id for o in objects], np.int64),
+            t_obj=np.array([o.t for o in objects], np.float64),
+            cv_fallback=np.array([o.cv_fallback for o in objects], np.bool_),
+            probs=probs, points=points))
 
     @classmethod
     def empty(klass, source: str, t: float, seq: int) -> PredictionFrame:

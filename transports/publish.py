@@ -20,12 +20,15 @@ from collections import Counter
 from hit.errors import HitEdgeError
 
 from .base import Sink, Source
+from .frames import TrackFrame
 
 
-def publish(source: Source, sink: Sink, *, max_frames: int | None = None, idle_timeout_s: float | None = None,
-            progress: bool = False) -> Counter:
+def publish(source: Source, sink: Sink, *, first: TrackFrame | None = None, max_frames: int | None = None,
+            idle_timeout_s: float | None = None, progress: bool = False) -> Counter:
     """Forward track frames from ``source`` to ``sink``; returns counts (frames, objects).
 
+    ``first``: a frame already taken from ``source`` (e.g. to learn the key to wait for a
+    subscriber on); it is sent before the others and counts as one of ``max_frames``.
     Stops when the source is exhausted, after ``max_frames`` frames, or after
     ``idle_timeout_s`` s without a frame (live sources). ``progress``: a tqdm bar.
     """
@@ -38,7 +41,10 @@ def publish(source: Source, sink: Sink, *, max_frames: int | None = None, idle_t
     last = time.monotonic()
     try:
         while max_frames is None or counts["frames"] < max_frames:
-            frame = source.recv(timeout=0.5)
+            if first is not None:
+                frame, first = first, None
+            else:
+                frame = source.recv(timeout=0.5)
             if frame is None:
                 if source.exhausted:
                     break
@@ -79,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         zcfg = ZenohConfig(mode=args.mode, connect=(args.connect,), listen=(), wire_format=args.wire_format)
         with open_replay(args.recording, realtime=args.realtime, speed=args.speed,
                          max_frames=args.max_frames) as source, ZenohSink(zcfg) as sink:
+            first = None
             if args.wait_subscriber > 0:
                 first = source.recv(timeout=5.0)
                 if first is None:
@@ -87,12 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not sink.wait_for_subscribers(sink.key_for(first), args.wait_subscriber):
                     print(f"no subscriber on {sink.key_for(first)} within {args.wait_subscriber} s", file=sys.stderr)
                     return 1
-                sink.send(first)
-            counts = publish(source, sink, progress=args.progress,
-                             max_frames=None if args.max_frames is None else args.max_frames - int(args.wait_subscriber > 0))
-            if args.wait_subscriber > 0:
-                counts["frames"] += 1
-                counts["objects"] += len(first)
+            counts = publish(source, sink, first=first, max_frames=args.max_frames, progress=args.progress)
     except HitEdgeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -29,7 +29,7 @@ from hit.schema import COLUMNS, Tracks
 
 from .frames import (
     DT_S, HORIZON, MAX_MODES, N_FIELDS, POINT_FIELDS, WIRE_TRACK_COLUMNS, Diagnostics, FrameError,
-    PredictionFrame, TrackFrame,
+    PredictionFrame, TrackFrame, hand_over,
 )
 
 Frame = TrackFrame | PredictionFrame | Diagnostics
@@ -279,8 +279,8 @@ def _decode_prediction(r: _Reader, source: str, t: float, seq: int) -> Predictio
         track_id[i], t_obj[i], cv[i], n_modes[i] = tid, to, bool(flags & 1), m
         probs[i, :m] = r.array(_F32, m, f"object {i} probabilities")
         points[i, :m] = r.array(_F32, m * per_mode, f"object {i} points").reshape(m, HORIZON, N_FIELDS)
-    return PredictionFrame(source, t, seq, track_id=track_id, t_obj=t_obj, cv_fallback=cv,
-                           n_modes=n_modes, probs=probs, points=points)
+    return PredictionFrame(source, t, seq, n_modes=n_modes, **hand_over(
+        track_id=track_id, t_obj=t_obj, cv_fallback=cv, probs=probs, points=points))
 
 
 def _decode_counts(r: _Reader, what: str) -> dict[str, int]:
@@ -508,8 +508,8 @@ def _json_prediction(j: _J, doc, source, t, seq) -> PredictionFrame:
                 if len(pt) != N_FIELDS:
                     raise j.fail(pp, f"{len(pt)} values, expected {N_FIELDS} {POINT_FIELDS}")
                 points[i, k, s] = [j.num(v, f"{pp}[{q}]") for q, v in enumerate(pt)]
-    return PredictionFrame(source, t, seq, track_id=track_id, t_obj=t_obj, cv_fallback=cv,
-                           n_modes=n_modes, probs=probs, points=points)
+    return PredictionFrame(source, t, seq, n_modes=n_modes, **hand_over(
+        track_id=track_id, t_obj=t_obj, cv_fallback=cv, probs=probs, points=points))
 
 
 def _json_diagnostics(j: _J, doc, source, t, seq) -> Diagnostics:
