@@ -5,8 +5,9 @@ Until the streaming runtime exists this is the best end-to-end path we have:
 1. simulate a short SUMO freeway scene with heterogeneous, labelled drivers;
 2. load the real NGSIM US-101 extract and the scene, cut paper-protocol windows
    (3 s history, 5 s horizon, 5 Hz) and print their statistics;
-3. evaluate the constant-velocity and constant-acceleration baselines on both
-   (RMSE at 1-5 s, ADE, FDE; test split).
+3. evaluate the shipped HiT (S) (fp32 ONNX, ``hit/weights/hit-s.onnx``, through the
+   torch-free runtime path) and the constant-velocity / constant-acceleration baselines
+   on the test split of both (RMSE at 1-5 s, ADE, FDE).
 
 Everything stays on this machine; nothing is downloaded.
 """
@@ -16,12 +17,16 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hit import metrics, paths
 from hit.baselines_kinematic import KINEMATIC_BASELINES, KinematicConfig
 from hit.data import stats
 from hit.data.loaders import load
 from hit.data.split import TEST
 from hit.data.windows import WindowConfig, Windows, make_windows
+
+SHIPPED_ONNX = paths.REPO_ROOT / "hit" / "weights" / "hit-s.onnx"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +52,30 @@ def baseline_rows(name: str, w: Windows, dt: float) -> list[str]:
     return rows
 
 
+def onnx_rows(name: str, w: Windows, onnx_path: Path, dt: float, batch: int = 512) -> list[str]:
+    """Markdown row of the shipped HiT (S) fp32 ONNX model on the test split of ``w``:
+    the most likely predicted mode per window (never the true maneuver), torch-free path
+    (featurizer -> ``edge.assemble.model_inputs_np`` -> ONNX Runtime)."""
+    from edge.assemble import model_inputs_np
+    from edge.predictor import OnnxPredictor
+    from featurizer.api import featurize_windows
+
+    test = w.take(w.split == TEST)
+    predictor = OnnxPredictor(onnx_path)
+    best = np.zeros(test.fut.shape, np.float32)
+    for lo in range(0, len(test), batch):
+        part = test.take(np.arange(lo, min(lo + batch, len(test))))
+        n = int((part.node_ids >= 0).sum(axis=1).max())  # absent slots trail; the model ignores them
+        hist, mask = np.ascontiguousarray(part.hist[:, :, :n]), np.ascontiguousarray(part.hist_mask[:, :, :n])
+        inputs = model_inputs_np({"hist": hist, "hist_mask": mask}, featurize_windows(hist, mask))
+        traj, probs = predictor.predict(inputs)
+        best[lo:lo + len(part)] = traj[np.arange(len(part)), probs.argmax(axis=1), :, :2]
+    r = metrics.rmse_at(best, test.fut, dt=dt)
+    cells = " | ".join(f"{r[h]:.2f}" for h in metrics.HORIZONS_S)
+    return [f"| {name} | HiT (S) fp32 ONNX | {len(test)} | {cells} | "
+            f"{metrics.ade(best, test.fut):.2f} | {metrics.fde(best, test.fut):.2f} |"]
+
+
 def run(args: argparse.Namespace) -> int:
     from hit.sim.generate import generate_scene
     from hit.sim.scenario import SceneConfig
@@ -67,8 +96,10 @@ def run(args: argparse.Namespace) -> int:
         w = make_windows(tracks, cfg, progress=False)
         print(stats.format_text(stats.to_dict(stats.summarize(path, tracks, report, w, cfg.dt, cfg.time_tol))))
         table += baseline_rows(path.name, w, cfg.dt)
+        if SHIPPED_ONNX.is_file():
+            table += onnx_rows(path.name, w, SHIPPED_ONNX, cfg.dt)
 
-    print("[3/3] kinematic baselines on the test split (RMSE in m):")
+    print("[3/3] the shipped HiT (S) and the kinematic baselines on the test split (RMSE in m):")
     print("| data | model | windows | 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(table))
