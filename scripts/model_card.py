@@ -38,6 +38,7 @@ def main(run_dir: Path) -> int:
     rows.append(f"| `{onnx_path.name}` | hit (fp32 ONNX, opset 17, parity <= 1e-5) | "
                 f"{onnx_path.stat().st_size / 1024:.0f} KiB | - | `{sha256(onnx_path)}` |")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    train_min = (run_dir / "train_min.txt").read_text().strip() if (run_dir / "train_min.txt").exists() else "?"
     wall = (run_dir / "wall_time.txt").read_text().strip() if (run_dir / "wall_time.txt").exists() else "?"
     card = f"""# Model card: HiT (S), -BA and V-LSTM (first shipped weights)
 
@@ -65,7 +66,7 @@ statistics; load with `hit.model.load_checkpoint`.
 
 Adam 1e-3 -> 1e-5 (CosineAnnealingWarmRestarts), batch 128, gradient clipping 5, seed 0,
 loss = Kendall-weighted bivariate NLL + MSE + maneuver CE (paper §5.1, App. F), early stop
-after 3 epochs without improvement, wall-time budget per model (`TRAIN_MIN`, 18 min here).
+after 3 epochs without improvement, wall-time budget per model (`TRAIN_MIN`, {train_min} min here).
 The decoder only ever sees predicted maneuvers at test time.
 
 ## Metrics: US-101 extract, test split
@@ -75,6 +76,14 @@ The decoder only ever sees predicted maneuvers at test time.
 ## Metrics: SUMO us101 seed 101 (never trained on)
 
 {(run_dir / "eval-sim" / "metrics.md").read_text().strip()}
+
+## Against the acceptance criteria of the model issue (#8)
+
+- SUMO test seed: HiT (S) RMSE at 5 s vs constant velocity, and vs V-LSTM / -BA at 3-5 s: see
+  the table above. In this run HiT (S) is well below CV but **not** below V-LSTM or -BA: the
+  behavior and interaction modules do not yet pay for themselves (the behavior score carries no
+  driver signal with the paper's centrality criteria, see `docs/behavior-check.md`).
+- US-101 test split: HiT (S) vs CV at 2-5 s: see the table above.
 
 ## Limits
 

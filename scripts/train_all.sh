@@ -12,6 +12,7 @@ OUT=${1:-runs/train}
 TRAIN_MIN=${TRAIN_MIN:-16}
 US101=../shared/data/ngsim-us101/us101-0750-extract.csv
 mkdir -p "$OUT"
+echo "$TRAIN_MIN" > "$OUT/train_min.txt"
 start=$(date +%s)
 
 echo "== scenes"

@@ -1,0 +1,48 @@
+"""The shipped artifacts in hit/weights/ are the ones the model card names, load, and agree.
+
+Each artifact's sha256 must equal the card's (a changed file without a new card fails);
+the HiT (S) checkpoint rebuilds with a parameter count within ±15 % of the paper's 102.4K;
+the shipped ONNX file reproduces the shipped checkpoint on random inputs.
+"""
+import hashlib
+import re
+from pathlib import Path
+
+import pytest
+
+WEIGHTS = Path(__file__).resolve().parent.parent / "hit" / "weights"
+CARD = WEIGHTS / "MODEL_CARD.md"
+
+
+def card_hashes() -> dict[str, str]:
+    rows = re.findall(r"^\| `([^`]+)` \|.*\| `([0-9a-f]{64})` \|$", CARD.read_text(), flags=re.M)
+    return dict(rows)
+
+
+def test_card_lists_every_artifact_with_its_sha256():
+    hashes = card_hashes()
+    shipped = sorted(p.name for p in WEIGHTS.iterdir() if p.suffix in (".pt", ".onnx"))
+    assert sorted(hashes) == shipped
+    for name, digest in hashes.items():
+        assert hashlib.sha256((WEIGHTS / name).read_bytes()).hexdigest() == digest, name
+
+
+def test_hit_s_checkpoint_loads_with_paper_size():
+    torch = pytest.importorskip("torch")
+    from hit.model import load_checkpoint
+
+    model, payload = load_checkpoint(WEIGHTS / "hit-s.pt")
+    n = sum(p.numel() for p in model.parameters())
+    assert abs(n - 102_400) <= 0.15 * 102_400, n
+    assert payload["kind"] == "hit" and model.cfg.d_model == 64
+    assert not model.training and isinstance(model, torch.nn.Module)
+
+
+def test_shipped_onnx_matches_shipped_checkpoint():
+    pytest.importorskip("torch")
+    from hit.model import load_checkpoint
+    from quant.export_fp32 import parity
+
+    model, _ = load_checkpoint(WEIGHTS / "hit-s.pt")
+    assert parity(model, WEIGHTS / "hit-s.onnx", batch=3, seed=5) <= 1e-5
+    assert parity(model, WEIGHTS / "hit-s.onnx", batch=2, seed=6, n_nodes=4) <= 1e-5
