@@ -34,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the simulated scene is written (default: %(default)s)")
     parser.add_argument("--sim-minutes", type=float, default=2.0,
                         help="simulated minutes of the SUMO scene (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=1, help="SUMO and driver seed (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=7,
+                        help="SUMO and driver seed (default: %(default)s; the shipped weights were trained "
+                             "on seeds 1, 2, 3 and tested on 101, see hit/weights/MODEL_CARD.md)")
     parser.add_argument("--data", type=Path, default=None,
                         help="real recording to evaluate on (default: the shared US-101 extract)")
 
