@@ -45,6 +45,7 @@ def test_config_builder_enforces_network_rules():
     peer = build_config(ZenohConfig(mode="peer", connect=(), listen=("tcp/[::1]:7998",)))
     assert json.loads(peer.get_json("scouting/multicast/enabled")) is False
     assert json.loads(peer.get_json("listen/endpoints")) == ["tcp/[::1]:7998"]
+    # refusal test: ZenohConfig must reject these before any session exists (nothing is opened)
     for bad in ("tcp/0.0.0.0:7447", "tcp/192.168.1.4:7447", "udp/127.0.0.1:7447", "tcp/localhost:7447",
                 "tcp/127.0.0.1"):
         with pytest.raises(ConfigError, match="only loopback"):
