@@ -129,16 +129,14 @@ from torch import nn
 from torch.nn import functional as Fn
 
 from hit.errors import ConfigError, ModelLoadError
+from hit.inputs import INPUT_NAMES, N_HYPEREDGES, model_inputs_np  # noqa: F401 (INPUT_NAMES re-exported)
 
 N_LAT = 3  # keep, left, right
 N_LON = 3  # keep, brake, accelerate
 N_MODES = N_LAT * N_LON
 NODE_FEATURES = 12  # x y vx vy ax ay, ρ sinθ cosθ speed accel, present
 BEH_CHANNELS = 6  # 3 BIE + 3 BFE
-N_HYPEREDGES = 3  # low / medium / high aggressiveness
 _NEG = -1.0e9  # logit of a masked key (finite: exact zero after softmax, ONNX/int8 friendly)
-
-INPUT_NAMES = ("hist", "hist_mask", "node_mask", "polar", "bie", "bfe", "H")
 
 
 @dataclass(frozen=True)
@@ -469,36 +467,10 @@ def model_inputs(windows: Mapping[str, np.ndarray], features: Mapping[str, np.nd
     ``featurizer.api.Features`` (from ``featurize_windows(hist, hist_mask)``) or a mapping
     with ``polar (W,T,N,4)``, ``bie (W,T,N,3)``, ``bfe (W,T,N,3)`` (raw, not ``bie_n``),
     ``H (W,N,3)``; or None for models that ignore them (V-LSTM): zeros are passed.
-    ``node_mask`` = observed at t0.
-    Returns float32/bool tensors on ``device``.
+    ``node_mask`` = observed at t0. The arrays come from ``hit.inputs.model_inputs_np``, the
+    definition the runtime uses too. Returns float32/bool tensors on ``device``.
     """
-    def get(src, name):
-        val = src[name] if isinstance(src, Mapping) else getattr(src, name)
-        return np.asarray(val)
-
-    hist = get(windows, "hist").astype(np.float32, copy=False)
-    hist_mask = get(windows, "hist_mask").astype(bool, copy=False)
-    if hist.ndim != 4 or hist.shape[-1] != 6 or hist_mask.shape != hist.shape[:3]:
-        raise ConfigError(f"model_inputs: need hist (W,T,N,6) and hist_mask (W,T,N), got {hist.shape}, "
-                          f"{hist_mask.shape}")
-    W, T, N, _ = hist.shape
-    want = {"polar": (W, T, N, 4), "bie": (W, T, N, 3), "bfe": (W, T, N, 3), "H": (W, N, N_HYPEREDGES)}
-    feats = {}
-    for name, shape in want.items():
-        if features is None:
-            feats[name] = np.zeros(shape, np.float32)
-            continue
-        arr = get(features, name).astype(np.float32, copy=False)
-        if arr.shape != shape:
-            raise ConfigError(f"model_inputs: feature {name!r} has shape {arr.shape}, expected {shape}")
-        feats[name] = arr
-    out = {
-        "hist": torch.from_numpy(np.ascontiguousarray(hist)),
-        "hist_mask": torch.from_numpy(np.ascontiguousarray(hist_mask)),
-        "node_mask": torch.from_numpy(np.ascontiguousarray(hist_mask[:, -1, :])),
-        **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in feats.items()},
-    }
-    return {k: v.to(device) for k, v in out.items()}
+    return {k: torch.from_numpy(v).to(device) for k, v in model_inputs_np(windows, features).items()}
 
 
 def behavior_stats(bie: np.ndarray, bfe: np.ndarray, hist_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 TORCH_FREE = ["edge", "transports", "featurizer", "hit.schema", "hit.errors", "hit.data", "hit.sim", "hit.cli",
-              "hit.metrics", "hit.baselines_kinematic"]
+              "hit.metrics", "hit.baselines_kinematic", "hit.inputs"]
 
 _PROBE = """
 import importlib, json, pkgutil, sys

@@ -1,0 +1,50 @@
+"""The model's inputs, numpy only: one definition for training (``hit.model.model_inputs``
+wraps it in tensors), the runtime (``edge``) and the ONNX boundary.
+
+``model_inputs_np(windows, features)`` checks shapes once and returns C-contiguous float32
+arrays (bool for the masks) named as ``INPUT_NAMES``, with ``node_mask = hist_mask[:, -1]``
+(observed at t0).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from hit.errors import ConfigError
+
+#: the model's input names, in order (the ONNX graph's inputs too)
+INPUT_NAMES = ("hist", "hist_mask", "node_mask", "polar", "bie", "bfe", "H")
+N_HYPEREDGES = 3  # low / medium / high aggressiveness
+
+
+def model_inputs_np(windows, features) -> dict[str, np.ndarray]:
+    """Numpy windows + featurizer output -> the model's inputs, keyed by ``INPUT_NAMES``.
+
+    windows: mapping or object with ``hist (W,T,N,6)`` and ``hist_mask (W,T,N) bool``;
+    features: mapping or object with ``polar (W,T,N,4)``, ``bie``/``bfe (W,T,N,3)`` (raw),
+    ``H (W,N,3)``, or None (zeros). Returns C-contiguous float32 arrays (bool for the masks)
+    named as ``INPUT_NAMES``; ``node_mask (W,N) = hist_mask[:, -1]``.
+    """
+    def get(src, name):
+        val = src[name] if isinstance(src, Mapping) else getattr(src, name)
+        return np.asarray(val)
+
+    hist = get(windows, "hist").astype(np.float32, copy=False)
+    hist_mask = get(windows, "hist_mask").astype(bool, copy=False)
+    if hist.ndim != 4 or hist.shape[-1] != 6 or hist_mask.shape != hist.shape[:3]:
+        raise ConfigError(f"model_inputs_np: need hist (W,T,N,6) and hist_mask (W,T,N), got {hist.shape}, "
+                          f"{hist_mask.shape}")
+    W, T, N, _ = hist.shape
+    want = {"polar": (W, T, N, 4), "bie": (W, T, N, 3), "bfe": (W, T, N, 3), "H": (W, N, N_HYPEREDGES)}
+    out = {"hist": np.ascontiguousarray(hist), "hist_mask": np.ascontiguousarray(hist_mask),
+           "node_mask": np.ascontiguousarray(hist_mask[:, -1, :])}
+    for name, shape in want.items():
+        if features is None:
+            out[name] = np.zeros(shape, np.float32)
+            continue
+        arr = get(features, name).astype(np.float32, copy=False)
+        if arr.shape != shape:
+            raise ConfigError(f"model_inputs_np: feature {name!r} has shape {arr.shape}, expected {shape}")
+        out[name] = np.ascontiguousarray(arr)
+    return {k: out[k] for k in INPUT_NAMES}
