@@ -59,27 +59,9 @@ from featurizer.config import (
 @njit(cache=True, fastmath=FASTMATH)
 def membership3(x, p, off, out):
     """Appendix-D Low/Medium/High memberships of x ∈ [0, 1] (clipped) with the 5 breakpoints
-    p[off:off+5] = (L_end, M_start, M_peak, M_end, H_start); writes out[0:3]."""
-    x = max(x, 0.0)
-    x = min(x, 1.0)
-    l_end = p[off]
-    m_s = p[off + 1]
-    m_p = p[off + 2]
-    m_e = p[off + 3]
-    h_s = p[off + 4]
-    out[0] = 1.0 - x / l_end if x < l_end else 0.0
-    if m_s < x <= m_p:
-        out[1] = (x - m_s) / (m_p - m_s)
-    elif m_p < x <= m_e:
-        out[1] = (m_e - x) / (m_e - m_p)
-    else:
-        out[1] = 0.0
-    if x < h_s:
-        out[2] = 0.0
-    elif x < 1.0:
-        out[2] = (x - h_s) / (1.0 - h_s)
-    else:
-        out[2] = 1.0
+    p[off:off+5] = (L_end, M_start, M_peak, M_end, H_start); writes out[0:3] (array form of
+    :func:`_memb3`, which holds the arithmetic)."""
+    out[0], out[1], out[2] = _memb3(x, p, off)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -399,7 +381,7 @@ def step_aggressiveness(mu_out, p):
 
 @njit(cache=True, fastmath=FASTMATH)
 def _memb3(x, p, off):
-    """Scalar form of :func:`membership3`: (μ_L, μ_M, μ_H) of x (same arithmetic)."""
+    """(μ_L, μ_M, μ_H) of x: the Appendix-D triangular sets (see :func:`membership3`)."""
     x = max(x, 0.0)
     x = min(x, 1.0)
     l_end = p[off]

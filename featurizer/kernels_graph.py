@@ -93,30 +93,6 @@ def wrapped_angle_diff(a, b):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def pair_weights(state, polar, i, j, p):
-    """For nodes i, j: (ā kernel weight, w̄ closeness weight, d̄ closeness distance)."""
-    drho = polar[i, 0] - polar[j, 0]
-    dth = wrapped_angle_diff(polar[i, 1], polar[j, 1])
-    dv = polar[i, 2] - polar[j, 2]
-    da = polar[i, 3] - polar[j, 3]
-    s0 = p[P_SIG]
-    s1 = p[P_SIG + 1]
-    s2 = p[P_SIG + 2]
-    s3 = p[P_SIG + 3]
-    abar = math.exp(-(drho * drho / (2.0 * s0 * s0) + dth * dth / (2.0 * s1 * s1)
-                      + dv * dv / (2.0 * s2 * s2) + da * da / (2.0 * s3 * s3)))
-    wbar = math.exp(-(p[P_GAM] * abs(drho) + p[P_GAM + 1] * dth + p[P_GAM + 2] * abs(dv)
-                      + p[P_GAM + 3] * abs(da)))
-    dvx = state[i, 2] - state[j, 2]
-    dvy = state[i, 3] - state[j, 3]
-    dax = state[i, 4] - state[j, 4]
-    day = state[i, 5] - state[j, 5]
-    dbar = math.sqrt(p[P_ETA] * drho * drho + p[P_ETA + 1] * dth * dth
-                     + p[P_ETA + 2] * (dvx * dvx + dvy * dvy) + p[P_ETA + 3] * (dax * dax + day * day))
-    return abar, wbar, dbar
-
-
-@njit(cache=True, fastmath=FASTMATH)
 def cholesky_solve(m, b, n, x):
     """Solve m[:n, :n] x = b[:n] for symmetric positive definite m (overwritten by its Cholesky
     factor, lower triangle). x (>= n,) float64 receives the solution."""
@@ -321,7 +297,7 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
     ac = mc[1]
     r2 = p[P_R] * p[P_R]
     wmin = p[P_EIG_WMIN]
-    # pair constants, hoisted out of the edge loop (same values as pair_weights)
+    # pair constants of ā (σ), w̄ (γ) and d̄ (η), hoisted out of the edge loop
     s0 = p[P_SIG]
     s1 = p[P_SIG + 1]
     s2 = p[P_SIG + 2]
@@ -354,7 +330,7 @@ def graph_step(state, present, p, warm, polar, cent, idx, ab, mc, vec, comp, sta
             dx = xi - state[j, 0]
             dy = yi - state[j, 1]
             if dx * dx + dy * dy <= r2:
-                # = pair_weights(state, polar, i, j, p), inlined with the constants hoisted
+                # ā, w̄, d̄ of the pair (i, j) (reference: featurizer.reference), constants hoisted
                 drho = polar[i, 0] - polar[j, 0]
                 dth = wrapped_angle_diff(polar[i, 1], polar[j, 1])
                 dv = polar[i, 2] - polar[j, 2]

@@ -160,6 +160,20 @@ def _stream_begin(pos, slots, states, obj_state, obj_pres):
             obj_state[s, pos, f] = states[k, f]
 
 
+
+@njit(cache=True)
+def _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep):
+    """Output row k, step t, column a of a node with no value there: every field 0."""
+    for f in range(3):
+        cent_out[k, t, a, f] = 0.0
+        bie[k, t, a, f] = 0.0
+        bie_n[k, t, a, f] = 0.0
+        bfe[k, t, a, f] = 0.0
+        bfe_n[k, t, a, f] = 0.0
+    for f in range(4):
+        polar_out[k, t, a, f] = 0.0
+    zstep[k, t, a] = 0.0
+
 @njit(cache=True, fastmath=FASTMATH)
 def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring,
                     p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed, polar_out, cent_out,
@@ -276,26 +290,10 @@ def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, c
                             bfe_n[k, t, a, f] = 0.0
                         zstep[k, t, a] = 0.0
                 else:
-                    for f in range(3):
-                        cent_out[k, t, a, f] = 0.0
-                        bie[k, t, a, f] = 0.0
-                        bie_n[k, t, a, f] = 0.0
-                        bfe[k, t, a, f] = 0.0
-                        bfe_n[k, t, a, f] = 0.0
-                    for f in range(4):
-                        polar_out[k, t, a, f] = 0.0
-                    zstep[k, t, a] = 0.0
+                    _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
             # columns used by this output row in an earlier frame and not now: zero them
             for a in range(n_cols, ncols[k]):
-                for f in range(3):
-                    cent_out[k, t, a, f] = 0.0
-                    bie[k, t, a, f] = 0.0
-                    bie_n[k, t, a, f] = 0.0
-                    bfe[k, t, a, f] = 0.0
-                    bfe_n[k, t, a, f] = 0.0
-                for f in range(4):
-                    polar_out[k, t, a, f] = 0.0
-                zstep[k, t, a] = 0.0
+                _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
         # ---- q-ROFWEBM per node (its weights depend on each step's age: every frame) ----------
         for a in range(n_cols):
             m = ms[a]
