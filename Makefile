@@ -15,9 +15,11 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-## The main job on its embedded default.
+## The main job on its embedded default: US-101 replay -> runtime -> subscriber over loopback
+## Zenoh (docs/demo.md). More: make demo DEMO_ARGS="--duration 300 --speed 2".
+DEMO_ARGS ?=
 demo: $(STAMP)
-	$(BIN)/hit-edge demo
+	$(BIN)/hit-edge demo $(DEMO_ARGS)
 
 ## socat makes the pty pair of the cross-process slcan test (tests/test_transports_can.py).
 socat:

@@ -12,9 +12,10 @@ is answered). Sinks: ``zenoh`` publishes on ``hit/predictions/<source>`` and
 ``hit/diagnostics/<node>``; ``stdout`` writes JSON lines; ``file:PATH`` writes wire messages
 (``.jsonl`` JSON lines, otherwise length-prefixed binary; see docs/wire-format.md).
 
-The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.export_fp32``),
-else the config's ``model`` part, else ``hit/weights/hit-s.onnx`` if present, else constant
-velocity for every object (said on stderr). A summary goes to stderr at the end.
+The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.export`` /
+``python -m quant.int8``), else the config's ``model`` part, else the shipped runtime default
+``hit/weights/hit-s-int8.onnx`` (25 %-pruned, int8 static; ``hit/weights/MODEL_CARD.md``) if
+present, else constant velocity for every object (said on stderr). A summary goes to stderr at the end.
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from hit.errors import ConfigError
 
 from .config import EdgeConfig, ModelConfig, load_config
 
-DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit-s.onnx"
+DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit-s-int8.onnx"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -109,7 +110,7 @@ def resolve_config(args) -> EdgeConfig:
 def summary(loop) -> str:
     """One paragraph: frames, objects, latency p50/p99/max, deadline misses, drops."""
     s = loop.stats
-    lat = np.array([d.processing_time_ms for d in loop.diagnostics], np.float64)
+    lat = np.asarray(loop.processing_ms, np.float64)
     p50, p99, mx = (np.percentile(lat, [50, 99, 100]) if lat.size else (np.nan,) * 3)
     rt = loop.runtime.stats
     return (f"answered {s['frames answered']} of {s['frames received']} frames "

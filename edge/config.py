@@ -30,22 +30,34 @@ class BudgetConfig:
     past it the farthest objects of a frame are shed (``shed["object capacity"]``).
     reference_xy: metres, source frame; "nearest" is Euclidean distance to this point (the
     sensor origin for a radar; for road data any point of interest, default the origin).
+    frame_budget_ms: the overload policy's per-frame processing budget, ms (None: off): when
+    a frame's predicted cost exceeds ``overload_margin * frame_budget_ms`` the farthest
+    targets get constant velocity, counted in ``shed["overload: cv fallback"]``
+    (``edge.overload``); overload_chunk: targets per model call under a frame budget (the
+    policy re-plans from the measured time between calls).
     """
 
     max_targets: int = 64
     max_neighbors: int = 24
     max_objects: int = 160
     reference_xy: tuple[float, float] = (0.0, 0.0)
+    frame_budget_ms: float | None = None
+    overload_margin: float = 0.8
+    overload_chunk: int = 8
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "reference_xy", tuple(float(v) for v in self.reference_xy))
-        for name in ("max_targets", "max_neighbors", "max_objects"):
+        for name in ("max_targets", "max_neighbors", "max_objects", "overload_chunk"):
             if int(getattr(self, name)) < 1:
                 _bad("BudgetConfig", name, getattr(self, name), "must be >= 1")
         if self.max_targets > self.max_objects:
             _bad("BudgetConfig", "max_targets", self.max_targets, f"exceeds max_objects={self.max_objects}")
         if len(self.reference_xy) != 2:
             _bad("BudgetConfig", "reference_xy", self.reference_xy, "must be (x, y) metres")
+        if self.frame_budget_ms is not None and not self.frame_budget_ms > 0:
+            _bad("BudgetConfig", "frame_budget_ms", self.frame_budget_ms, "must be > 0 ms or None (off)")
+        if not 0.0 < self.overload_margin <= 1.0:
+            _bad("BudgetConfig", "overload_margin", self.overload_margin, "must be in (0, 1]")
 
     @property
     def n_nodes(self) -> int:

@@ -21,11 +21,14 @@
 (counted from the first frame: waiting for a first frame is normal for a live source),
 ``max_frames`` frames are answered, or ``stop()`` is called from another thread;
 ``start()`` / ``stop()`` run it in a background thread instead. Both return / keep
-``stats`` (a Counter) and ``diagnostics`` (the last ``keep_diagnostics`` of them).
+``stats`` (a Counter), ``diagnostics`` (the last ``keep_diagnostics`` of them: a ``Diagnostics``
+is ~0.5 kB, so an hour at 10 Hz would hold ~17 MB) and ``processing_ms`` (every answered frame's
+``processing_time_ms``, float32: 4 bytes a frame, for whole-run percentiles).
 """
 from __future__ import annotations
 
 import threading
+from array import array
 import time
 from collections import Counter, deque
 
@@ -91,7 +94,7 @@ class StreamingLoop:
     also publish each frame's ``Diagnostics`` (after its prediction frame)."""
 
     def __init__(self, source: Source, sink: Sink, runtime: EdgeRuntime, *, max_frames: int | None = None,
-                 send_diagnostics: bool = True, keep_diagnostics: int = 100_000, on_answer=None):
+                 send_diagnostics: bool = True, keep_diagnostics: int = 1_000, on_answer=None):
         self.source, self.sink, self.runtime = source, sink, runtime
         self.cfg = runtime.cfg.loop
         self.max_frames = max_frames
@@ -99,6 +102,7 @@ class StreamingLoop:
         self.on_answer = on_answer
         self.stats: Counter = Counter()
         self.diagnostics: deque = deque(maxlen=keep_diagnostics)
+        self.processing_ms = array("f")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -166,11 +170,12 @@ class StreamingLoop:
                         newer = self.source.recv(timeout=0)
                         if newer is None:
                             break
+                        t_newer = time.perf_counter()    # its processing time includes the stale ingest
                         self.stats["frames received"] += 1
                         self.stats["stale frames dropped"] += 1
                         self.runtime.ingest(frame)
                         frame = newer
-                        t_start = time.perf_counter()
+                        t_start = t_newer
                 self._answer(frame, t_start, pub)
         finally:
             pub.close()
@@ -182,6 +187,7 @@ class StreamingLoop:
         pred, diag = self.runtime.process(frame, t_start)
         pub.put((pred, diag) if self.send_diagnostics else (pred,))
         self.diagnostics.append(diag)
+        self.processing_ms.append(diag.processing_time_ms)
         self.stats["frames answered"] += 1
         self.stats["objects received"] += diag.received
         self.stats["objects predicted"] += diag.predicted

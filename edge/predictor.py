@@ -9,22 +9,107 @@ and future step ``t0 + dt·(1..F)``, same frame; probs ``(B, M) float32`` summin
   ``hit.model`` checkpoint (``quant/export_fp32.py``: inputs ``INPUT_NAMES`` with a dynamic
   batch axis, outputs ``traj (B,9,25,5)`` and ``mode_logp (B,9)``). The ONNX file is the
   model boundary: ``edge`` never imports torch.
+
+  Start-up checks (``verify_model_file``), each failing with a ``ModelLoadError`` naming the
+  file: the file must exist and be a regular file; its sha256 must equal the expected one
+  -- ``expected_sha256`` when given, else the one a ``MODEL_CARD.md`` in the file's directory
+  lists for its name (the shipped ``hit/weights/MODEL_CARD.md`` table: ``| `name` | ... |
+  `sha256` |``); the message gives the expected and the actual hash and the card. A file no
+  card lists (a model exported by a test or a user) is not hash-checked (``sha256_checked``
+  False); it must still load in ONNX Runtime and have the right inputs and outputs.
+- An inference failure (the model call raises, or returns non-finite values:
+  ``InferenceError``) never costs a frame: the runtime answers that batch's targets with
+  constant velocity, flagged ``cv_fallback``, and counts them in the frame's
+  ``shed["inference failed: cv fallback"]`` and in ``stats`` (``note_inference_failure``;
+  logged rate-limited, the first one with its exception).
 - ``CVPredictor(cv, dt, fut_steps)``: one mode, probability 1, from the target's state at t0
   (``hist[:, -1, 0]``), σ growing with the horizon as ``CVConfig`` documents.
 """
 from __future__ import annotations
 
+import hashlib
+import logging
+import re
 from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
 
-from hit.errors import ConfigError, ModelLoadError
+from hit.errors import ConfigError, HitEdgeError, ModelLoadError
 
 from .assemble import INPUT_NAMES
 from .config import CVConfig
+from .sanitize import RateLimitedLog
 
 FUT_STEPS = 25
+MODEL_CARD = "MODEL_CARD.md"
+#: the shed / stats reason of targets answered by constant velocity after an inference failure
+INFERENCE_FALLBACK = "inference failed: cv fallback"
+_failure_log = RateLimitedLog(logging.getLogger("hit_edge.predictor"), interval_s=10.0)
+
+
+class InferenceError(HitEdgeError):
+    """One model call failed (the ONNX Runtime error is the cause) or returned non-finite values."""
+
+
+def note_inference_failure(exc: BaseException, n_targets: int, shed, stats) -> None:
+    """Count a failed model call whose ``n_targets`` targets get constant velocity instead:
+    ``shed[INFERENCE_FALLBACK]`` (this frame's diagnostics) and ``stats[INFERENCE_FALLBACK]``
+    += n_targets, ``stats["inference failures"]`` += 1; logged rate-limited."""
+    shed[INFERENCE_FALLBACK] += n_targets
+    stats[INFERENCE_FALLBACK] += n_targets
+    stats["inference failures"] += 1
+    _failure_log.warn(INFERENCE_FALLBACK, n_targets, f"{type(exc).__name__}: {exc}")
+_CARD_ROW = re.compile(r"^\| `([^`]+)` \|.*\| `([0-9a-f]{64})` \|\s*$", re.M)
+
+
+def file_sha256(path) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def card_sha256(path) -> tuple[str | None, Path | None]:
+    """(expected sha256, card path) of model file ``path`` from the ``MODEL_CARD.md`` in its
+    directory, or (None, None) when there is no card or the card does not list the file."""
+    path = Path(path)
+    card = path.parent / MODEL_CARD
+    if not card.is_file():
+        return None, None
+    try:
+        rows = dict(_CARD_ROW.findall(card.read_text(encoding="utf-8")))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ModelLoadError(f"{card}: model card unreadable ({exc}); cannot check {path.name}") from exc
+    digest = rows.get(path.name)
+    return (digest, card) if digest else (None, None)
+
+
+def verify_model_file(path, expected_sha256: str | None = None) -> tuple[str, bool]:
+    """Check a model file before loading it (module docstring); returns (actual sha256,
+    whether it was checked against an expected hash). Raises ModelLoadError naming the file."""
+    path = Path(path)
+    if not path.exists():
+        raise ModelLoadError(f"{path}: model file not found (export one with "
+                             "`python -m quant.export_fp32 CHECKPOINT OUT.onnx`, or fix model.onnx_path)")
+    if not path.is_file():
+        raise ModelLoadError(f"{path}: model path is not a regular file")
+    try:
+        actual = file_sha256(path)
+    except OSError as exc:
+        raise ModelLoadError(f"{path}: model file unreadable ({exc})") from exc
+    where = "given expected_sha256"
+    if expected_sha256 is None:
+        expected_sha256, card = card_sha256(path)
+        where = str(card)
+    if expected_sha256 is None:
+        return actual, False
+    if actual != expected_sha256.lower():
+        raise ModelLoadError(f"{path}: model file corrupted or replaced: sha256 {actual}, expected "
+                             f"{expected_sha256.lower()} ({where}); {path.stat().st_size} bytes")
+    return actual, True
 
 
 def cv_points(p0: np.ndarray, v0: np.ndarray, cv: CVConfig, dt: float = 0.2,
@@ -88,13 +173,12 @@ class CVPredictor(Predictor):
 class OnnxPredictor(Predictor):
     """ONNX Runtime session on a ``quant/export_fp32.py`` export (CPU, threads from config)."""
 
-    def __init__(self, path, intra_op_threads: int = 1, inter_op_threads: int = 1):
+    def __init__(self, path, intra_op_threads: int = 1, inter_op_threads: int = 1,
+                 expected_sha256: str | None = None):
         import onnxruntime as ort
 
         self.path = Path(path)
-        if not self.path.is_file():
-            raise ModelLoadError(f"{self.path}: ONNX model not found (export one with "
-                                 "`python -m quant.export_fp32 CHECKPOINT OUT.onnx`)")
+        self.sha256, self.sha256_checked = verify_model_file(self.path, expected_sha256)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(intra_op_threads)
         opts.inter_op_num_threads = int(inter_op_threads)
@@ -103,7 +187,8 @@ class OnnxPredictor(Predictor):
             self.session = ort.InferenceSession(str(self.path), sess_options=opts,
                                                 providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types
-            raise ModelLoadError(f"{self.path}: ONNX Runtime cannot load the model ({exc})") from exc
+            raise ModelLoadError(f"{self.path}: ONNX Runtime cannot load the model (sha256 {self.sha256}): "
+                                 f"{type(exc).__name__}: {exc}") from exc
         names = tuple(i.name for i in self.session.get_inputs())
         if set(names) != set(INPUT_NAMES):
             raise ModelLoadError(f"{self.path}: model inputs {names}, expected {INPUT_NAMES}")
@@ -126,10 +211,23 @@ class OnnxPredictor(Predictor):
         if self.n_nodes is not None and n != self.n_nodes:
             raise ConfigError(f"{self.path}: the model takes {self.n_nodes} nodes per window, got {n} "
                               f"(set budget.max_neighbors = {self.n_nodes - 1})")
-        traj, logp = self.session.run(["traj", "mode_logp"], feed)
+        try:
+            traj, logp = self.session.run(["traj", "mode_logp"], feed)
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise InferenceError(f"{self.path}: inference failed on a batch of {_batch_desc(feed)}: "
+                                 f"{type(exc).__name__}: {exc}") from exc
+        if not (np.isfinite(traj).all() and np.isfinite(logp).all()):
+            raise InferenceError(f"{self.path}: the model returned non-finite values for a batch of "
+                                 f"{_batch_desc(feed)}")
         probs = np.exp(logp.astype(np.float64))
         probs /= probs.sum(axis=1, keepdims=True)
         return traj.astype(np.float32, copy=False), probs.astype(np.float32)
+
+
+def _batch_desc(feed: dict[str, np.ndarray]) -> str:
+    """"B targets x N nodes" of a model feed (for messages)."""
+    b, _, n = feed["hist"].shape[:3]
+    return f"{b} targets x {n} nodes"
 
 
 def make_predictor(model_cfg, cv: CVConfig, dt: float = 0.2) -> Predictor:

@@ -2,9 +2,11 @@
 
 ``EdgeRuntime.process(frame)`` (single-threaded; ``edge.loop`` drives it):
 
-1. *Validate*: objects with a non-finite x, y, vx or vy are ``invalid["non-finite state"]``;
-   a non-finite ax / ay is taken as 0 (counted in ``stats["acceleration missing"]``). A frame
-   whose time is not after the previous one is wholly ``invalid["time not increasing"]``.
+1. *Validate* (``edge.sanitize``): a frame whose time is duplicated, out of order or extreme
+   is wholly ``invalid[reason]``; a clock jump is answered by constant velocity and not
+   ingested until confirmed (then every track restarts, ``stats["clock reset"]``); objects with a non-finite or implausible x, y, vx, vy or
+   acceleration are ``invalid[reason]``; a non-finite ax / ay alone is taken as 0
+   (``stats["acceleration missing"]``). The other objects of the frame go on.
 2. *Capacity*: past ``budget.max_objects`` the farthest objects (from ``reference_xy``) are
    ``shed["object capacity"]``: they are neither tracked nor predicted.
 3. *Resample* (``edge.buffers``) onto the 5 Hz grid; every grid tick the frame finalises is
@@ -28,6 +30,20 @@ If the featurizer's capacity is exceeded (more track instances within T ticks th
 ``max_objects``, possible only with heavy id churn) it is restarted, counted in
 ``stats["featurizer reset: capacity"]``.
 
+Overload policy (``edge.overload``, on when ``budget.frame_budget_ms`` is set): after step 4
+the runtime predicts the frame's cost from a learnt linear model of the model call; if it
+exceeds ``overload_margin * frame_budget_ms`` only the nearest affordable targets get the
+model, the farthest get constant velocity, counted in ``shed["overload: cv fallback"]``
+(they are still predicted, so the invariant below is unchanged). The model then runs in
+chunks of ``budget.overload_chunk`` targets, nearest first, re-planning from the measured
+time before each chunk, so a slow chunk (a throttled CPU) moves more targets to CV instead
+of overrunning the budget.
+
+Stage timings: after each ``process`` call ``last_stages`` holds the wall time, ms, of
+"buffering" (validation, capacity, resampling), "featurize" (featurizer steps), "infer"
+(target selection, window assembly, the model call) and "output" (constant velocity and
+packing the answer); after ``ingest`` ``last_ingest_ms`` holds that frame's total.
+
 Invariant (tested): ``received == predicted + shed["object capacity"] + shed["target
 budget"] + sum(invalid)``.
 """
@@ -46,7 +62,9 @@ from transports.frames import DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, P
 from .assemble import model_inputs_np, nearest_first, translate_to_target
 from .buffers import TrackBuffers
 from .config import EdgeConfig
-from .predictor import CVPredictor, Predictor, cv_points, make_predictor
+from .overload import OVERLOAD_REASON, CostModel, plan
+from .predictor import CVPredictor, Predictor, cv_points, make_predictor, note_inference_failure
+from .sanitize import CV_ONLY, REJECT, RESET, FrameSanitizer
 
 _STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
 
@@ -76,7 +94,11 @@ class EdgeRuntime:
         self._feat_tick: int | None = None
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # key -> (probs (M,), points (M,F,5))
         self.stats: Counter = Counter()
+        self.sanitizer = FrameSanitizer()      # frame-time gate and object checks (edge.sanitize)
         self._last_start: float | None = None
+        self.cost = CostModel()                  # the overload policy's cost model (edge.overload)
+        self.last_stages: dict[str, float] = {}  # ms per stage of the last processed frame
+        self.last_ingest_ms = 0.0
 
     def warmup(self) -> None:
         """Compile the featurizer kernels (numba cache) and run the predictor once, on
@@ -89,6 +111,25 @@ class EdgeRuntime:
             st[:, 1] += 2.0
             f.step(np.array([1, 2]), st)
         self.predictor.warmup(self.cfg.budget.n_nodes, self.cfg.grid.hist_steps)
+        if self.use_model and self.cfg.budget.frame_budget_ms is not None:
+            self._calibrate_cost()
+
+    def _calibrate_cost(self, sizes: tuple[int, ...] = (1, 4, 16)) -> None:
+        """Time the model on zero batches of ``sizes`` targets x all nodes (twice each, the
+        second counts) to start the overload policy's cost model from this machine."""
+        n, t = self.predictor.n_nodes or self.cfg.budget.n_nodes, self.cfg.grid.hist_steps
+        samples = []
+        for b in sizes:
+            inputs = {"hist": np.zeros((b, t, n, 6), np.float32), "hist_mask": np.ones((b, t, n), bool),
+                      "node_mask": np.ones((b, n), bool), "polar": np.zeros((b, t, n, 4), np.float32),
+                      "bie": np.zeros((b, t, n, 3), np.float32), "bfe": np.zeros((b, t, n, 3), np.float32),
+                      "H": np.zeros((b, n, 3), np.float32)}
+            for _ in range(2):
+                t0 = time.perf_counter()
+                self.predictor.predict(inputs)
+                ms = (time.perf_counter() - t0) * 1e3
+            samples.append((b, ms))
+        self.cost.calibrate(samples)
 
     # ---- the pipeline -------------------------------------------------------------------------
     def process(self, frame: TrackFrame, t_start: float | None = None) -> tuple[PredictionFrame, Diagnostics]:
@@ -97,7 +138,7 @@ class EdgeRuntime:
         t_start = time.perf_counter() if t_start is None else t_start
         shed: Counter = Counter()
         invalid: Counter = Counter()
-        answered = self._answer(frame, shed, invalid, ingest_only=False)
+        answered = self._answer(frame, shed, invalid, ingest_only=False, t_start=t_start)
         pred = answered
         t_end = time.perf_counter()
         cyc = 0.0 if self._last_start is None else (t_start - self._last_start) * 1e3
@@ -113,25 +154,38 @@ class EdgeRuntime:
     def ingest(self, frame: TrackFrame) -> None:
         """Take ``frame`` into the buffers and the featurizer without answering it (a stale
         frame the loop skips: history must stay complete)."""
+        t0 = time.perf_counter()
         self._answer(frame, Counter(), Counter(), ingest_only=True)
+        self.last_ingest_ms = (time.perf_counter() - t0) * 1e3
         self.stats["frames ingested only"] += 1
 
     def _states(self, frame: TrackFrame, invalid: Counter) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        tr = frame.tracks
-        st = np.stack([getattr(tr, c) for c in _STATE_COLS], axis=1).astype(np.float64)   # (M,6)
-        ok = np.isfinite(st[:, :4]).all(axis=1)
-        if not ok.all():
-            invalid["non-finite state"] += int((~ok).sum())
-        acc_bad = ok & ~np.isfinite(st[:, 4:6]).all(axis=1)
-        if acc_bad.any():
-            self.stats["acceleration missing"] += int(acc_bad.sum())
-            st[:, 4:6] = np.where(np.isfinite(st[:, 4:6]), st[:, 4:6], 0.0)
-        idx = np.nonzero(ok)[0]
-        return idx, tr.track_id[idx].astype(np.int64), st[idx]
+        return self.sanitizer.objects(frame, invalid, self.stats)
 
-    def _answer(self, frame: TrackFrame, shed: Counter, invalid: Counter, ingest_only: bool) -> PredictionFrame:
+    def _restart_tracks(self) -> None:
+        """Forget every track (a confirmed source clock jump, ``edge.sanitize``)."""
+        self.buffers = TrackBuffers(self.cfg.grid, capacity=self.buffers.capacity)
+        self.featurizer = StreamingFeaturizer(self.featurizer_cfg, n_threads=self.cfg.loop.featurizer_threads)
+        self._feat, self._feat_row, self._feat_tick = None, {}, None
+        self._cache.clear()
+
+    def _answer(self, frame: TrackFrame, shed: Counter, invalid: Counter, ingest_only: bool,
+                t_start: float | None = None) -> PredictionFrame:
         b = self.cfg.budget
+        t_start = time.perf_counter() if t_start is None else t_start
+        stages = {"buffering": 0.0, "featurize": 0.0, "infer": 0.0, "output": 0.0}
+        if not ingest_only:
+            self.last_stages = stages
+        gate = self.sanitizer.frame_time(frame, invalid, self.stats)
+        if gate == REJECT:
+            return PredictionFrame.empty(frame.source, frame.t, frame.seq)
+        if gate == CV_ONLY:                      # a clock-jump suspect: answered, not ingested
+            return self.sanitizer.cv_answer(frame, invalid, shed, self.stats, self.cfg)
+        if gate == RESET:
+            self._restart_tracks()
         idx, ids, st = self._states(frame, invalid)
+        if not len(idx):                         # no valid object: no state to take in (edge.sanitize)
+            return PredictionFrame.empty(frame.source, frame.t, frame.seq)
         if len(idx) > b.max_objects:
             kept, lost = nearest_first(st[:, :2], b.reference_xy, b.max_objects)
             shed["object capacity"] += len(lost)
@@ -142,6 +196,8 @@ class EdgeRuntime:
         except DataFormatError:
             invalid["time not increasing"] += len(idx)
             return PredictionFrame.empty(frame.source, frame.t, frame.seq)
+        t_mark = time.perf_counter()
+        stages["buffering"] = (t_mark - t_start) * 1e3
         if res.skipped_ticks:
             self.stats["silent ticks skipped"] += res.skipped_ticks
         for k in res.ticks.tolist():
@@ -160,6 +216,8 @@ class EdgeRuntime:
             self.stats["ticks"] += 1
         if ingest_only:
             return PredictionFrame.empty(frame.source, frame.t, frame.seq)
+        t_feat = time.perf_counter()
+        stages["featurize"] = (t_feat - t_mark) * 1e3
         if self._feat is not None and res.ticks.size:
             shed_nb = int(self._feat.features.n_shed.sum())
             if shed_nb:
@@ -178,7 +236,14 @@ class EdgeRuntime:
             use_model = full & in_feat
         need = [i for i in np.nonzero(use_model)[0].tolist() if int(keys[i]) not in self._cache]
         if need:
-            self._run_model(keys[need])
+            try:
+                self._run_model_budgeted(need, st[targets[need], :2], keys, use_model, shed, t_start)
+            except Exception as exc:  # inference failure: targets left without a model answer get CV (edge.predictor)
+                failed = [i for i in need if int(keys[i]) not in self._cache]
+                use_model[failed] = False
+                note_inference_failure(exc, len(failed), shed, self.stats)
+        t_out = time.perf_counter()
+        stages["infer"] = (t_out - t_feat) * 1e3
         n = len(targets)
         probs = np.zeros((n, MAX_MODES), np.float32)
         points = np.zeros((n, MAX_MODES, HORIZON, N_FIELDS), np.float32)
@@ -198,8 +263,45 @@ class EdgeRuntime:
             t_obj[cv_idx] = self.buffers.last_t[slots[cv_idx]]
         self.stats["model predictions"] += int(use_model.sum())
         self.stats["cv predictions"] += int(cv_idx.size)
-        return PredictionFrame(frame.source, frame.t, frame.seq, track_id=ids[targets], t_obj=t_obj,
-                               cv_fallback=~use_model, n_modes=n_modes, probs=probs, points=points)
+        out = PredictionFrame(frame.source, frame.t, frame.seq, track_id=ids[targets], t_obj=t_obj,
+                              cv_fallback=~use_model, n_modes=n_modes, probs=probs, points=points)
+        stages["output"] = (time.perf_counter() - t_out) * 1e3
+        self.cost.observe_output(stages["output"])
+        return out
+
+    def _run_model_budgeted(self, need: list[int], xy: np.ndarray, keys: np.ndarray, use_model: np.ndarray,
+                            shed: Counter, t_start: float) -> None:
+        """The model for targets ``need`` (indices into ``keys``; ``xy`` (len(need), 2) metres their
+        positions), under the overload policy: nearest first, in chunks of
+        ``budget.overload_chunk``; before each chunk the frame's cost is re-predicted from the
+        time actually spent, and the targets that no longer fit (the farthest) get CV
+        (``use_model`` cleared, counted in ``shed``). Without a frame budget: one call."""
+        b = self.cfg.budget
+        if b.frame_budget_ms is None:
+            t_m = time.perf_counter()
+            self._run_model(keys[need])
+            self.cost.observe(len(need), (time.perf_counter() - t_m) * 1e3)
+            return
+        d2 = (xy[:, 0] - b.reference_xy[0]) ** 2 + (xy[:, 1] - b.reference_xy[1]) ** 2
+        order = [need[j] for j in np.argsort(d2, kind="stable").tolist()]      # nearest first
+        done = 0
+        while done < len(order):
+            n_ok = plan(len(order) - done, b.frame_budget_ms, b.overload_margin,
+                        (time.perf_counter() - t_start) * 1e3, self.cost)
+            if n_ok <= 0:
+                break
+            take = sorted(order[done:done + min(n_ok, b.overload_chunk)])
+            t_m = time.perf_counter()
+            self._run_model(keys[take])
+            self.cost.observe(len(take), (time.perf_counter() - t_m) * 1e3)
+            done += len(take)
+        if done == 0:
+            self.cost.forget()           # no sample this frame: drift back to the calibration
+        far = order[done:]
+        if far:
+            use_model[far] = False
+            shed[OVERLOAD_REASON] += len(far)
+            self.stats[OVERLOAD_REASON] += len(far)
 
     def window_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of

@@ -21,12 +21,20 @@ from hit.errors import HitEdgeError
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("hit.sim.cli", "generate SUMO highway scenes with heterogeneous, labelled drivers"),
     "data": ("hit.data.cli", "inspect datasets: `hit-edge data stats PATH...`"),
-    "demo": ("hit.demo", "the main job on its embedded default (see README)"),
+    "demo": ("edge.demo", "the main job: US-101 replay -> runtime -> subscriber over loopback Zenoh, summary + PNG"),
+    "demo-offline": ("hit.demo", "offline: SUMO scene + US-101 windows, CV/CA vs the shipped HiT (S) RMSE table"),
     "train": ("hit.train", "train HiT (S), its -BA ablation or V-LSTM on windows files"),
     "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE/minADE, NLL, maneuver accuracy of checkpoints and CV/CA"),
     "calibrate": ("calibration.featurizer_calib", "fit featurizer constants: `hit-edge calibrate featurizer --data W.npz --out calib-vN.json`"),
     "behavior": ("calibration.behavior_check", "does the aggressiveness score mean anything? AUC / Spearman vs SUMO driver labels"),
     "run": ("edge.cli", "the streaming runtime: `hit-edge run --source zenoh|can|replay:PATH --sink zenoh|stdout|file:PATH`"),
+    "budget": ("edge.budget", "CPU budget harness: the runtime under 2-core NPU-class limits, deadline verdict + report"),
+    "soak": ("reliability.soak", "accelerated soak through the full loop: `hit-edge soak --frames 36000 --objects 64`; no crash, every frame answered, RSS growth"),
+    "faults": ("reliability.faults", "inject faults for real (router restart, CAN pty loss, broken model file, failing model calls); writes docs/reliability/faults.json"),
+    "reliability-table": ("reliability.table", "regenerate docs/reliability.md from the fuzz / fault / soak JSON results in docs/reliability/"),
+    "fuzz": ("reliability.fuzz", "fuzz the wire and ARS408 CAN decoders: `hit-edge fuzz --decoder wire-binary|wire-json|ars408 --inputs 100000`"),
+    "prune": ("quant.prune", "structured pruning of GRU units and attention heads + short fine-tune: `hit-edge prune CKPT --ratio 0.25 --out P.pt`"),
+    "profile": ("calibration.profile", "accuracy/latency trade-off of fp32, int8 (static x calibration, dynamic) and pruned variants -> docs/quant-profile.md"),
 }
 
 

@@ -1,6 +1,7 @@
-"""The main job on its embedded default (what ``make demo`` runs).
+"""`hit-edge demo-offline`: the offline comparison (the main job before the streaming runtime).
 
-Until the streaming runtime exists this is the best end-to-end path we have:
+``hit-edge demo`` (``edge/demo.py``, what ``make demo`` runs) is the streaming runtime live
+over Zenoh; this command is the offline evaluation beside it:
 
 1. simulate a short SUMO freeway scene with heterogeneous, labelled drivers;
 2. load the real NGSIM US-101 extract and the scene, cut paper-protocol windows

@@ -16,6 +16,13 @@ unless stated:
 * maneuver accuracy: argmax of the predicted 9-class distribution = 3·lat + lon label;
   also lateral and longitudinal accuracy separately.
 
+Diagnostics (``--mode-diagnostics``; never the reported metric, kept apart in the JSON under
+``"diagnostics"``): RMSE at 1-5 s of multimodal predictors with the ground-truth maneuver mode
+("oracle", the number public code that feeds the true maneuver reports), of the probability-
+weighted mean of the modes, and of the most likely mode split into windows whose maneuver was
+predicted right / wrong with the wrong ones' share of the squared error at 5 s. They say whether
+a gap is in the modes or in the mode choice.
+
 Constant velocity and constant acceleration (``hit.baselines_kinematic``) are always
 added unless ``--no-baselines``. Output: ``DIR/metrics.json`` and ``DIR/metrics.md``
 (a Markdown table), and the table on stdout.
@@ -59,8 +66,38 @@ def trajectory_metrics(pred: np.ndarray, fut: np.ndarray, dt: float, modes: np.n
     return out
 
 
-def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool = True, name: str = "") -> dict:
-    """All metrics of one torch predictor on ``data`` (most likely predicted mode)."""
+def mode_diagnostics(traj: np.ndarray, mode_logp: np.ndarray, fut: np.ndarray, label: np.ndarray,
+                     dt: float) -> dict:
+    """Diagnostics only (never the reported metric): traj (W,M,F,5), mode_logp (W,M), fut (W,F,2) m,
+    label (W,) int ground-truth mode 3·lat + lon. Returns RMSE dicts {"1": m, ...} for the oracle
+    (ground-truth) mode, the probability-weighted mean of the modes and the most likely mode, the
+    fraction of windows whose most likely mode is wrong and their share of the squared error at
+    the last horizon."""
+    W = len(traj)
+    mu = traj[..., :2]
+    best = mode_logp.argmax(axis=1)
+    ml = mu[np.arange(W), best]
+    p = np.exp(mode_logp - mode_logp.max(axis=1, keepdims=True))
+    p /= p.sum(axis=1, keepdims=True)
+    weighted = (p[:, :, None, None] * mu).sum(axis=1)
+    oracle = mu[np.arange(W), label]
+
+    def table(pred):
+        return {f"rmse_{int(h)}s": v for h, v in rmse_at(pred, fut, dt, HORIZONS_S).items()}
+
+    wrong = best != label
+    k = int(round(HORIZONS_S[-1] / dt)) - 1
+    e2 = ((ml[:, k] - fut[:, k]) ** 2).sum(-1)
+    return {"oracle_mode": table(oracle), "prob_weighted_mean": table(weighted), "most_likely": table(ml),
+            "wrong_mode_fraction": float(wrong.mean()),
+            "wrong_mode_sq_error_share_last": float(e2[wrong].sum() / max(e2.sum(), 1e-12))}
+
+
+def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool = True, name: str = "",
+                  diagnostics: bool = False) -> dict:
+    """All metrics of one torch predictor on ``data`` (most likely predicted mode).
+
+    With ``diagnostics`` and a multimodal model, adds ``"diagnostics"`` (``mode_diagnostics``)."""
     t0 = time.perf_counter()
     traj, logp, lat_logits, lon_logits = predict(model, data, batch_size, progress, desc=f"eval {name}")
     best = logp.argmax(axis=1)  # predicted probabilities only
@@ -71,12 +108,14 @@ def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool
         out["maneuver_acc"] = float((best == 3 * data.lat + data.lon).mean())
         out["lat_acc"] = float((lat_logits.argmax(1) == data.lat).mean())
         out["lon_acc"] = float((lon_logits.argmax(1) == data.lon).mean())
+        if diagnostics:
+            out["diagnostics"] = mode_diagnostics(traj, logp, data.fut, 3 * data.lat + data.lon, model.cfg.dt)
     out["seconds"] = time.perf_counter() - t0
     return out
 
 
 def evaluate(paths, split: str, checkpoints: dict[str, Path], baselines: bool = True, max_windows: int = 0,
-             seed: int = 0, threads: int = 2, progress: bool = True) -> dict[str, Any]:
+             seed: int = 0, threads: int = 2, progress: bool = True, diagnostics: bool = False) -> dict[str, Any]:
     """Metrics of every checkpoint (and CV/CA) on the same windows; returns the JSON-able report."""
     if split not in (*SPLIT_NAMES, "all"):
         raise ConfigError(f"--split {split!r}: choose from {(*SPLIT_NAMES, 'all')}")
@@ -90,7 +129,7 @@ def evaluate(paths, split: str, checkpoints: dict[str, Path], baselines: bool = 
         for name, fn in KINEMATIC_BASELINES.items():
             rows[name.upper()] = trajectory_metrics(fn(data.hist, kcfg), data.fut, kcfg.dt)
     for name, (model, payload) in models.items():
-        rows[name] = model_metrics(model, data, progress=progress, name=name)
+        rows[name] = model_metrics(model, data, progress=progress, name=name, diagnostics=diagnostics)
         rows[name]["checkpoint"] = str(checkpoints[name])
         rows[name]["parameters"] = sum(p.numel() for p in model.parameters())
     counts = np.bincount(3 * data.lat + data.lon, minlength=9)
@@ -112,6 +151,20 @@ def markdown(report: dict) -> str:
             v = r.get(c)
             cells.append("-" if v is None else (f"{100 * v:.1f} %" if c == "maneuver_acc" else f"{v:.2f}"))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    diag = {n: r["diagnostics"] for n, r in report["results"].items() if "diagnostics" in r}
+    if diag:
+        lines += ["", "Diagnostics only (not the metric): RMSE 1-5 s by how the mode is chosen", "",
+                  "| predictor | mode | " + " | ".join(heads[:len(HORIZONS_S)]) + " |",
+                  "|---|---" + "|---" * len(HORIZONS_S) + "|"]
+        for n, d in diag.items():
+            for key, label in (("most_likely", "most likely (the metric)"), ("prob_weighted_mean", "prob.-weighted mean"),
+                               ("oracle_mode", "ground-truth mode (oracle)")):
+                lines.append(f"| {n} | {label} | " + " | ".join(f"{d[key][f'rmse_{int(h)}s']:.2f}" for h in HORIZONS_S)
+                             + " |")
+        lines.append("")
+        lines += [f"- {n}: the most likely mode is the wrong maneuver in {100 * d['wrong_mode_fraction']:.1f} % of the "
+                  f"windows, which hold {100 * d['wrong_mode_sq_error_share_last']:.0f} % of the squared error at "
+                  f"{int(HORIZONS_S[-1])} s" for n, d in diag.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -133,6 +186,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
                         help="a checkpoint from hit-edge train (repeatable); NAME defaults to its directory")
     parser.add_argument("--no-baselines", action="store_true", help="skip constant velocity / acceleration")
+    parser.add_argument("--mode-diagnostics", action="store_true",
+                        help="also report (apart, not as the metric) RMSE with the ground-truth mode and with the "
+                             "probability-weighted mean of the modes")
     parser.add_argument("--max-windows", type=int, default=0, help="seeded random subset, 0 = all")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subset")
     parser.add_argument("--threads", type=int, default=2)
@@ -142,7 +198,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     report = evaluate(args.paths, args.split, _parse_checkpoints(args.checkpoint), not args.no_baselines,
-                      args.max_windows, args.seed, args.threads, not args.no_progress)
+                      args.max_windows, args.seed, args.threads, not args.no_progress, args.mode_diagnostics)
     md = markdown(report)
     print(md, end="")
     if args.out is not None:

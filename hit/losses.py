@@ -29,6 +29,23 @@
 Trajectory terms use the decoder output of the ground-truth maneuver mode during
 training (P(Y | M, X), App. A, as CS-LSTM trains); evaluation picks the mode from
 predicted probabilities only (``hit.model.most_likely``).
+
+**Selected-mode term** (our addition, ``LossConfig.selected_weight``, issue 8): the
+reported trajectory is the *most likely predicted* mode, but CS-LSTM's recipe trains a
+mode only on the windows whose ground truth is that mode. Where the classifier errs
+(≈ 8 % of SUMO windows, lane changes decided after t0), the reported mode is a
+specialist for another maneuver: measured on the first shipped HiT (S), those 8 % carry
+48 % of the squared error at 5 s (RMSE 5 s: most likely 3.87 m, ground-truth mode 3.06 m,
+V-LSTM 3.29 m; ``runs/exp8/diag_modes.py``). So the NLL and MSE are also applied, with
+weight ``selected_weight``, to the mode the model itself ranks highest (argmax of
+``mode_logp``, an index without gradient): for windows it classifies confidently and
+correctly that is the same mode; for ambiguous ones the reported mode learns to hedge
+towards the conditional mean (a mode's optimum becomes the weighted mean of E[y | x, m]
+and E[y | x]), which is what an RMSE of the most likely mode rewards. The other modes
+stay maneuver specialists (minADE, mixture NLL). ``selected_weight = 0`` is the plain
+CS-LSTM recipe. The classifier gets no gradient from this term. Quick check (fine-tuning the
+first shipped HiT (S) for 312 steps of 128 at lr 2e-4, SUMO seed 101, RMSE 5 s of the most
+likely mode): 3.85 m with weight 0, 3.71 m with 1, 3.70 m with 3; the default is 1.
 """
 from __future__ import annotations
 
@@ -82,6 +99,13 @@ def select_mode(out: HiTOutput, lat: torch.Tensor, lon: torch.Tensor) -> torch.T
     return out.traj[torch.arange(B, device=mode.device), mode]
 
 
+def select_predicted_mode(out: HiTOutput) -> torch.Tensor:
+    """Trajectory (B, F, 5) of the mode the model ranks highest (argmax of ``mode_logp``, no gradient
+    through the choice); the mode the evaluation reports (``hit.model.most_likely``)."""
+    idx = out.mode_logp.detach().argmax(dim=1)
+    return out.traj[torch.arange(out.traj.shape[0], device=idx.device), idx]
+
+
 @dataclass(frozen=True)
 class LossConfig:
     """Weights of the loss terms. ``nll_floor``: see ``nll_lower_bound``."""
@@ -90,10 +114,11 @@ class LossConfig:
     nll_floor: float = nll_lower_bound(0.01, 0.99)  # matches HiTConfig defaults (σ_min 0.01 m, ρ_max 0.99)
     ce_weight: float = 1.0
     s_clamp: float = 10.0
+    selected_weight: float = 1.0  # NLL + MSE also on the predicted most likely mode (module docstring); 0 = off
 
     def __post_init__(self):
-        if self.ce_weight < 0 or self.s_clamp <= 0:
-            raise ConfigError(f"LossConfig: ce_weight must be >= 0 and s_clamp > 0, got {self}")
+        if self.ce_weight < 0 or self.s_clamp <= 0 or self.selected_weight < 0:
+            raise ConfigError(f"LossConfig: ce_weight and selected_weight must be >= 0 and s_clamp > 0, got {self}")
 
 
 class LossTerms(NamedTuple):
@@ -125,6 +150,14 @@ class HiTLoss(nn.Module):
         traj = select_mode(out, lat, lon)  # (B,F,5)
         nll = masked_mean(bivariate_nll(traj, fut), fut_mask)
         mse = masked_mean(((traj[..., :2] - fut) ** 2).sum(-1), fut_mask)
+        nll_fit, mse_fit = nll, mse  # what the weighting sees
+        if cfg.selected_weight > 0 and out.traj.shape[1] > 1:
+            sel = select_predicted_mode(out)  # (B,F,5)
+            nll_fit = nll + cfg.selected_weight * masked_mean(bivariate_nll(sel, fut), fut_mask)
+            mse_fit = mse + cfg.selected_weight * masked_mean(((sel[..., :2] - fut) ** 2).sum(-1), fut_mask)
+            floor = (1.0 + cfg.selected_weight) * cfg.nll_floor
+        else:
+            floor = cfg.nll_floor
         if out.lat_logits is not None:
             ce = Fn.cross_entropy(out.lat_logits, lat.long()) + Fn.cross_entropy(out.lon_logits, lon.long())
         else:
@@ -132,10 +165,10 @@ class HiTLoss(nn.Module):
         s_nll = self.s_nll.clamp(-cfg.s_clamp, cfg.s_clamp)
         s_mse = self.s_mse.clamp(-cfg.s_clamp, cfg.s_clamp)
         if cfg.uncertainty_weighting:
-            total = (0.5 * torch.exp(-s_nll) * (nll - cfg.nll_floor) + 0.5 * torch.exp(-s_mse) * mse
+            total = (0.5 * torch.exp(-s_nll) * (nll_fit - floor) + 0.5 * torch.exp(-s_mse) * mse_fit
                      + 0.5 * (s_nll + s_mse))
         else:
-            total = nll + mse
+            total = nll_fit + mse_fit
         total = total + cfg.ce_weight * ce
         return LossTerms(total, nll.detach(), mse.detach(), ce.detach(), s_nll.detach(), s_mse.detach())
 

@@ -93,6 +93,12 @@ Choices where the paper is ambiguous or inconsistent (each is tested or stated):
    + ``sigma_min``), ρ = ``rho_max``·tanh, so the NLL stays finite (|ρ| < 1, σ > 0).
    We predict in the windows' Cartesian road frame; the paper's loss is written for
    polar (ρ, θ) targets but evaluates RMSE in metres, which is what we optimise.
+8. **Pruned shapes** (``quant.prune``; defaults = the unpruned model). ``dec_units``
+   shrinks the decoder GRU and the input of ``out``; ``n_heads``·``head_dim`` the
+   attention width (d_k stays 16). ``enc_units`` shrinks the encoder GRU only: its
+   units write the channels ``enc_channels`` of O_tok (B,N,d) through a fixed 0/1
+   (units, d) MatMul and the pruned channels are exactly 0, so PE, residuals, W_q/W_k/W_v
+   and everything after keep width d.
 
 ONNX: ``forward`` has no data-dependent Python control flow; GRUs are single
 ``nn.GRU`` modules (``batch_first``) that issue 4 may unroll into MatMul ops;
@@ -165,10 +171,25 @@ class HiTConfig:
     sigma_min: float = 0.01
     rho_max: float = 0.99
     leaky_slope: float = 0.1
+    # structured pruning (quant.prune); the defaults (0 / ()) are the unpruned model, bit for bit
+    enc_units: int = 0  # hidden units of the encoder GRU; 0 = d_model
+    enc_channels: tuple[int, ...] = ()  # O_tok channels (of d) the encoder units write, ascending; () = first enc_units
+    head_dim: int = 0  # d_k per attention head; 0 = d_model // n_heads
+    dec_units: int = 0  # hidden units of the decoder GRU; 0 = d_model
 
     def __post_init__(self):
-        if self.d_model % self.n_heads:
+        object.__setattr__(self, "enc_channels", tuple(int(c) for c in self.enc_channels))  # lists from checkpoints
+        if self.n_heads < 1 or self.head_dim < 0:
+            raise ConfigError(f"HiTConfig: need n_heads >= 1 and head_dim >= 0, got {self.n_heads}, {self.head_dim}")
+        if self.head_dim == 0 and self.d_model % self.n_heads:
             raise ConfigError(f"HiTConfig: d_model={self.d_model} is not divisible by n_heads={self.n_heads}")
+        for name in ("enc_units", "dec_units"):
+            if not 0 <= getattr(self, name) <= self.d_model:
+                raise ConfigError(f"HiTConfig: {name} must be in 0..d_model={self.d_model}, got {getattr(self, name)}")
+        ch = self.enc_channels
+        if ch and (len(ch) != self.enc_hidden or list(ch) != sorted(set(ch)) or ch[0] < 0 or ch[-1] >= self.d_model):
+            raise ConfigError(f"HiTConfig: enc_channels must be {self.enc_hidden} ascending distinct indices "
+                              f"in 0..{self.d_model - 1}, got {list(ch)}")
         if self.d_model % 4:
             raise ConfigError(f"HiTConfig: d_model={self.d_model} must be a multiple of 4 (ρ/θ sin/cos encoding)")
         if self.d_model % self.group_norm_groups:
@@ -182,6 +203,21 @@ class HiTConfig:
                 raise ConfigError(f"HiTConfig: {name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.rho_max < 1:
             raise ConfigError(f"HiTConfig: rho_max must be in (0, 1), got {self.rho_max}")
+
+    @property
+    def enc_hidden(self) -> int:
+        """Hidden size of the encoder GRU."""
+        return self.enc_units or self.d_model
+
+    @property
+    def dec_hidden(self) -> int:
+        """Hidden size of the decoder GRU."""
+        return self.dec_units or self.d_model
+
+    @property
+    def d_k(self) -> int:
+        """Width of one attention head (W_q/W_k/W_v emit n_heads·d_k channels)."""
+        return self.head_dim or self.d_model // self.n_heads
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "HiTConfig":
@@ -294,11 +330,17 @@ class InteractionModule(nn.Module):
         self.d, self.h = d, cfg.n_heads
         self.embed = nn.Linear(NODE_FEATURES, cfg.d_embed)
         self.act = nn.LeakyReLU(cfg.leaky_slope)
-        self.gru = nn.GRU(cfg.d_embed, d, num_layers=cfg.enc_layers, batch_first=True)
-        self.W_q = nn.Linear(d, d)
-        self.W_k = nn.Linear(d, d)
-        self.W_v = nn.Linear(d, d)
-        self.W_o = nn.Linear(d, d)  # W̄^O
+        self.dk, hd = cfg.d_k, cfg.n_heads * cfg.d_k  # hd = d unless pruned (quant.prune)
+        self.gru = nn.GRU(cfg.d_embed, cfg.enc_hidden, num_layers=cfg.enc_layers, batch_first=True)
+        S = None  # pruned encoder: its units write channels enc_channels of O_tok, the others are 0
+        if cfg.enc_hidden < d:
+            S = torch.zeros(cfg.enc_hidden, d)
+            S[torch.arange(cfg.enc_hidden), torch.tensor(cfg.enc_channels or range(cfg.enc_hidden))] = 1.0
+        self.register_buffer("enc_scatter", S, persistent=False)  # (units, d) 0/1 or None; exact as a MatMul
+        self.W_q = nn.Linear(d, hd)
+        self.W_k = nn.Linear(d, hd)
+        self.W_v = nn.Linear(d, hd)
+        self.W_o = nn.Linear(hd, d)  # W̄^O
         self.norm_att = nn.LayerNorm(d)
         self.W_g = nn.Linear(2 * d, d)  # gate on [F' ; O_pos]
         self.W_1 = nn.Linear(d, d)
@@ -309,11 +351,12 @@ class InteractionModule(nn.Module):
     def forward(self, x, rho0, theta0, key_mask):
         B, T, N, _ = x.shape
         d, h = self.d, self.h
-        dk = d // h
+        dk = self.dk
         e = self.act(self.embed(x))  # (B,T,N,E)
         e = e.permute(0, 2, 1, 3).reshape(B * N, T, -1)  # (B·N,T,E)
         _, h_n = self.gru(e)  # (layers,B·N,d)
-        O_tok = h_n[-1].reshape(B, N, d)  # one token per agent
+        O_tok = h_n[-1] if self.enc_scatter is None else torch.matmul(h_n[-1], self.enc_scatter)  # (B·N,d)
+        O_tok = O_tok.reshape(B, N, d)  # one token per agent
         PE = torch.cat([sinusoidal_encoding(rho0, d // 2), sinusoidal_encoding(theta0, d // 2)], dim=-1)  # (B,N,d)
         O_pos = O_tok + PE
         q = self.W_q(O_pos[:, :1]).reshape(B, 1, h, dk).transpose(1, 2)  # (B,h,1,dk)
@@ -322,7 +365,7 @@ class InteractionModule(nn.Module):
         logits = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(dk)  # (B,h,1,N)
         logits = logits.masked_fill(~key_mask[:, None, None, :], _NEG)
         att = torch.softmax(logits, dim=-1)
-        heads = torch.matmul(att, v).transpose(1, 2).reshape(B, d)  # Concat(head_1..h) (B,d)
+        heads = torch.matmul(att, v).transpose(1, 2).reshape(B, h * dk)  # Concat(head_1..h) (B,h·dk)
         F_prime = self.norm_att(O_tok[:, 0] + self.W_o(heads))  # F̄'  (B,d)
         g = torch.sigmoid(self.W_g(torch.cat([F_prime, O_pos[:, 0]], dim=-1)))  # (B,d)
         F_bar = self.norm_ffn(F_prime + self.W_2(torch.relu(g * self.W_1(F_prime))))  # F̄ (B,d)
@@ -345,8 +388,8 @@ class MultimodalDecoder(nn.Module):
         self.gn = nn.GroupNorm(cfg.group_norm_groups, d)
         self.lat_head = nn.Linear(d, N_LAT)
         self.lon_head = nn.Linear(d, N_LON)
-        self.gru = nn.GRU(d + N_LAT + N_LON, d, batch_first=True)
-        self.out = nn.Linear(d, 5)
+        self.gru = nn.GRU(d + N_LAT + N_LON, cfg.dec_hidden, batch_first=True)
+        self.out = nn.Linear(cfg.dec_hidden, 5)
         # one-hot [lat ; lon] of mode m = 3·lat + lon: (M, 6)
         onehot = torch.zeros(N_MODES, N_LAT + N_LON)
         for m in range(N_MODES):

@@ -13,9 +13,25 @@ Recipe (paper §5.1 "Training and Implementation Details", App. F): Adam, learni
 bivariate NLL + MSE + maneuver CE (``hit.losses``), a fixed seed. After every epoch the
 validation split is scored (RMSE at 1-5 s of the most likely *predicted* mode); the best
 epoch is kept as DIR/best.pt, the latest full state (model, optimiser, scheduler, loss
-weights, history) as DIR/last.pt, which ``--resume`` continues from. Training stops
-early after ``--patience`` epochs without improvement, or when ``--time-limit-min``
-is used up (the epoch is cut short, validated and saved; a resume starts the next one).
+weights, history) as DIR/last.pt, which ``--resume`` continues from.
+
+Stopping. Early stopping is checked **only at the end of a CAWR cycle** (epochs
+``restart_epochs``, 2·``restart_epochs``, ...), where the learning rate is at its floor:
+epochs right after a restart run at the full rate and are expected to score worse (the
+first shipped HiT stopped at epoch 10, two epochs after a restart, with patience 3 and
+its best at epoch 7). Training stops at a cycle end when the last ``--patience`` epochs
+brought no improvement (default = one cycle). ``--time-limit-min`` is a safety net: the
+epoch is cut short, validated and saved to last.pt (a resume starts the next one), but a
+cut epoch is never taken as best.pt, because where it was cut depends on the machine's
+speed; so best.pt, and the shipped numbers, depend only on the seed and the data.
+
+Step budget: ``--epoch-windows W`` makes an epoch a fresh seeded draw of W training windows
+(without replacement) instead of a full pass, so the number of optimiser steps, and the
+wall time, is fixed and small while every window is still drawn across the epochs
+(``scripts/train_all.sh`` uses it to stay within its 60 min on a shared 2-core machine).
+
+Loss: ``hit.losses.HiTLoss`` with ``--selected-weight`` (NLL + MSE also on the model's own
+most likely mode, the one evaluation reports; see ``hit.losses``).
 
 Batches are trimmed to the largest number of nodes present in them (absent slots are
 trailing); the model's output does not depend on absent slots (tests/test_model.py),
@@ -26,7 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -57,14 +73,16 @@ class TrainConfig:
     batch_size: int = 128  # paper: 128
     lr: float = 1e-3
     lr_min: float = 1e-5
-    restart_epochs: int = 4  # CAWR T_0, epochs
+    restart_epochs: int = 4  # CAWR T_0, epochs; early stopping is checked at cycle ends only
     grad_clip: float = 5.0  # max global gradient norm
     seed: int = 0
-    patience: int = 3  # epochs without validation improvement before stopping
+    patience: int = 4  # epochs without validation improvement before stopping (checked at cycle ends)
     max_train_windows: int = 0  # 0 = all; else a seeded random subset
+    epoch_windows: int = 0  # windows per epoch, a new seeded draw without replacement each epoch; 0 = all
     max_val_windows: int = 5000
     threads: int = 2  # torch and numba threads
     time_limit_min: float = 0.0  # 0 = none
+    selected_weight: float = 1.0  # hit.losses.LossConfig.selected_weight (0 = CS-LSTM's ground-truth mode only)
 
     def __post_init__(self):
         if self.model not in MODEL_CHOICES:
@@ -74,7 +92,8 @@ class TrainConfig:
                 raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.lr_min <= self.lr:
             raise ConfigError(f"TrainConfig: need 0 < lr_min <= lr, got {self.lr_min}, {self.lr}")
-        if self.grad_clip <= 0 or self.patience < 1 or self.max_train_windows < 0 or self.max_val_windows < 0:
+        if (self.grad_clip <= 0 or self.patience < 1 or self.max_train_windows < 0 or self.max_val_windows < 0
+                or self.epoch_windows < 0                or self.selected_weight < 0):
             raise ConfigError(f"TrainConfig: bad grad_clip/patience/max_*_windows in {self}")
 
 
@@ -230,13 +249,14 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
                              cfg.threads, progress)
     val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, needs_features,
                            cfg.threads, progress)
-    log(f"train: {len(train):,} windows, val: {len(val):,} windows, model {cfg.model}, "
-        f"{sum(p.numel() for p in model.parameters()):,} parameters")
+    log(f"train: {len(train):,} windows ({cfg.epoch_windows or len(train):,} per epoch), val: {len(val):,} windows, "
+        f"model {cfg.model}, {sum(p.numel() for p in model.parameters()):,} parameters")
     if needs_features:
         model.set_behavior_stats(*behavior_stats(train.features["bie"], train.features["bfe"], train.hist_mask))
-    loss_fn = HiTLoss(loss_config_for(model.cfg))
+    loss_fn = HiTLoss(replace(loss_config_for(model.cfg), selected_weight=cfg.selected_weight))
     opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=cfg.lr)
-    steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
+    per_epoch = min(cfg.epoch_windows, len(train)) if cfg.epoch_windows else len(train)
+    steps_per_epoch = (per_epoch + cfg.batch_size - 1) // cfg.batch_size
     sched = _schedule(opt, cfg)
     history: list[dict] = []
     best = {"val_rmse_mean": float("inf"), "epoch": -1}
@@ -247,11 +267,11 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
         log(f"resumed from {last_path} after epoch {start_epoch}")
     stopped = "epochs"
     for epoch in range(start_epoch, cfg.epochs):
-        if bad_epochs >= cfg.patience:
+        if _should_stop(epoch, bad_epochs, cfg):  # after a resume
             stopped = "early stop"
             break
         model.train()
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))[:per_epoch]
         torch.manual_seed(cfg.seed * 1000 + epoch)
         bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
                    disable=not progress)
@@ -282,7 +302,8 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
                **{f"train_{k}": v / max(seen, 1) for k, v in sums.items()},
                "lr": sched.get_last_lr()[0], **validate(model, loss_fn, val)}
         history.append(row)
-        improved = row["val_rmse_mean"] < best["val_rmse_mean"]
+        row["cut"] = cut
+        improved = not cut and row["val_rmse_mean"] < best["val_rmse_mean"]  # a cut epoch is never best
         if improved:
             best = {"epoch": epoch + 1, **{k: v for k, v in row.items() if k.startswith("val_")}}
             bad_epochs = 0
@@ -300,9 +321,14 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
         if cut:
             stopped = "time limit"
             break
-        if bad_epochs >= cfg.patience:
+        if _should_stop(epoch + 1, bad_epochs, cfg):
             stopped = "early stop"
             break
+    if best["epoch"] < 0 and history:  # only a cut epoch ran: keep it rather than nothing, and say so
+        best = {"epoch": history[-1]["epoch"], "cut": True,
+                **{k: v for k, v in history[-1].items() if k.startswith("val_")}}
+        save_checkpoint(best_path, model, extra={"train_config": asdict(cfg), "best": best,
+                                                 "loss_state": loss_fn.state_dict()})
     wall = time.perf_counter() - t_start
     result = {"history": history, "best": best, "wall_s": wall, "stopped": stopped, "train_config": asdict(cfg),
               "train_windows": len(train), "val_windows": len(val), "paths": [str(p) for p in paths]}
@@ -310,6 +336,12 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
     log(f"done ({stopped}) in {wall / 60:.1f} min; best epoch {best['epoch']} "
         f"val RMSE mean {best['val_rmse_mean']:.3f} m -> {best_path}")
     return result
+
+
+def _should_stop(epochs_done: int, bad_epochs: int, cfg: TrainConfig) -> bool:
+    """Early stop: only at the end of a CAWR cycle (``epochs_done`` a multiple of ``restart_epochs``)
+    and only when the last ``patience`` epochs brought no improvement."""
+    return epochs_done > 0 and epochs_done % cfg.restart_epochs == 0 and bad_epochs >= cfg.patience
 
 
 def _restore(path, cfg: TrainConfig, model, loss_fn, opt, sched):
@@ -344,8 +376,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--restart-epochs", type=int, default=d.restart_epochs, help="CAWR period in epochs")
     parser.add_argument("--clip", type=float, default=d.grad_clip, help="max gradient norm (default %(default)s)")
     parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--patience", type=int, default=d.patience, help="early stop after N epochs w/o improvement")
-    parser.add_argument("--max-train-windows", type=int, default=d.max_train_windows, help="0 = all")
+    parser.add_argument("--patience", type=int, default=d.patience,
+                        help="early stop at a CAWR cycle end when the last N epochs did not improve (default %(default)s)")
+    parser.add_argument("--selected-weight", type=float, default=d.selected_weight,
+                        help="weight of NLL + MSE on the model's own most likely mode (0 = ground-truth mode only; "
+                             "default %(default)s)")
+    parser.add_argument("--max-train-windows", type=int, default=d.max_train_windows,
+                        help="train on a fixed seeded subset of this many windows, 0 = all")
+    parser.add_argument("--epoch-windows", type=int, default=d.epoch_windows,
+                        help="windows per epoch, a new seeded draw from all training windows each epoch "
+                             "(a fixed step budget that still sees all data); 0 = all (default)")
     parser.add_argument("--max-val-windows", type=int, default=d.max_val_windows)
     parser.add_argument("--threads", type=int, default=d.threads, help="torch + numba threads")
     parser.add_argument("--time-limit-min", type=float, default=d.time_limit_min, help="wall-time budget, 0 = none")
@@ -357,6 +397,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       lr_min=args.lr_min, restart_epochs=args.restart_epochs, grad_clip=args.clip, seed=args.seed,
                       patience=args.patience, max_train_windows=args.max_train_windows,
+                      selected_weight=args.selected_weight, epoch_windows=args.epoch_windows,
                       max_val_windows=args.max_val_windows, threads=args.threads, time_limit_min=args.time_limit_min)
     train_main(cfg, args.paths, args.out, resume=args.resume, progress=not args.no_progress)
     return 0

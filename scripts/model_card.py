@@ -21,6 +21,39 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _mark(ok: bool) -> str:
+    return "**met**" if ok else "**not met**"
+
+
+def acceptance(sim: dict, us: dict) -> str:
+    """The issue's acceptance checks, computed from the two metrics reports."""
+    h, cv, ba, vl = sim["hit"], sim["CV"], sim["hit-ba"], sim["vlstm"]
+    red = 1 - h["rmse_5s"] / cv["rmse_5s"]
+    lines = [f"- SUMO test seed, HiT (S) RMSE 5 s at least 40 % below CV: {h['rmse_5s']:.2f} vs {cv['rmse_5s']:.2f} m "
+             f"({100 * red:.1f} % below) {_mark(red >= 0.40)}."]
+    for t in (3, 4, 5):
+        k = f"rmse_{t}s"
+        ok = h[k] < vl[k] and h[k] < ba[k]
+        lines.append(f"- SUMO test seed, {t} s: HiT (S) {h[k]:.2f} vs V-LSTM {vl[k]:.2f}, -BA {ba[k]:.2f} m: "
+                     f"below both {_mark(ok)}.")
+    hu, cu = us["hit"], us["CV"]
+    below = all(hu[f"rmse_{t}s"] < cu[f"rmse_{t}s"] for t in (2, 3, 4, 5))
+    red_u = 1 - hu["rmse_5s"] / cu["rmse_5s"]
+    lines.append(f"- US-101 test split, HiT (S) below CV at 2-5 s {_mark(below)}; at 5 s {hu['rmse_5s']:.2f} vs "
+                 f"{cu['rmse_5s']:.2f} m ({100 * red_u:.1f} % below, need >= 5 %) {_mark(red_u >= 0.05)}.")
+    return "\n".join(lines)
+
+
+def module_gains(sim: dict, us: dict) -> str:
+    """Behavior module = HiT vs -BA; interaction module + multimodal decoder = -BA vs V-LSTM."""
+    rows = ["| test set | V-LSTM | -BA | HiT (S) | interaction + decoder (-BA vs V-LSTM) | behavior (HiT vs -BA) |",
+            "|---|---|---|---|---|---|"]
+    for name, r in (("SUMO seed 101", sim), ("US-101 test", us)):
+        v, b, h = r["vlstm"]["rmse_5s"], r["hit-ba"]["rmse_5s"], r["hit"]["rmse_5s"]
+        rows.append(f"| {name} | {v:.2f} | {b:.2f} | {h:.2f} | {100 * (b / v - 1):+.1f} % | {100 * (h / b - 1):+.1f} % |")
+    return "\n".join(rows) + "\n\n(negative = the module lowers the error)"
+
+
 def main(run_dir: Path) -> int:
     out = ROOT / "hit" / "weights"
     out.mkdir(parents=True, exist_ok=True)
@@ -37,22 +70,35 @@ def main(run_dir: Path) -> int:
     onnx_path = export_fp32(out / "hit-s.pt", out / "hit-s.onnx")
     rows.append(f"| `{onnx_path.name}` | hit (fp32 ONNX, opset 17, parity <= 1e-5) | "
                 f"{onnx_path.stat().st_size / 1024:.0f} KiB | - | `{sha256(onnx_path)}` |")
+    # artifacts other tools put next to ours (int8 / pruned variants): listed, with their sha256, as derived
+    ours = set(ARTIFACTS.values()) | {onnx_path.name}
+    derived = sorted(p for p in out.iterdir() if p.suffix in (".pt", ".onnx") and p.name not in ours)
+    derived_rows = "\n".join(f"| `{p.name}` | derived (older than these weights if listed before a retrain) | "
+                              f"{p.stat().st_size / 1024:.0f} KiB | - | `{sha256(p)}` |" for p in derived)
+    budget = (run_dir / "budget.txt").read_text().strip() if (run_dir / "budget.txt").exists() else ""
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     train_min = (run_dir / "train_min.txt").read_text().strip() if (run_dir / "train_min.txt").exists() else "?"
     wall = (run_dir / "wall_time.txt").read_text().strip() if (run_dir / "wall_time.txt").exists() else "?"
-    card = f"""# Model card: HiT (S), -BA and V-LSTM (first shipped weights)
+    tcfg = json.loads((run_dir / "hit" / "history.json").read_text())["train_config"]
+    sim = json.loads((run_dir / "eval-sim" / "metrics.json").read_text())["results"]
+    us = json.loads((run_dir / "eval-us101" / "metrics.json").read_text())["results"]
+    card = f"""# Model card: HiT (S), -BA and V-LSTM
 
-Trained by `bash scripts/train_all.sh` ({wall}; 2-core CPU, shared with other work while it ran),
-code at commit `{commit}` (the commit before these weights were added).
+Trained by `{budget + " " if budget else ""}bash scripts/train_all.sh` ({wall}; 2-core CPU, shared with other work while it ran),
+code at commit `{commit}` plus the working-tree changes of the commit that adds these weights.
 
 ## Artifacts
 
 | file | model | size | epochs run | sha256 |
 |---|---|---|---|---|
 {chr(10).join(rows)}
+{derived_rows}
 
-Each checkpoint stores its config (`HiTConfig` / `VLSTMConfig`) and the input normalisation
-statistics; load with `hit.model.load_checkpoint`.
+Derived artifacts (int8 / pruned, made by `quant.*` from `hit-s.onnx` / `hit-s.pt`) must be regenerated
+whenever these weights change.
+
+Each checkpoint stores its config (`HiTConfig` / `VLSTMConfig`), its training config and the input
+normalisation statistics; load with `hit.model.load_checkpoint`.
 
 ## Data
 
@@ -64,10 +110,15 @@ statistics; load with `hit.model.load_checkpoint`.
 
 ## Recipe
 
-Adam 1e-3 -> 1e-5 (CosineAnnealingWarmRestarts), batch 128, gradient clipping 5, seed 0,
-loss = Kendall-weighted bivariate NLL + MSE + maneuver CE (paper §5.1, App. F), early stop
-after 3 epochs without improvement, wall-time budget per model (`TRAIN_MIN`, {train_min} min here).
-The decoder only ever sees predicted maneuvers at test time.
+Adam {tcfg['lr']:g} -> {tcfg['lr_min']:g} (CosineAnnealingWarmRestarts, T_0 = {tcfg['restart_epochs']} epochs, stepped
+per batch), batch {tcfg['batch_size']}, gradient clipping {tcfg['grad_clip']:g}, seed {tcfg['seed']}, one thread;
+{tcfg['epochs']} epochs of {tcfg.get('epoch_windows') or 'all'} windows each (a fresh seeded draw per epoch,
+`--epoch-windows`), the same for all three models; early stopping checked only at cycle ends
+(patience {tcfg['patience']} epochs); wall-time safety net {train_min} min per model (an epoch it cuts is never kept).
+Loss = Kendall-weighted bivariate NLL + MSE + maneuver CE (paper §5.1, App. F), the trajectory
+terms on the ground-truth maneuver mode plus, with weight {tcfg.get('selected_weight', 0):g}, on the model's own most
+likely mode (`hit.losses`, "selected-mode term"). The decoder only ever sees predicted
+maneuvers at test time; every RMSE below is of the most likely predicted mode.
 
 ## Metrics: US-101 extract, test split
 
@@ -79,20 +130,26 @@ The decoder only ever sees predicted maneuvers at test time.
 
 ## Against the acceptance criteria of the model issue (#8)
 
-- SUMO test seed: HiT (S) RMSE at 5 s vs constant velocity, and vs V-LSTM / -BA at 3-5 s: see
-  the table above. In this run HiT (S) is well below CV but **not** below V-LSTM or -BA: the
-  behavior and interaction modules do not yet pay for themselves (the behavior score carries no
-  driver signal with the paper's centrality criteria, see `docs/behavior-check.md`).
-- US-101 test split: HiT (S) vs CV at 2-5 s: see the table above.
+{acceptance(sim, us)}
+
+## What the modules add (RMSE at 5 s, most likely mode)
+
+{module_gains(sim, us)}
 
 ## Limits
 
-- Short training (wall-time budget on a shared 2-core machine): these are first weights for the
-  runtime and quantization work, not converged ones.
+- Short training (a fixed step budget on a shared 2-core machine): not converged weights.
 - The US-101 extract holds only ~7 of the section's vehicles at a time, so most neighbours are
   missing there; interaction and behavior effects show on the SUMO scenes.
+- The behavior module reads the paper's centrality-based BIE/BFE and aggressiveness hyperedges,
+  which carry little driver signal on SUMO (`docs/behavior-check.md`, AUC 0.54).
 """
     (out / "MODEL_CARD.md").write_text(card)
+    int8 = out / "hit-s-int8.onnx"  # issue 4's runtime default (python -m quant.int8 ... --card): keep its section
+    if int8.exists():
+        from quant.int8 import card_section, update_card  # noqa: PLC0415
+
+        update_card(out / "MODEL_CARD.md", card_section(int8, out))
     print(f"wrote {out / 'MODEL_CARD.md'}")
     return 0
 

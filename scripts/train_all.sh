@@ -3,42 +3,76 @@
 # 2-core machine: SUMO scenes -> windows -> train HiT (S), -BA and V-LSTM -> evaluate on
 # the US-101 test split and an unseen SUMO seed -> model card. Usage:
 #   bash scripts/train_all.sh [OUT_DIR]          (default runs/train)
-# Env: TRAIN_MIN (wall-time budget per model, minutes; default 16). The two HiT variants
-# train side by side on one thread each, V-LSTM after them.
+# Scenes and windows files that already exist in OUT_DIR are reused (they are deterministic
+# functions of the seeds; REBUILD=1 regenerates them). Trained models are always retrained.
+# Every model runs the same fixed step budget on one thread with a fixed seed, so the numbers
+# do not depend on the machine's speed: EPOCHS epochs (CAWR cycles of 4) of EPOCH_WINDOWS windows
+# each, a fresh seeded draw per epoch. Default 8 x 56,000 = 3,504 steps of 128 (about 2 passes
+# over the 96,406 training windows; ~0.29 s of one core per HiT step, so ~17 min for the two
+# HiT variants side by side on an idle 2-core machine). On a loaded machine use a smaller budget,
+# e.g. EPOCHS=4 EPOCH_WINDOWS=40000 (one cycle, 1,252 steps). TRAIN_MIN (minutes per model,
+# default 44) is only a safety net: an epoch cut by it is never kept as best.pt. The two HiT
+# variants train side by side, V-LSTM after them.
+# Then ship: .venv/bin/python scripts/model_card.py OUT_DIR
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
 OUT=${1:-runs/train}
-TRAIN_MIN=${TRAIN_MIN:-16}
+TRAIN_MIN=${TRAIN_MIN:-44}
+EPOCHS=${EPOCHS:-8}
+EPOCH_WINDOWS=${EPOCH_WINDOWS:-56000}
+REBUILD=${REBUILD:-0}
 US101=../shared/data/ngsim-us101/us101-0750-extract.csv
+export OMP_NUM_THREADS=1 NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}
 mkdir -p "$OUT"
 echo "$TRAIN_MIN" > "$OUT/train_min.txt"
 start=$(date +%s)
 
+need() {  # need FILE: true if FILE must be (re)built
+    [[ "$REBUILD" == 1 || ! -s "$1" ]] || { echo "   reuse $1"; return 1; }
+}
+
 echo "== scenes"
-$BIN/hit-edge sim --layout us101    --seed 1   --minutes 10 --out "$OUT/sim/us101-s1"    --no-progress
-$BIN/hit-edge sim --layout us101    --seed 2   --minutes 10 --out "$OUT/sim/us101-s2"    --no-progress
-$BIN/hit-edge sim --layout lanedrop --seed 3   --minutes 10 --out "$OUT/sim/lanedrop-s3" --no-progress
-$BIN/hit-edge sim --layout us101    --seed 101 --minutes 5  --out "$OUT/sim/us101-s101"  --no-progress
+scene() {  # scene LAYOUT SEED MINUTES NAME
+    if need "$OUT/sim/$4/tracks.npz"; then
+        $BIN/hit-edge sim --layout "$1" --seed "$2" --minutes "$3" --out "$OUT/sim/$4" --no-progress
+    fi
+}
+scene us101    1   10 us101-s1
+scene us101    2   10 us101-s2
+scene lanedrop 3   10 lanedrop-s3
+scene us101    101 5  us101-s101
 
 echo "== windows (SUMO every 1 s, US-101 every 0.2 s)"
-$BIN/hit-edge data windows "$OUT"/sim/us101-s1/tracks.npz "$OUT"/sim/us101-s2/tracks.npz \
-    "$OUT"/sim/lanedrop-s3/tracks.npz --stride 5 --out "$OUT/w-sim-train.npz"
-$BIN/hit-edge data windows "$OUT"/sim/us101-s101/tracks.npz --stride 5 --out "$OUT/w-sim-test.npz"
-$BIN/hit-edge data windows "$US101" --out "$OUT/w-us101.npz"
+if need "$OUT/w-sim-train.npz"; then
+    $BIN/hit-edge data windows "$OUT"/sim/us101-s1/tracks.npz "$OUT"/sim/us101-s2/tracks.npz \
+        "$OUT"/sim/lanedrop-s3/tracks.npz --stride 5 --out "$OUT/w-sim-train.npz"
+fi
+if need "$OUT/w-sim-test.npz"; then
+    $BIN/hit-edge data windows "$OUT"/sim/us101-s101/tracks.npz --stride 5 --out "$OUT/w-sim-test.npz"
+fi
+if need "$OUT/w-us101.npz"; then
+    $BIN/hit-edge data windows "$US101" --out "$OUT/w-us101.npz"
+fi
+prep=$(( $(date +%s) - start ))
 
-echo "== train (${TRAIN_MIN} min each)"
-TRAIN="$BIN/hit-edge train $OUT/w-sim-train.npz $OUT/w-us101.npz --threads 1 --epochs 12 --patience 3 \
-       --time-limit-min $TRAIN_MIN --seed 0 --no-progress"
+echo "== train ($EPOCHS epochs x $EPOCH_WINDOWS windows each, safety net ${TRAIN_MIN} min)"
+echo "EPOCHS=$EPOCHS EPOCH_WINDOWS=$EPOCH_WINDOWS TRAIN_MIN=$TRAIN_MIN" > "$OUT/budget.txt"
+TRAIN="$BIN/hit-edge train $OUT/w-sim-train.npz $OUT/w-us101.npz --threads 1 --epochs $EPOCHS \
+       --epoch-windows $EPOCH_WINDOWS \
+       --restart-epochs 4 --patience 4 --selected-weight 1 --time-limit-min $TRAIN_MIN --seed 0 --no-progress"
+rm -f "$OUT"/{hit,hit-ba,vlstm}/{last,best}.pt  # never resume or keep a stale best by accident
 $TRAIN --model hit    --out "$OUT/hit"    > "$OUT/train-hit.log" 2>&1 &
 p1=$!
 $TRAIN --model hit-ba --out "$OUT/hit-ba" > "$OUT/train-hit-ba.log" 2>&1 &
 p2=$!
 wait $p1 $p2
 $TRAIN --model vlstm --out "$OUT/vlstm" > "$OUT/train-vlstm.log" 2>&1
+tail -n 2 "$OUT"/train-*.log
 
 echo "== evaluate"
 CK="--checkpoint hit=$OUT/hit/best.pt --checkpoint hit-ba=$OUT/hit-ba/best.pt --checkpoint vlstm=$OUT/vlstm/best.pt"
-$BIN/hit-edge eval "$OUT/w-us101.npz" --split test $CK --out "$OUT/eval-us101" --no-progress
-$BIN/hit-edge eval "$OUT/w-sim-test.npz" --split all $CK --out "$OUT/eval-sim" --no-progress
-echo "wall time: $(( $(date +%s) - start )) s" | tee "$OUT/wall_time.txt"
+$BIN/hit-edge eval "$OUT/w-us101.npz" --split test $CK --threads 1 --out "$OUT/eval-us101" --no-progress
+$BIN/hit-edge eval "$OUT/w-sim-test.npz" --split all $CK --threads 1 --out "$OUT/eval-sim" --no-progress
+total=$(( $(date +%s) - start ))
+echo "wall time: $total s (scenes + windows $prep s)" | tee "$OUT/wall_time.txt"

@@ -117,11 +117,15 @@ def test_slow_sink_never_blocks_the_loop(us101_frames):
         ch.put(f)
     sink = _SlowSink()
     with InprocSource(ch) as src, sink:
-        loop = StreamingLoop(src, sink, EdgeRuntime(cfg), max_frames=30, send_diagnostics=False)
+        loop = StreamingLoop(src, sink, EdgeRuntime(cfg), max_frames=30, send_diagnostics=False,
+                             keep_diagnostics=10)
         t0 = time.monotonic()
         stats = loop.run()
         elapsed = time.monotonic() - t0
     assert stats["frames answered"] == 30
+    assert len(loop.diagnostics) == 10                  # bounded memory: only the newest kept ...
+    assert len(loop.processing_ms) == 30                # ... but every frame's time for percentiles
+    assert loop.processing_ms[-1] == np.float32(loop.diagnostics[-1].processing_time_ms)
     assert stats["answers dropped: sink slow"] > 0
     assert stats["answers published"] + stats["answers dropped: sink slow"] == 30
     assert len(sink.got) == stats["answers published"]

@@ -10,6 +10,7 @@ from scipy.stats import multivariate_normal
 
 from hit.losses import (
     HiTLoss, LossConfig, bivariate_nll, loss_config_for, masked_mean, nll_lower_bound, select_mode,
+    select_predicted_mode,
 )
 from hit.model import HiTConfig, HiTOutput
 
@@ -133,13 +134,51 @@ def test_loss_terms_match_hand_computation():
     nll = bivariate_nll(traj, fut).mean()
     mse = ((traj[..., :2] - fut) ** 2).sum(-1).mean()
     ce = torch.nn.functional.cross_entropy(out.lat_logits, lat) + torch.nn.functional.cross_entropy(out.lon_logits, lon)
-    want = 0.5 * math.exp(-0.4) * (nll + 5.0) + 0.5 * math.exp(0.3) * mse + 0.5 * (0.4 - 0.3) + ce
+    # the selected-mode term (default weight 1): the same NLL and MSE on each window's argmax mode
+    top = [int(out.mode_logp[b].argmax()) for b in range(6)]
+    sel = torch.stack([out.traj[b, top[b]] for b in range(6)])
+    nll_s = bivariate_nll(sel, fut).mean()
+    mse_s = ((sel[..., :2] - fut) ** 2).sum(-1).mean()
+    w = loss.cfg.selected_weight
+    assert w == 1.0
+    want = (0.5 * math.exp(-0.4) * (nll + w * nll_s + (1 + w) * 5.0) + 0.5 * math.exp(0.3) * (mse + w * mse_s)
+            + 0.5 * (0.4 - 0.3) + ce)
     assert float(terms.total.detach()) == pytest.approx(float(want), rel=1e-5)
     assert float(terms.nll) == pytest.approx(float(nll), rel=1e-6)
     assert float(terms.mse) == pytest.approx(float(mse), rel=1e-6)
     assert float(terms.ce) == pytest.approx(float(ce), rel=1e-6)
-    plain = HiTLoss(LossConfig(uncertainty_weighting=False, ce_weight=0.0))(out, fut, lat, lon)
+    plain = HiTLoss(LossConfig(uncertainty_weighting=False, ce_weight=0.0, selected_weight=0.0))(out, fut, lat, lon)
     assert float(plain.total.detach()) == pytest.approx(float(nll + mse), rel=1e-5)
+    plain2 = HiTLoss(LossConfig(uncertainty_weighting=False, ce_weight=0.0, selected_weight=2.5))(out, fut, lat, lon)
+    assert float(plain2.total.detach()) == pytest.approx(float(nll + mse + 2.5 * (nll_s + mse_s)), rel=1e-5)
+
+
+def test_selected_mode_is_the_argmax_and_passes_no_gradient_to_the_classifier():
+    out = _output()
+    sel = select_predicted_mode(out)
+    for b in range(6):
+        assert torch.equal(sel[b], out.traj[b, int(out.mode_logp[b].argmax())])
+    # gradients: with CE off, the selected term moves only the selected modes' trajectories
+    traj = out.traj.clone().requires_grad_(True)
+    lat_logits = out.lat_logits.clone().requires_grad_(True)
+    lon_logits = out.lon_logits.clone().requires_grad_(True)
+    logp = (torch.log_softmax(lat_logits, -1)[:, :, None] + torch.log_softmax(lon_logits, -1)[:, None, :]).reshape(6, 9)
+    o = HiTOutput(traj, lat_logits, lon_logits, logp)
+    lat = torch.zeros(6, dtype=torch.long)
+    lon = torch.zeros(6, dtype=torch.long)  # ground truth: mode 0 for every window
+    HiTLoss(LossConfig(ce_weight=0.0, selected_weight=1.0))(o, torch.randn(6, 25, 2), lat, lon).total.backward()
+    assert lat_logits.grad is None or float(lat_logits.grad.abs().max()) == 0.0
+    touched = traj.grad.abs().sum(dim=(2, 3)) > 0  # (B, M)
+    top = logp.argmax(1)
+    for b in range(6):
+        want = {0, int(top[b])}
+        assert {int(m) for m in torch.nonzero(touched[b]).flatten()} == want
+    # weight 0: only the ground-truth mode moves
+    traj.grad = None
+    HiTLoss(LossConfig(ce_weight=0.0, selected_weight=0.0))(o, torch.randn(6, 25, 2), lat, lon).total.backward()
+    assert bool(((traj.grad.abs().sum(dim=(2, 3)) > 0) == (torch.arange(9) == 0)[None]).all())
+    with pytest.raises(Exception, match="selected_weight"):
+        LossConfig(selected_weight=-1.0)
 
 
 def test_one_mode_models_get_no_cross_entropy():
@@ -159,7 +198,7 @@ def test_uncertainty_weights_converge_to_log_of_loss_even_when_nll_is_negative()
     lat = torch.zeros(6, dtype=torch.long)
     lon = torch.zeros(6, dtype=torch.long)
     fut = traj[:, 0, :, :2] + 0.01 * torch.randn(6, 25, 2)
-    loss = HiTLoss()
+    loss = HiTLoss(LossConfig(selected_weight=0.0))  # the weighting alone (the selected term adds a second NLL/MSE)
     opt = torch.optim.Adam(loss.parameters(), lr=0.05)
     for _ in range(800):
         opt.zero_grad()

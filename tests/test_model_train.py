@@ -104,7 +104,35 @@ def test_train_time_limit_stops_and_saves(windows_file, tmp_path):
     res = train_main(TrainConfig(model="vlstm", epochs=50, batch_size=4, threads=1, time_limit_min=1e-4),
                      [windows_file], tmp_path / "t", progress=False, log=lambda *_: None)
     assert res["stopped"] == "time limit" and len(res["history"]) == 1
+    assert res["history"][0]["cut"] and res["history"][0]["batches"] < 8  # 32 windows / 4 = 8 batches
+    # only a cut epoch ran: it is kept as best.pt (rather than nothing) and marked as cut
+    assert res["best"]["cut"] and res["best"]["epoch"] == 1
     assert (tmp_path / "t" / "best.pt").exists() and (tmp_path / "t" / "history.json").exists()
+
+
+def test_a_cut_epoch_never_replaces_a_complete_best(windows_file, tmp_path):
+    from hit.train import TrainConfig, train_main
+
+    quiet = dict(progress=False, log=lambda *_: None)
+    train_main(TrainConfig(model="vlstm", epochs=1, batch_size=4, threads=1), [windows_file], tmp_path / "c", **quiet)
+    best1 = load_checkpoint(tmp_path / "c" / "best.pt")[0].state_dict()
+    res = train_main(TrainConfig(model="vlstm", epochs=5, batch_size=4, threads=1, time_limit_min=1e-4),
+                     [windows_file], tmp_path / "c", resume=True, **quiet)
+    assert res["stopped"] == "time limit" and res["history"][-1]["cut"]
+    assert res["best"]["epoch"] == 1 and "cut" not in res["best"]
+    best2 = load_checkpoint(tmp_path / "c" / "best.pt")[0].state_dict()
+    assert all(torch.equal(best1[k], best2[k]) for k in best1)
+
+
+def test_early_stop_is_checked_only_at_cycle_ends():
+    from hit.train import TrainConfig, _should_stop
+
+    cfg = TrainConfig(restart_epochs=4, patience=3)
+    # after a restart (epochs 5-7) no improvement is expected: never stop there
+    assert not any(_should_stop(e, 99, cfg) for e in (1, 2, 3, 5, 6, 7, 9))
+    assert _should_stop(4, 3, cfg) and _should_stop(8, 4, cfg)
+    assert not _should_stop(8, 2, cfg)  # improved within the last `patience` epochs
+    assert not _should_stop(0, 99, cfg)
 
 
 def test_training_is_reproducible_with_a_fixed_seed(windows_file, tmp_path):
@@ -120,3 +148,59 @@ def test_training_is_reproducible_with_a_fixed_seed(windows_file, tmp_path):
                tmp_path / "c", progress=False, log=lambda *_: None)
     other = load_checkpoint(tmp_path / "c" / "last.pt")[0].state_dict()
     assert any(not torch.equal(states[0][k], other[k]) for k in other)
+
+
+def test_epoch_windows_fixes_the_step_budget_with_fresh_draws(windows_file, tmp_path):
+    from hit.train import TrainConfig, train_main
+
+    res = train_main(TrainConfig(model="vlstm", epochs=2, batch_size=4, threads=1, epoch_windows=10),
+                     [windows_file], tmp_path / "e", progress=False, log=lambda *_: None)
+    assert [h["batches"] for h in res["history"]] == [3, 3]  # ceil(10 / 4), not 32 / 4
+    assert res["train_windows"] == 32
+
+
+def test_mode_diagnostics_match_a_loop():
+    from hit.eval import mode_diagnostics
+
+    rng = np.random.default_rng(4)
+    W, M, F = 7, 9, 25
+    traj = rng.normal(0, 3, (W, M, F, 5))
+    logits = rng.normal(0, 2, (W, M))
+    logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
+    fut = rng.normal(0, 3, (W, F, 2))
+    label = rng.integers(0, M, W)
+    d = mode_diagnostics(traj, logp, fut, label, 0.2)
+    for h in range(1, 6):
+        k = 5 * h - 1
+        se_or, se_pm, se_ml = [], [], []
+        for w in range(W):
+            p = np.exp(logp[w])
+            se_or.append(((traj[w, label[w], k, :2] - fut[w, k]) ** 2).sum())
+            se_pm.append(((sum(p[m] * traj[w, m, k, :2] for m in range(M)) - fut[w, k]) ** 2).sum())
+            se_ml.append(((traj[w, int(np.argmax(logp[w])), k, :2] - fut[w, k]) ** 2).sum())
+        assert d["oracle_mode"][f"rmse_{h}s"] == pytest.approx(np.sqrt(np.mean(se_or)))
+        assert d["prob_weighted_mean"][f"rmse_{h}s"] == pytest.approx(np.sqrt(np.mean(se_pm)))
+        assert d["most_likely"][f"rmse_{h}s"] == pytest.approx(np.sqrt(np.mean(se_ml)))
+    wrong = [int(np.argmax(logp[w])) != label[w] for w in range(W)]
+    assert d["wrong_mode_fraction"] == pytest.approx(np.mean(wrong))
+    assert d["wrong_mode_sq_error_share_last"] == pytest.approx(
+        sum(e for e, bad in zip(se_ml, wrong) if bad) / sum(se_ml))
+    # the oracle with the label = the argmax is the most likely mode
+    same = mode_diagnostics(traj, logp, fut, logp.argmax(1), 0.2)
+    assert same["oracle_mode"] == same["most_likely"] and same["wrong_mode_fraction"] == 0.0
+
+
+def test_eval_cli_mode_diagnostics(windows_file, tmp_path):
+    from hit.eval import evaluate, markdown
+    from hit.train import TrainConfig, train_main
+
+    train_main(TrainConfig(model="hit", epochs=1, batch_size=16, threads=1), [windows_file], tmp_path / "m",
+               progress=False, log=lambda *_: None)
+    rep = evaluate([windows_file], "test", {"hit": tmp_path / "m" / "best.pt"}, baselines=False, threads=1,
+                   progress=False, diagnostics=True)
+    d = rep["results"]["hit"]["diagnostics"]
+    assert d["most_likely"]["rmse_5s"] == pytest.approx(rep["results"]["hit"]["rmse_5s"])
+    assert "ground-truth mode (oracle)" in markdown(rep)
+    plain = evaluate([windows_file], "test", {"hit": tmp_path / "m" / "best.pt"}, baselines=False, threads=1,
+                     progress=False)
+    assert "diagnostics" not in plain["results"]["hit"] and "oracle" not in markdown(plain)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import logging
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -26,6 +27,7 @@ from typing import TypeVar
 from hit.errors import ConfigError, DecodeError, HitEdgeError, TransportUnavailable
 
 from . import wire
+from .ratelimit import RateLimitedLog
 from .frames import Diagnostics, PredictionFrame, TrackFrame
 
 OutFrame = PredictionFrame | Diagnostics | TrackFrame
@@ -90,6 +92,7 @@ class _Endpoint:
 
     def __init__(self, name: str):
         self.name = name
+        self.log = RateLimitedLog(logging.getLogger(f"hit_edge.{self.kind}"))   # every drop, rate-limited
         self.dropped: Counter = Counter()
         self.drop_examples: dict[str, str] = {}
         self.counts: Counter = Counter()
@@ -99,11 +102,13 @@ class _Endpoint:
 
     def drop(self, reason: str, n: int = 1, detail: str | None = None) -> None:
         """Count ``n`` dropped items for ``reason`` (a short fixed phrase); the first
-        ``detail`` (e.g. the error message) per reason is kept in ``drop_examples``."""
+        ``detail`` (e.g. the error message) per reason is kept in ``drop_examples``; logged
+        rate-limited (``transports.ratelimit``, logger ``hit_edge.source`` / ``hit_edge.sink``)."""
         with self._lock:
             self.dropped[reason] += n
             if detail is not None and reason not in self.drop_examples:
                 self.drop_examples[reason] = detail
+        self.log.warn(f"{self.kind} {self.name!r} dropped: {reason}", n, detail or "")
 
     @property
     def is_open(self) -> bool:
@@ -172,13 +177,17 @@ class Source(_Endpoint, ABC):
     def _accept(self, item) -> TrackFrame | None:
         """``item`` (a frame object or wire bytes) as a track frame, or None after counting
         why it was dropped: "undecodable payload" (bytes that ``wire.decode`` rejects; the
-        first error is kept in ``drop_examples``) or "not a track frame" (another kind)."""
+        first error is kept in ``drop_examples``) or "not a track frame" (another kind). Rows
+        repeating a track_id in one frame are dropped, the frame kept (``wire.decode`` repairs)."""
         if isinstance(item, (bytes, bytearray, memoryview)):
+            repairs: Counter = Counter()
             try:
-                item = wire.decode(item)
+                item = wire.decode(item, repairs=repairs)
             except DecodeError as exc:
                 self.drop("undecodable payload", detail=str(exc))
                 return None
+            for reason, n in repairs.items():
+                self.drop(reason, n)
         if isinstance(item, TrackFrame):
             return item
         self.drop("not a track frame", detail=type(item).__name__)

@@ -25,8 +25,30 @@ reports, else as the last closed cycle showed, else (start-up) yes.
 than announced when the cycle closes ("incomplete"); a garbled cycle -- an object message
 with fewer data bytes than the DBC says or that cantools cannot decode, a repeated object
 id, more 0x60B than announced, a 0x60C / 0x60D whose id had no 0x60B. Object messages with
-no open cycle are dropped as messages. Other CAN ids are ignored and counted in
-``ignored_ids``.
+no open cycle are dropped as messages, and so is any message whose timestamp is not finite
+("message dropped: non-finite timestamp"). Other CAN ids (and error / remote frames) are
+ignored and counted in ``ignored_ids`` (at most ``MAX_IGNORED_KEYS`` distinct ids, the rest
+under "other ids": a bus full of garbage cannot grow it without bound). A message longer
+than the DBC says is decoded from its first bytes and counted in ``stats["DLC longer than the
+DBC (extra bytes ignored)"]``.
+
+**Measurement counter.** Each 0x60A's step from the previous one is counted in
+``meas_counter_steps`` (the shipped radar counts in 2s). Against the usual step (the most
+frequent one, once seen 3 times): a multiple k > 1 of it is a gap of k - 1 cycles that never
+reached the bus (``stats["measurement counter gap"]``, ``stats["cycles missed (measurement
+counter)"]``); a step of 0 is ``stats["measurement counter repeated"]``; a step backwards
+(by the 16-bit wrap: more than half the range) is ``stats["measurement counter went back
+(radar restart?)"]``; any other step is ``stats["measurement counter irregular"]``. Cycles are
+still decoded: the counter only reports what was lost upstream.
+
+**Interleaved cycles, a missing 0x60A.** The object messages carry no counter, so they belong
+to the cycle opened by the last 0x60A. A lost 0x60A puts its objects into the previous cycle
+(which then has repeated ids or more 0x60B than announced: garbled, dropped) or, when that
+one was already closed, leaves them without an open cycle (dropped as messages); the counter
+gap then shows the lost cycle. Messages of two cycles interleaved end the first one early
+(incomplete, dropped) and garble the second the same way. One case cannot be seen in the
+bytes: leftovers of cycle k that exactly complete cycle k + 1 (the same number of distinct
+new ids); such a cycle is emitted with positions at most one cycle (~70 ms) old.
 
 Axis mapping (radar -> ``hit.schema.Tracks``)
 ---------------------------------------------
@@ -58,6 +80,8 @@ the radar standing still -- velocities stay relative and the cycle is counted in
 """
 from __future__ import annotations
 
+import logging
+import logging
 import math
 import time
 from collections import Counter
@@ -71,13 +95,19 @@ from hit.errors import ConfigError, DecodeError, HitEdgeError, TransportUnavaila
 from hit.schema import ObjectClass, Tracks
 
 from .base import DropOldestQueue, Source, checked_replace
+from .ratelimit import RateLimitedLog
 from .frames import TrackFrame
+
+_log = logging.getLogger("hit_edge.can")
 
 ID_STATUS, ID_GENERAL, ID_QUALITY, ID_EXTENDED = 0x60A, 0x60B, 0x60C, 0x60D
 ID_RADAR_STATE, ID_SPEED, ID_YAW_RATE = 0x201, 0x300, 0x301
 OBJECT_IDS = (ID_GENERAL, ID_QUALITY, ID_EXTENDED)
 _PART = {ID_GENERAL: "general", ID_QUALITY: "quality", ID_EXTENDED: "extended"}
 DBC_NAME = "ARS408_id0.old.dbc"
+
+#: most distinct keys of ``Ars408Decoder.ignored_ids`` (the rest count as "other ids")
+MAX_IGNORED_KEYS = 64
 
 _CLASS_MAP = {1: ObjectClass.CAR, 2: ObjectClass.TRUCK, 3: ObjectClass.PEDESTRIAN,
               4: ObjectClass.MOTORCYCLE, 5: ObjectClass.BICYCLE}
@@ -175,6 +205,8 @@ class Ars408Decoder:
         self.ignored_ids: Counter = Counter()
         self.stats: Counter = Counter()
         self.meas_counter_steps: Counter = Counter()
+        self.max_ignored_keys = MAX_IGNORED_KEYS
+        self.log = RateLimitedLog(logging.getLogger("hit_edge.can"))   # drops and counter gaps, rate-limited
         self._pending: _Pending | None = None
         self._last_meas: int | None = None
         self._cfg_quality: bool | None = None     # from 0x201
@@ -198,7 +230,10 @@ class Ars408Decoder:
             return out
         fid = msg.arbitration_id
         if msg.is_extended_id or fid not in self._msgs:
-            self.ignored_ids[f"{fid:#x}"] += 1
+            self._ignore(f"{fid:#x}" if not msg.is_extended_id else f"{fid:#x} (extended)")
+            return out
+        if not math.isfinite(msg.timestamp):
+            self._drop("message dropped: non-finite timestamp", f"{fid:#x} at {msg.timestamp!r}")
             return out
         if fid == ID_STATUS:
             self._close(out, "next 0x60A")
@@ -239,11 +274,41 @@ class Ars408Decoder:
         self.dropped[reason] += 1
         if detail and reason not in self.drop_examples:
             self.drop_examples[reason] = detail
+        self.log.warn(f"{self.config.source}: {reason}", 1, detail or self.drop_examples.get(reason, ""))
+
+    def _note(self, key: str, n: int = 1) -> None:
+        """Count (and log, rate-limited) an upstream defect the decoder survives."""
+        self.stats[key] += n
+        self.log.warn(f"{self.config.source}: {key}", n)
+
+    def _ignore(self, key: str) -> None:
+        """Count an ignored CAN id (distinct ids capped at ``max_ignored_keys``)."""
+        if key not in self.ignored_ids and len(self.ignored_ids) >= self.max_ignored_keys:
+            key = "other ids"
+        self.ignored_ids[key] += 1
+
+    def _counter_step(self, step: int) -> None:
+        steps = self.meas_counter_steps
+        steps[step] += 1
+        usual, seen = steps.most_common(1)[0]
+        if seen < 3 or step == usual:
+            return
+        if step == 0:
+            self._note("measurement counter repeated")
+        elif step > 32768:
+            self._note("measurement counter went back (radar restart?)")
+        elif usual > 0 and step % usual == 0:
+            self._note("measurement counter gap")
+            self.stats["cycles missed (measurement counter)"] += step // usual - 1
+        else:
+            self._note("measurement counter irregular")
 
     def _decode(self, fid: int, msg) -> dict | None:
         m = self._msgs[fid]
         if msg.dlc < m.length or len(msg.data) < m.length:
             raise _Garbled(f"{fid:#x} {m.name} has {len(msg.data)} data bytes, the DBC says {m.length}")
+        if len(msg.data) > m.length:
+            self._note("DLC longer than the DBC (extra bytes ignored)")
         try:
             return m.decode(bytes(msg.data[:m.length]), decode_choices=False, scaling=True)
         except Exception as exc:  # cantools: DecodeError, ValueError, struct.error
@@ -257,7 +322,7 @@ class Ars408Decoder:
             return
         n, mc = int(d["Obj_NofObjects"]), int(d["Obj_MeasCounter"])
         if self._last_meas is not None:
-            self.meas_counter_steps[(mc - self._last_meas) % 65536] += 1
+            self._counter_step((mc - self._last_meas) % 65536)
         self._last_meas = mc
         self._pending = _Pending(t=float(msg.timestamp), meas_counter=mc, n=n, last_ts=float(msg.timestamp))
         if n == 0:
@@ -375,6 +440,23 @@ class Ars408Decoder:
                           n_quality=len(p.quality), n_extended=len(p.extended), ego_compensated=ego is not None)
 
 
+def _shutdown_quietly(bus) -> None:
+    """Shut a python-can bus down, even a broken one (slcan's shutdown writes to the device
+    first and raises when it is gone; its serial port is then closed here)."""
+    if bus is None:
+        return
+    try:
+        bus.shutdown()
+    except Exception:  # a failed device: release what we can
+        port = getattr(bus, "serialPortOrig", None)
+        if port is not None:
+            try:
+                port.close()
+            except Exception:
+                pass
+        bus._is_shutdown = True   # python-can's flag: no second shutdown attempt from __del__
+
+
 class _Garbled(DecodeError):
     pass
 
@@ -418,7 +500,14 @@ class CycleQueue(DropOldestQueue):
 @dataclass(frozen=True)
 class CanConfig:
     """Which python-can bus to read. ``bus_kwargs`` go to ``can.Bus`` (e.g.
-    ``(("sleep_after_open", 0),)`` for slcan on a pty, which otherwise waits 2 s)."""
+    ``(("sleep_after_open", 0),)`` for slcan on a pty, which otherwise waits 2 s).
+
+    Reconnection (``CanSource``): reconnect: reopen a bus this source opened when receiving
+    fails (the adapter or pty went away); the first try comes ``reconnect_initial_s`` after
+    the loss, each failed try multiplies the wait by ``reconnect_factor`` up to
+    ``reconnect_max_s``; ``reconnect_attempts``: consecutive failed tries after which
+    ``recv`` raises ``TransportUnavailable`` (None: keep trying; the wait stays bounded).
+    """
 
     interface: str = "virtual"
     channel: str = "hit-ars408"
@@ -426,6 +515,36 @@ class CanConfig:
     bus_kwargs: tuple[tuple[str, object], ...] = ()
     radar: Ars408Config = Ars408Config()
     max_ready_cycles: int = 64  #: decoded cycles buffered in the source; past it the oldest is dropped
+    reconnect: bool = True
+    reconnect_initial_s: float = 0.1
+    reconnect_max_s: float = 2.0
+    reconnect_factor: float = 2.0
+    reconnect_attempts: int | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.reconnect_initial_s <= self.reconnect_max_s:
+            raise ConfigError(f"CanConfig: need 0 < reconnect_initial_s ({self.reconnect_initial_s}) <= "
+                              f"reconnect_max_s ({self.reconnect_max_s})")
+        if not self.reconnect_factor >= 1.0:
+            raise ConfigError(f"CanConfig.reconnect_factor must be >= 1, got {self.reconnect_factor}")
+        if self.reconnect_attempts is not None and self.reconnect_attempts < 1:
+            raise ConfigError(f"CanConfig.reconnect_attempts must be >= 1 or None, got {self.reconnect_attempts}")
+
+
+@dataclass
+class BusOutage:
+    """The bus failed at ``lost_at`` and was reopened at ``restored_at`` (``time.monotonic()``
+    s; None while down) after ``failed_attempts`` failed reopen tries; ``error``: why it failed."""
+
+    lost_at: float
+    error: str
+    restored_at: float | None = None
+    failed_attempts: int = 0
+
+    @property
+    def duration_s(self) -> float:
+        end = time.monotonic() if self.restored_at is None else self.restored_at
+        return end - self.lost_at
 
 
 class CanSource(Source):
@@ -436,7 +555,20 @@ class CanSource(Source):
     (not shut down on close). Frames: source = ``radar.source``, t = the 0x60A timestamp,
     seq = 0, 1, 2, ... per emitted cycle. The decoder counts its drops into this source's
     ``dropped`` / ``drop_examples``.
+
+    **Bus loss.** When the bus this source opened fails to receive (python-can ``CanError``
+    or ``OSError``: a USB adapter unplugged, the slcan pty closed), the open cycle is closed
+    ("bus lost": emitted if complete, else dropped and counted), the bus is shut down and
+    ``recv`` keeps returning None while it reopens the same interface/channel with the
+    backoff of ``CanConfig`` -- it does not raise, so the loop keeps running. Counted in
+    ``counts["bus lost"]``, ``counts["bus reconnected"]``, ``counts["reconnect attempts
+    failed"]``; each loss is a ``BusOutage`` in ``outages``; logged (logger ``hit_edge.can``:
+    the loss, the first failed try and then at most one line per ``RECONNECT_LOG_INTERVAL_S``,
+    the reconnection). A bus given by the caller (``bus=``) is not reopened: its failure raises
+    ``HitEdgeError``. Frame ``seq`` continues across a reconnection.
     """
+
+    RECONNECT_LOG_INTERVAL_S = 10.0
 
     def __init__(self, config: CanConfig | None = None, *, bus=None, **overrides):
         self.config = checked_replace(config or CanConfig(), overrides, "CanSource")
@@ -446,14 +578,30 @@ class CanSource(Source):
         self._ready = CycleQueue(self, self.config.max_ready_cycles)
         self._seq = 0
         self._last_wall = time.monotonic()
+        self.outages: list[BusOutage] = []
+        self._retry_at = 0.0
+        self._retry_wait = self.config.reconnect_initial_s
+        self._retry_log_at: float | None = None
 
     @property
     def bus(self):
         return self._bus
 
+    @property
+    def connected(self) -> bool:
+        """The bus is open (False while reconnecting after a loss)."""
+        return self._bus is not None
+
     def _open(self) -> None:
         if self._bus is not None:
             return
+        try:
+            self._bus = self._make_bus()
+        except Exception as exc:  # python-can raises CanError subclasses, ImportError, OSError, ValueError
+            raise TransportUnavailable(f"cannot open CAN bus interface={self.config.interface!r} "
+                                       f"channel={self.config.channel!r}: {type(exc).__name__}: {exc}") from exc
+
+    def _make_bus(self):
         try:
             import can
         except ImportError as exc:
@@ -462,15 +610,57 @@ class CanSource(Source):
         kwargs = dict(c.bus_kwargs)
         if c.bitrate is not None:
             kwargs["bitrate"] = c.bitrate
-        try:
-            self._bus = can.Bus(interface=c.interface, channel=c.channel, **kwargs)
-        except Exception as exc:  # python-can raises CanError subclasses, ImportError, OSError, ValueError
-            raise TransportUnavailable(f"cannot open CAN bus interface={c.interface!r} channel={c.channel!r}: "
-                                       f"{type(exc).__name__}: {exc}") from exc
+        return can.Bus(interface=c.interface, channel=c.channel, **kwargs)
 
     def _close(self) -> None:
         if self._bus is not None and self._own_bus:
-            self._bus.shutdown()
+            _shutdown_quietly(self._bus)
+        self._bus = None
+
+    def _lose_bus(self, exc: BaseException) -> None:
+        """The bus failed: close the open cycle, shut the bus down, schedule a reopen."""
+        self._ready.extend(self.decoder.close_cycle("bus lost"))
+        _shutdown_quietly(self._bus)
+        self._bus = None
+        now = time.monotonic()
+        self.outages.append(BusOutage(now, f"{type(exc).__name__}: {exc}"))
+        self.counts["bus lost"] += 1
+        self._retry_wait = self.config.reconnect_initial_s
+        self._retry_at = now + self._retry_wait
+        self._retry_log_at = None
+        _log.warning("%s: CAN bus lost (%s: %s); reopening with backoff %.2f..%.2f s", self.name,
+                     type(exc).__name__, exc, self.config.reconnect_initial_s, self.config.reconnect_max_s)
+
+    def _try_reconnect(self, now: float) -> bool:
+        """Reopen the bus if a try is due; True when it is open again."""
+        if now < self._retry_at:
+            return False
+        out = self.outages[-1]
+        try:
+            bus = self._make_bus()
+        except Exception as exc:  # python-can: CanInitializationError, OSError, serial errors
+            out.failed_attempts += 1
+            self.counts["reconnect attempts failed"] += 1
+            limit = self.config.reconnect_attempts
+            if limit is not None and out.failed_attempts >= limit:
+                raise TransportUnavailable(f"CAN source {self.name}: bus lost ({out.error}) and {limit} reopen "
+                                           f"tries failed over {out.duration_s:.1f} s; last: "
+                                           f"{type(exc).__name__}: {exc}") from exc
+            self._retry_wait = min(self._retry_wait * self.config.reconnect_factor, self.config.reconnect_max_s)
+            self._retry_at = time.monotonic() + self._retry_wait
+            if self._retry_log_at is None or now - self._retry_log_at >= self.RECONNECT_LOG_INTERVAL_S:
+                _log.warning("%s: CAN bus still down after %.1f s, %d reopen tries failed (last: %s: %s); "
+                             "next in %.2f s", self.name, out.duration_s, out.failed_attempts,
+                             type(exc).__name__, exc, self._retry_wait)
+                self._retry_log_at = now
+            return False
+        self._bus = bus
+        out.restored_at = time.monotonic()
+        self.counts["bus reconnected"] += 1
+        self._last_wall = out.restored_at
+        _log.warning("%s: CAN bus reopened after %.2f s (%d failed tries)", self.name, out.duration_s,
+                     out.failed_attempts)
+        return True
 
     def _frame(self, cyc: RadarCycle) -> TrackFrame:
         f = TrackFrame(self.config.radar.source, cyc.t, self._seq, cyc.tracks)
@@ -487,6 +677,15 @@ class CanSource(Source):
             if self._ready:
                 return self._frame(self._ready.get(0))
             now = time.monotonic()
+            if self._bus is None:                     # lost: reopen with backoff, never block past the deadline
+                if self._try_reconnect(now):
+                    continue
+                if deadline is not None and now >= deadline and not first:
+                    return None
+                first = False
+                nap = self._retry_at - now if deadline is None else min(self._retry_at, deadline) - now
+                time.sleep(max(0.0, min(nap, self.config.reconnect_max_s)))
+                continue
             if self.decoder.pending and now - self._last_wall >= quiet:
                 self._ready.extend(self.decoder.close_cycle("bus silence"))
                 continue
@@ -500,8 +699,11 @@ class CanSource(Source):
                 wait = until_quiet if wait is None else min(wait, until_quiet)
             try:
                 msg = self._bus.recv(wait)
-            except can.CanError as exc:
-                raise HitEdgeError(f"CAN source {self.name}: receive failed: {exc}") from exc
+            except (can.CanError, OSError) as exc:
+                if not (self._own_bus and self.config.reconnect):
+                    raise HitEdgeError(f"CAN source {self.name}: receive failed: {exc}") from exc
+                self._lose_bus(exc)
+                continue
             if msg is not None:
                 self._last_wall = time.monotonic()
                 self._ready.extend(self.decoder.feed(msg))

@@ -13,7 +13,14 @@ encodings of the same three kinds of message (``TrackFrame``, ``PredictionFrame`
 ``decode(data)`` tells them apart by the first byte. Decoding is bounded: every length read
 from the data is checked against the documented maxima and against the bytes actually
 present before anything is allocated; every failure raises ``hit.errors.DecodeError``
-naming the kind, the byte offset (binary) or JSON path and the reason.
+naming the kind, the byte offset (binary) or JSON path and the reason -- no other exception
+leaves the decoders (fuzzed: ``hit-edge fuzz``, ``tests/test_fuzz_decoders.py``). The one
+allocation larger than the payload is a prediction frame's fixed-size, mode-padded arrays
+(at most ``MAX_OBJECTS`` x 4.5 kB = 18.4 MB, the in-memory format of ``PredictionFrame``).
+
+``repairs``: a track frame with a repeated ``track_id`` is a ``DecodeError`` by default; given
+a Counter, the decoders keep the first row of each id, drop the later ones and count them in
+``repairs[DUPLICATE_ROWS]`` (one bad row must not cost the other objects their frame).
 """
 from __future__ import annotations
 
@@ -21,6 +28,7 @@ import json
 import math
 import struct
 import zlib
+from collections import Counter
 
 import numpy as np
 
@@ -58,6 +66,15 @@ DT_MS = int(round(DT_S * 1000))
 TRACK_WIRE_DTYPES = tuple((k, COLUMNS[k].newbyteorder("<")) for k in WIRE_TRACK_COLUMNS)
 TRACK_ROW_BYTES = sum(d.itemsize for _, d in TRACK_WIRE_DTYPES)   # 84
 _F32 = np.dtype("<f4")
+_F32_MAX = float(np.finfo(np.float32).max)
+#: the ``repairs`` reason of a repeated track_id's later rows (see the module docstring)
+DUPLICATE_ROWS = "duplicate track_id in one frame (later rows dropped)"
+
+
+def _short(v) -> str:
+    """repr of an untrusted value, cut to 40 characters (error messages stay small)."""
+    s = repr(v) if not isinstance(v, (list, dict)) else f"<{type(v).__name__} of {len(v)}>"
+    return s if len(s) <= 40 else s[:37] + "..."
 
 
 # =========================================================================================
@@ -72,13 +89,14 @@ def encode(frame: Frame, fmt: str = "binary") -> bytes:
     raise HitEdgeError(f"wire: unknown format {fmt!r}; choose 'binary' or 'json'")
 
 
-def decode(data: bytes) -> Frame:
-    """Decode binary or JSON wire bytes (detected from the first byte) into a frame."""
+def decode(data: bytes, repairs: Counter | None = None) -> Frame:
+    """Decode binary or JSON wire bytes (detected from the first byte) into a frame.
+    ``repairs``: see the module docstring."""
     data = _as_bytes(data)
     if data[:1] == MAGIC[:1]:
-        return decode_binary(data)
+        return decode_binary(data, repairs)
     if data[:64].lstrip()[:1] == b"{":
-        return decode_json(data)
+        return decode_json(data, repairs)
     raise DecodeError(f"wire: neither binary (magic {MAGIC!r}) nor JSON ('{{'): starts with {bytes(data[:8])!r}")
 
 
@@ -223,8 +241,9 @@ def read_header(data: bytes) -> tuple[int, int, int]:
     return kind, body_len, HEADER.size
 
 
-def decode_binary(data: bytes) -> Frame:
-    """Decode binary wire bytes. Raises DecodeError with the reason on any defect."""
+def decode_binary(data: bytes, repairs: Counter | None = None) -> Frame:
+    """Decode binary wire bytes. Raises DecodeError with the reason on any defect.
+    ``repairs``: see the module docstring."""
     data = _as_bytes(data)
     kind, _, start = read_header(data)
     r = _Reader(data, start, KIND_NAMES[kind])
@@ -232,7 +251,7 @@ def decode_binary(data: bytes) -> Frame:
     t, seq = r.unpack(COMMON, "t/seq")
     try:
         if kind == KIND_TRACK:
-            frame = _decode_track(r, source, t, seq)
+            frame = _decode_track(r, source, t, seq, repairs)
         elif kind == KIND_PREDICTION:
             frame = _decode_prediction(r, source, t, seq)
         else:
@@ -244,12 +263,27 @@ def decode_binary(data: bytes) -> Frame:
     return frame
 
 
-def _decode_track(r: _Reader, source: str, t: float, seq: int) -> TrackFrame:
+def _dedupe(cols: dict[str, np.ndarray], repairs: Counter | None) -> dict[str, np.ndarray]:
+    """``cols`` without the later rows of a repeated track_id, counted in ``repairs``
+    (unchanged when ``repairs`` is None: the frame then refuses the duplicates)."""
+    ids = cols["track_id"]
+    if repairs is None or len(ids) < 2:
+        return cols
+    _, first = np.unique(ids, return_index=True)
+    if len(first) == len(ids):
+        return cols
+    keep = np.sort(first)
+    repairs[DUPLICATE_ROWS] += len(ids) - len(keep)
+    return {k: v[keep] for k, v in cols.items()}
+
+
+def _decode_track(r: _Reader, source: str, t: float, seq: int, repairs: Counter | None = None) -> TrackFrame:
     (n,) = r.unpack(_U32, "row count")
     if n > MAX_OBJECTS:
         raise r.fail(f"row count {n} exceeds the maximum {MAX_OBJECTS}")
     r.need(n * TRACK_ROW_BYTES, f"{n} rows of {TRACK_ROW_BYTES} bytes")
-    cols = {name: r.array(dtype, n, f"column {name}").copy() for name, dtype in TRACK_WIRE_DTYPES}
+    cols = _dedupe({name: r.array(dtype, n, f"column {name}").copy() for name, dtype in TRACK_WIRE_DTYPES}, repairs)
+    n = len(cols["track_id"])
     cols["t"] = np.full(n, t)
     cols["source"] = np.zeros(n, np.int16)
     return TrackFrame(source, t, seq, Tracks(**cols, sources=(source,)))
@@ -385,7 +419,18 @@ class _J:
             if v not in _NONFINITE:
                 raise self.fail(path, f"string {v[:20]!r} is not a number (only NaN, Infinity, -Infinity)")
             return _NONFINITE[v]
-        return float(v)
+        try:
+            return float(v)
+        except OverflowError as exc:
+            raise self.fail(path, "integer out of the float64 range") from exc
+
+    def f32(self, v, path: str) -> float:
+        """A number that fits a float32 (non-finite allowed; a finite value past its range is
+        refused rather than silently turned into inf)."""
+        x = self.num(v, path)
+        if math.isfinite(x) and abs(x) > _F32_MAX:
+            raise self.fail(path, f"{x!r} is outside the float32 range")
+        return x
 
     def int_(self, v, path: str, lo: int, hi: int) -> int:
         if isinstance(v, bool) or not isinstance(v, int):
@@ -421,31 +466,34 @@ class _J:
         return {self.str_(k, f"{path} key"): self.int_(c, f"{path}.{k}", 0, 2**32 - 1) for k, c in v.items()}
 
 
-def decode_json(data: bytes) -> Frame:
-    """Decode JSON wire bytes. Raises DecodeError (with the JSON path) on any defect."""
+def decode_json(data: bytes, repairs: Counter | None = None) -> Frame:
+    """Decode JSON wire bytes. Raises DecodeError (with the JSON path) on any defect.
+    ``repairs``: see the module docstring."""
     data = _as_bytes(data)
     if len(data) > MAX_JSON_BYTES:
         raise DecodeError(f"wire json: {len(data)} bytes exceeds the maximum {MAX_JSON_BYTES}")
     try:
         doc = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise DecodeError(f"wire json: not valid UTF-8 JSON: {exc}") from exc
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        # ValueError: json.JSONDecodeError, and an integer of more than
+        # sys.get_int_max_str_digits() digits
+        raise DecodeError(f"wire json: not valid UTF-8 JSON: {str(exc)[:200]}") from exc
     j = _J("?")
     if j.get(doc, "format", "$") != JSON_FORMAT:
-        raise j.fail("$.format", f"expected {JSON_FORMAT!r}, got {doc['format']!r}")
+        raise j.fail("$.format", f"expected {JSON_FORMAT!r}, got {_short(doc['format'])}")
     version = j.get(doc, "version", "$")
-    if version != VERSION:
-        raise j.fail("$.version", f"unsupported version {version!r} (this decoder reads {VERSION})")
+    if type(version) is not int or version != VERSION:
+        raise j.fail("$.version", f"unsupported version {_short(version)} (this decoder reads {VERSION})")
     kind = j.get(doc, "kind", "$")
-    if kind not in KIND_NAMES.values():
-        raise j.fail("$.kind", f"unknown kind {kind!r}")
+    if not isinstance(kind, str) or kind not in KIND_NAMES.values():
+        raise j.fail("$.kind", f"unknown kind {_short(kind)}")
     j.kind = kind
     source = j.str_(j.get(doc, "source", "$"), "$.source")
     t = j.num(j.get(doc, "t", "$"), "$.t")
     seq = j.int_(j.get(doc, "seq", "$"), "$.seq", 0, 2**64 - 1)
     try:
         if kind == "track_frame":
-            return _json_track(j, doc, source, t, seq)
+            return _json_track(j, doc, source, t, seq, repairs)
         if kind == "prediction_frame":
             return _json_prediction(j, doc, source, t, seq)
         return _json_diagnostics(j, doc, source, t, seq)
@@ -453,7 +501,7 @@ def decode_json(data: bytes) -> Frame:
         raise j.fail("$", f"inconsistent content: {exc}") from exc
 
 
-def _json_track(j: _J, doc, source, t, seq) -> TrackFrame:
+def _json_track(j: _J, doc, source, t, seq, repairs: Counter | None = None) -> TrackFrame:
     objs = j.list_(j.get(doc, "objects", "$"), "$.objects", MAX_OBJECTS)
     n = len(objs)
     cols = {name: np.zeros(n, COLUMNS[name]) for name in WIRE_TRACK_COLUMNS}
@@ -467,6 +515,8 @@ def _json_track(j: _J, doc, source, t, seq) -> TrackFrame:
                 cols[name][i] = j.int_(v, f"{p}.{name}", int(info.min), int(info.max))
             else:
                 cols[name][i] = j.num(v, f"{p}.{name}")
+    cols = _dedupe(cols, repairs)
+    n = len(cols["track_id"])
     cols["t"] = np.full(n, t)
     cols["source"] = np.zeros(n, np.int16)
     return TrackFrame(source, t, seq, Tracks(**cols, sources=(source,)))
@@ -479,7 +529,7 @@ def _json_prediction(j: _J, doc, source, t, seq) -> PredictionFrame:
         raise j.fail("$.horizon/$.fields", f"version {VERSION} requires horizon {HORIZON} and fields "
                                            f"{list(POINT_FIELDS)}, got {horizon!r} / {fields_!r}")
     dt = j.num(j.get(doc, "dt_s", "$"), "$.dt_s")
-    if abs(dt - DT_S) > 1e-9:
+    if not abs(dt - DT_S) <= 1e-9:
         raise j.fail("$.dt_s", f"version {VERSION} requires {DT_S}, got {dt}")
     objs = j.list_(j.get(doc, "objects", "$"), "$.objects", MAX_OBJECTS)
     n = len(objs)
@@ -498,7 +548,7 @@ def _json_prediction(j: _J, doc, source, t, seq) -> PredictionFrame:
         n_modes[i] = len(modes)
         for k, mode in enumerate(modes):
             pm = f"{p}.modes[{k}]"
-            probs[i, k] = j.num(j.get(mode, "prob", pm), f"{pm}.prob")
+            probs[i, k] = j.f32(j.get(mode, "prob", pm), f"{pm}.prob")
             pts = j.list_(j.get(mode, "points", pm), f"{pm}.points", HORIZON)
             if len(pts) != HORIZON:
                 raise j.fail(f"{pm}.points", f"{len(pts)} points, expected {HORIZON}")
@@ -507,7 +557,7 @@ def _json_prediction(j: _J, doc, source, t, seq) -> PredictionFrame:
                 pt = j.list_(pt, pp, N_FIELDS)
                 if len(pt) != N_FIELDS:
                     raise j.fail(pp, f"{len(pt)} values, expected {N_FIELDS} {POINT_FIELDS}")
-                points[i, k, s] = [j.num(v, f"{pp}[{q}]") for q, v in enumerate(pt)]
+                points[i, k, s] = [j.f32(v, f"{pp}[{q}]") for q, v in enumerate(pt)]
     return PredictionFrame(source, t, seq, n_modes=n_modes, **hand_over(
         track_id=track_id, t_obj=t_obj, cv_fallback=cv, probs=probs, points=points))
 

@@ -23,13 +23,40 @@ queue is congested, so a slow consumer never blocks the runtime); such drops hap
 Zenoh and are not counted here. Receiving: a callback copies each payload into a bounded
 queue (``queue_size``); when it is full the oldest payload is dropped and counted in
 ``dropped["receive queue full: oldest dropped"]``; payloads are decoded in ``recv``.
+
+Router loss and reconnection
+----------------------------
+Zenoh itself reconnects a client whose router went away: the session stays open, the
+client retries the ``connect`` endpoints with a backoff (``retry_period_init_ms``, times
+``retry_increase_factor`` per failed try, at most ``retry_period_max_ms``; written into the
+zenoh config as ``connect/retry``) and re-declares its subscribers and publishers on the new
+router, so frames resume by themselves (tested with a router process killed and restarted,
+tests/test_reliability_faults.py). What is lost while the router is down is reported, not
+retried: ``put`` while disconnected does not raise and the sample is gone.
+
+- ``LinkMonitor`` (every ``ZenohSource`` / ``ZenohSink`` has one, ``.link``) listens to the
+  session's transport events: ``connected``; each loss of the last transport is a
+  ``LinkOutage`` (monotonic times, ``duration_s``; ``outages``), counted in the endpoint's
+  ``counts["link lost"]`` / ``counts["link restored"]`` and logged (logger ``hit_edge.zenoh``).
+  A ``ZenohSink`` sending with no link counts the frame in ``dropped["sent with no zenoh
+  link (router/peer down): lost"]`` (it is still handed to zenoh).
+- ``ZenohSource`` checks each source's ``seq`` and arrival times: a frame whose ``seq`` is not
+  the previous one + 1, or that arrives more than ``gap_report_s`` after the previous frame
+  of its source, closes an ``InputGap`` (``gaps``; frames missed, frame-time and wall-time
+  gap in s), counted in ``counts["input gaps"]``, ``counts["frames missed"]`` and
+  ``counts["input gap ms"]`` (summed frame-time gaps, ms) and logged
+  (at most one line per ``GAP_LOG_INTERVAL_S``, later ones summed). The frames after a gap
+  are delivered as usual; the runtime's buffers see a time gap and restart those tracks.
 """
 from __future__ import annotations
 
 import json
+import logging
 import re
 import socket
+import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from hit.errors import ConfigError, TransportUnavailable
@@ -38,7 +65,11 @@ from . import wire
 from .base import DropOldestQueue, OutFrame, Sink, Source, checked_replace
 from .frames import Diagnostics, PredictionFrame, TrackFrame
 
+log = logging.getLogger("hit_edge.zenoh")
+
 MODES = ("peer", "client", "router")
+#: seconds between two log lines about input gaps (the ones in between are summed)
+GAP_LOG_INTERVAL_S = 5.0
 _ENDPOINT = re.compile(r"^tcp/(127\.0\.0\.1|\[::1\]):(\d{1,5})$")
 _KEY_CHUNK = re.compile(r"^[^/*$?#\s]+$")
 
@@ -52,7 +83,11 @@ class ZenohConfig:
     connect_timeout_ms: how long ``open`` tries to reach ``connect`` endpoints;
     tracks_key: what a source subscribes to; *_prefix: where publishers put;
     node: this node's name (diagnostics key); wire_format: "binary" | "json";
-    queue_size: received payloads buffered per source (oldest dropped past it).
+    queue_size: received payloads buffered per source (oldest dropped past it);
+    retry_period_init_ms / retry_period_max_ms / retry_increase_factor: Zenoh's reconnect
+    backoff towards the connect endpoints (first wait, longest wait, growth per try);
+    gap_report_s: a source's frames arriving further apart than this (s) are reported as
+    an input gap even when no ``seq`` is missing.
     """
 
     mode: str = "client"
@@ -66,6 +101,10 @@ class ZenohConfig:
     node: str = "hit-edge"
     wire_format: str = "binary"
     queue_size: int = 256
+    retry_period_init_ms: int = 250
+    retry_period_max_ms: int = 2000
+    retry_increase_factor: float = 2.0
+    gap_report_s: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "connect", tuple(self.connect))
@@ -87,6 +126,13 @@ class ZenohConfig:
             raise ConfigError(f"ZenohConfig.queue_size must be >= 1, got {self.queue_size}")
         if self.connect_timeout_ms < 0:
             raise ConfigError(f"ZenohConfig.connect_timeout_ms must be >= 0, got {self.connect_timeout_ms}")
+        if not 1 <= self.retry_period_init_ms <= self.retry_period_max_ms:
+            raise ConfigError(f"ZenohConfig: need 1 <= retry_period_init_ms ({self.retry_period_init_ms}) <= "
+                              f"retry_period_max_ms ({self.retry_period_max_ms})")
+        if not self.retry_increase_factor >= 1.0:
+            raise ConfigError(f"ZenohConfig.retry_increase_factor must be >= 1, got {self.retry_increase_factor}")
+        if not self.gap_report_s > 0:
+            raise ConfigError(f"ZenohConfig.gap_report_s must be > 0 s, got {self.gap_report_s}")
         if not _KEY_CHUNK.match(self.node):
             raise ConfigError(f"ZenohConfig.node {self.node!r} must be one key chunk (no '/', '*', '$', '?', '#')")
 
@@ -110,6 +156,9 @@ def build_config(cfg: ZenohConfig):
     z.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     z.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     z.insert_json5("connect/timeout_ms", str(int(cfg.connect_timeout_ms)))
+    z.insert_json5("connect/retry", json.dumps({"period_init_ms": int(cfg.retry_period_init_ms),
+                                                "period_max_ms": int(cfg.retry_period_max_ms),
+                                                "period_increase_factor": float(cfg.retry_increase_factor)}))
     return z
 
 
@@ -177,6 +226,114 @@ class EmbeddedRouter:
         self.close()
 
 
+@dataclass(frozen=True)
+class LinkOutage:
+    """The session had no transport (router / peer) from ``lost_at`` to ``restored_at``
+    (``time.monotonic()`` s; ``restored_at`` None while still down)."""
+
+    lost_at: float
+    restored_at: float | None = None
+
+    @property
+    def duration_s(self) -> float:
+        """Seconds without a link (so far, if still down)."""
+        end = time.monotonic() if self.restored_at is None else self.restored_at
+        return end - self.lost_at
+
+
+class LinkMonitor:
+    """Follows a zenoh session's transports through its transport-events listener (called on
+    a zenoh thread; state behind a lock). ``counts``: the owner's Counter, where "link lost" /
+    "link restored" are counted; ``name``: for log lines."""
+
+    def __init__(self, session, counts, name: str):
+        self.name, self._counts = name, counts
+        self._lock = threading.Lock()
+        self._transports: set[str] = set()
+        self._seen_link = False
+        self.outages: list[LinkOutage] = []
+        self._listener = None
+        try:
+            self._listener = session.info.declare_transport_events_listener(self._on_event, history=True)
+        except Exception as exc:  # an older zenoh without transport events: poll instead
+            log.info("%s: no zenoh transport events (%s); polling the router list", name, exc)
+            self._session = session
+        else:
+            self._session = None
+
+    def _on_event(self, event) -> None:
+        zid = str(event.transport.zid)
+        up = str(event.kind).endswith("PUT")
+        with self._lock:
+            self._update(zid, up)
+
+    def _update(self, zid: str, up: bool) -> None:
+        was = bool(self._transports)
+        (self._transports.add if up else self._transports.discard)(zid)
+        now_up = bool(self._transports)
+        if was and not now_up:
+            self.outages.append(LinkOutage(time.monotonic()))
+            self._counts["link lost"] += 1
+            log.warning("%s: zenoh link lost (no router/peer); zenoh retries the connect endpoints", self.name)
+        elif now_up and not was and self._seen_link:
+            last = self.outages[-1] if self.outages else None
+            if last is not None and last.restored_at is None:
+                self.outages[-1] = LinkOutage(last.lost_at, time.monotonic())
+                self._counts["link restored"] += 1
+                log.warning("%s: zenoh link restored after %.2f s", self.name, self.outages[-1].duration_s)
+        self._seen_link = self._seen_link or now_up
+
+    def _poll(self) -> None:
+        if self._session is None:
+            return
+        try:
+            zids = {str(z) for z in self._session.info.routers_zid()} | {str(z) for z in self._session.info.peers_zid()}
+        except Exception:  # a closed session
+            return
+        with self._lock:
+            for z in zids - self._transports:
+                self._update(z, True)
+            for z in self._transports - zids:
+                self._update(z, False)
+
+    @property
+    def connected(self) -> bool:
+        """At least one transport (a router, or a peer) is up."""
+        self._poll()
+        with self._lock:
+            return bool(self._transports)
+
+    def close(self) -> None:
+        if self._listener is not None:
+            try:
+                self._listener.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+            self._listener = None
+
+
+@dataclass(frozen=True)
+class InputGap:
+    """Frames of ``source`` stopped and resumed: the last frame before had ``last_seq`` at
+    ``last_t``, the first after has ``seq`` at ``t`` (source clock, s). ``missed``: frames
+    never received (``seq - last_seq - 1``; 0 when ``seq`` went back -- a restarted
+    publisher, ``seq_restarted``); ``frame_time_gap_s`` = t - last_t; ``arrival_gap_s``:
+    wall time between the two arrivals (s)."""
+
+    source: str
+    last_seq: int
+    seq: int
+    last_t: float
+    t: float
+    missed: int
+    arrival_gap_s: float
+    seq_restarted: bool = False
+
+    @property
+    def frame_time_gap_s(self) -> float:
+        return self.t - self.last_t
+
+
 class ZenohSource(Source):
     """Track frames from ``tracks_key``. ``session``: share an open session (not closed
     here); otherwise one is opened from the config. Payloads that do not decode or are not
@@ -188,24 +345,73 @@ class ZenohSource(Source):
         self._session, self._own = session, session is None
         self._sub = None
         self._queue = DropOldestQueue(self.config.queue_size, what="ZenohConfig.queue_size")
+        self.link: LinkMonitor | None = None
+        self.gaps: deque[InputGap] = deque(maxlen=1000)      # the newest 1000; counts keep the totals
+        self._last: dict[str, tuple[int, float, float]] = {}  # source -> (seq, t, arrival)
+        self._gap_log_at: float | None = None
+        self._gap_log_pending = 0
 
     def _on_sample(self, sample) -> None:  # runs on a zenoh thread: copy and queue only
-        if not self._queue.put(sample.payload.to_bytes()):
+        if not self._queue.put((sample.payload.to_bytes(), time.monotonic())):
             self.drop("receive queue full: oldest dropped")
 
     def _open(self) -> None:
         if self._session is None:
             self._session = open_session(self.config)
+        self.link = LinkMonitor(self._session, self.counts, self.name)
         self._sub = self._session.declare_subscriber(self.config.tracks_key, self._on_sample)
 
     def _close(self) -> None:
         if self._sub is not None:
             self._sub.undeclare()
+        if self.link is not None:
+            self.link.close()
         if self._own and self._session is not None:
             self._session.close()
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:
-        return self._recv_from(self._queue, timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            item = self._queue.get(left)
+            if item is None:
+                return None
+            payload, arrival = item
+            frame = self._accept(payload)
+            if frame is not None:
+                self._check_continuity(frame, arrival)
+                return frame
+
+    def _check_continuity(self, frame: TrackFrame, arrival: float) -> None:
+        last = self._last.get(frame.source)
+        self._last[frame.source] = (frame.seq, frame.t, arrival)
+        if last is None:
+            return
+        seq, t, at = last
+        wall = arrival - at
+        if frame.seq == seq + 1 and wall <= self.config.gap_report_s:
+            return
+        restarted = frame.seq <= seq
+        gap = InputGap(frame.source, seq, frame.seq, t, frame.t, 0 if restarted else frame.seq - seq - 1,
+                       wall, restarted)
+        self.gaps.append(gap)
+        self.counts["input gaps"] += 1
+        self.counts["frames missed"] += gap.missed
+        self.counts["input gap ms"] += max(0, round(gap.frame_time_gap_s * 1000))
+        self._log_gap(gap)
+
+    def _log_gap(self, gap: InputGap) -> None:
+        now = time.monotonic()
+        self._gap_log_pending += 1
+        if self._gap_log_at is not None and now - self._gap_log_at < GAP_LOG_INTERVAL_S:
+            return
+        more = f" ({self._gap_log_pending - 1} more gaps since the last line)" if self._gap_log_pending > 1 else ""
+        what = "seq restarted" if gap.seq_restarted else f"{gap.missed} frames missed"
+        log.warning("%s: input gap on source %r: seq %d -> %d (%s), %.2f s by frame time, %.2f s wall%s; "
+                    "totals: %d gaps, %d frames missed", self.name, gap.source, gap.last_seq, gap.seq, what,
+                    gap.frame_time_gap_s, gap.arrival_gap_s, more, self.counts["input gaps"],
+                    self.counts["frames missed"])
+        self._gap_log_at, self._gap_log_pending = now, 0
 
 
 class ZenohSink(Sink):
@@ -219,6 +425,7 @@ class ZenohSink(Sink):
         self._session, self._own = session, session is None
         self._pubs: dict[str, object] = {}
         self._encoding = None
+        self.link: LinkMonitor | None = None
 
     def key_for(self, frame: OutFrame) -> str:
         """The key expression ``frame`` is published on."""
@@ -233,6 +440,7 @@ class ZenohSink(Sink):
         zenoh = _zenoh()
         if self._session is None:
             self._session = open_session(self.config)
+        self.link = LinkMonitor(self._session, self.counts, self.name)
         self._encoding = (zenoh.Encoding.APPLICATION_JSON if self.config.wire_format == "json"
                           else zenoh.Encoding.APPLICATION_OCTET_STREAM)
 
@@ -255,11 +463,15 @@ class ZenohSink(Sink):
         return bool(pub.matching_status.matching)
 
     def _send(self, frame: OutFrame) -> None:
+        if self.link is not None and not self.link.connected:
+            self.drop("sent with no zenoh link (router/peer down): lost")
         self.publisher(self.key_for(frame)).put(wire.encode(frame, self.config.wire_format))
 
     def _close(self) -> None:
         for pub in self._pubs.values():
             pub.undeclare()
         self._pubs.clear()
+        if self.link is not None:
+            self.link.close()
         if self._own and self._session is not None:
             self._session.close()

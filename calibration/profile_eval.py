@@ -1,0 +1,142 @@
+"""Accuracy and latency of one ONNX model file (the measurements behind ``hit-edge profile``).
+
+* ``onnx_predict(path, data)``: run an ONNX export of HiT over a ``hit.train.WindowData`` in
+  batches trimmed to the nodes present (as ``hit.train.predict`` does): ``traj (W,9,F,5)``,
+  ``mode_logp (W,9)`` float32.
+* ``prediction_metrics(traj, mode_logp, data, dt)``: the ``hit.eval`` metrics (RMSE at 1-5 s,
+  ADE, FDE, minADE of the most likely *predicted* mode, metres; NLL nats/point; maneuver,
+  lateral and longitudinal accuracy). Lateral/longitudinal accuracy come from the marginals of
+  ``mode_logp`` (mode = 3·lat + lon, log P = log_softmax(lat) + log_softmax(lon), so the
+  marginal's argmax is the head's argmax).
+* ``latency(path, batch, threads)``: median and p99 wall time [ms] of one ``session.run`` on
+  ``batch`` targets x ``n_nodes`` (25: the untrimmed worst case) random windows;
+  ``latency_interleaved`` does the same for several models round-robin (what the profile uses).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from hit.inputs import INPUT_NAMES, model_inputs_np
+from quant.calib_data import trimmed_batches
+
+OUTPUT_NAMES = ("traj", "mode_logp")
+
+
+def session(path, threads: int = 1):
+    """A CPU onnxruntime session with ``threads`` intra-op threads (inter-op 1, sequential)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def onnx_predict(path, data, batch: int = 256, threads: int = 2, progress: bool = False,
+                 desc: str = "predict") -> tuple[np.ndarray, np.ndarray]:
+    """(traj (W,9,F,5), mode_logp (W,9)) float32 of the ONNX model ``path`` on ``data`` (WindowData)."""
+    sess = session(path, threads)
+    inputs = model_inputs_np({"hist": data.hist, "hist_mask": data.hist_mask}, data.features)
+    names = {i.name for i in sess.get_inputs()}  # unused inputs are not in the graph
+    trajs, logps = [], []
+    it = trimmed_batches(inputs, batch, shuffle_seed=None)
+    for b in tqdm(it, total=-(-len(data) // batch), desc=desc, unit="batch", disable=not progress, leave=False):
+        traj, logp = sess.run(list(OUTPUT_NAMES), {k: v for k, v in b.items() if k in names})
+        trajs.append(traj)
+        logps.append(logp)
+    return np.concatenate(trajs), np.concatenate(logps)
+
+
+def prediction_metrics(traj: np.ndarray, mode_logp: np.ndarray, data, dt: float = 0.2) -> dict:
+    """``hit.eval`` metrics of predictions (traj (W,M,F,5), mode_logp (W,M)) against ``data``."""
+    from hit.eval import (  # torch (NLL); fine in calibration/
+        mixture_nll,
+        trajectory_metrics,
+    )
+
+    best = mode_logp.argmax(axis=1)
+    ml = traj[np.arange(len(traj)), best, :, :2]
+    out = trajectory_metrics(ml, data.fut, dt, traj[..., :2])
+    out["nll"] = mixture_nll(traj, mode_logp, data.fut)
+    p = np.exp(mode_logp.astype(np.float64)).reshape(-1, 3, 3)  # (W, lat, lon)
+    out["maneuver_acc"] = float((best == 3 * data.lat + data.lon).mean())
+    out["lat_acc"] = float((p.sum(2).argmax(1) == data.lat).mean())
+    out["lon_acc"] = float((p.sum(1).argmax(1) == data.lon).mean())
+    return out
+
+
+@dataclass(frozen=True)
+class LatencyConfig:
+    """Latency measurement: ``warmup`` untimed calls, then ``reps`` timed calls per point
+    (``reps_b1`` at batch 1, where calls are short); inputs ``n_nodes`` nodes, ``hist_steps`` T."""
+
+    batches: tuple[int, ...] = (1, 24, 64)
+    threads: tuple[int, ...] = (1, 2)
+    warmup: int = 5
+    reps: int = 50
+    reps_b1: int = 200
+    n_nodes: int = 25
+    hist_steps: int = 16
+    seed: int = 0
+
+
+def latency(path, batch: int, threads: int, cfg: LatencyConfig = LatencyConfig()) -> dict[str, float]:
+    """{"median_ms", "p99_ms"} of ``session.run`` on ``batch`` random windows (``cfg.n_nodes`` nodes)."""
+    from dataclasses import replace
+
+    from hit.model import HiTConfig
+    from quant.export import random_inputs
+
+    sess = session(path, threads)
+    x = random_inputs(replace(HiTConfig(), hist_steps=cfg.hist_steps, n_nodes=cfg.n_nodes), batch,
+                      np.random.default_rng(cfg.seed))
+    names = {i.name for i in sess.get_inputs()}
+    x = {k: x[k] for k in INPUT_NAMES if k in names}
+    for _ in range(cfg.warmup):
+        sess.run(None, x)
+    n = cfg.reps_b1 if batch == 1 else cfg.reps
+    ts = np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
+        sess.run(None, x)
+        ts[i] = time.perf_counter() - t
+    return {"median_ms": float(np.median(ts) * 1e3), "p99_ms": float(np.percentile(ts, 99) * 1e3)}
+
+
+def latency_interleaved(paths: dict, batch: int, threads: int, cfg: LatencyConfig = LatencyConfig()
+                        ) -> dict[str, dict[str, float]]:
+    """``latency`` of several models measured round-robin: each round times one call of every model
+    (starting at a different model each round), so background load on a shared machine hits all
+    models alike and their ratios stay comparable. paths: name -> ONNX file.
+    Returns name -> {"median_ms", "p99_ms"}."""
+    from dataclasses import replace
+
+    from hit.model import HiTConfig
+    from quant.export import random_inputs
+
+    x = random_inputs(replace(HiTConfig(), hist_steps=cfg.hist_steps, n_nodes=cfg.n_nodes), batch,
+                      np.random.default_rng(cfg.seed))
+    names = list(paths)
+    sess, feeds = {}, {}
+    for n in names:
+        sess[n] = session(paths[n], threads)
+        keep = {i.name for i in sess[n].get_inputs()}
+        feeds[n] = {k: x[k] for k in INPUT_NAMES if k in keep}
+        for _ in range(cfg.warmup):
+            sess[n].run(None, feeds[n])
+    reps = cfg.reps_b1 if batch == 1 else cfg.reps
+    ts = {n: np.empty(reps) for n in names}
+    for i in range(reps):
+        for j in range(len(names)):
+            n = names[(i + j) % len(names)]
+            t = time.perf_counter()
+            sess[n].run(None, feeds[n])
+            ts[n][i] = time.perf_counter() - t
+    return {n: {"median_ms": float(np.median(v) * 1e3), "p99_ms": float(np.percentile(v, 99) * 1e3)}
+            for n, v in ts.items()}

@@ -1,0 +1,388 @@
+"""`hit-edge demo`: the main job -- the streaming runtime live on loopback Zenoh, on real data.
+
+    hit-edge demo [--start 420] [--duration 90] [--speed 3] [--model FILE.onnx] [--out runs/demo]
+
+What runs (three processes on 127.0.0.1, multicast scouting off, every session but the
+router in client mode):
+
+1. this process: an embedded Zenoh router (``transports.zenoh_io.EmbeddedRouter``, a free
+   port) and the *subscriber* (``edge.demo_watch``) on ``hit/tracks/**``,
+   ``hit/predictions/**`` and ``hit/diagnostics/**``;
+2. the *runtime*: ``hit-edge run --source zenoh --sink zenoh --connect ROUTER`` -- the same
+   command and code path as a deployment, as its own process;
+3. the *replay publisher*: ``python -m transports.publish CLIP --realtime --speed S``, which
+   plays a clip of the real NGSIM US-101 extract (``../shared/data``; the clip is
+   ``--duration`` s from ``--start`` s into the recording, written to ``OUT/clip.npz``) on
+   ``hit/tracks/<source>`` at S times the recorded pace.
+
+Separate processes rather than threads: each has its own interpreter and GIL like separate
+nodes of a vehicle, the runtime is exactly the deployed command, and everything crosses the
+router as wire-format bytes.
+
+A live status line shows frames, objects, latency and deadline misses. At the end: a
+summary (frames published / answered, objects, the runtime's ingest -> publish latency
+p50/p99/max from its diagnostics, the end-to-end latency seen by the subscriber, deadline
+misses, the error of the predictions against what the objects actually did) printed and
+written to ``OUT/summary.json``, and ``OUT/predictions.png``: a few objects' predicted modes
+against their recorded future. Logs of the two child processes: ``OUT/runtime.log``,
+``OUT/publisher.log``.
+
+The deadline of a frame is the recording's frame period at the replay pace (100 ms / S for
+10 Hz data): a frame processed slower than frames arrive is late. The runtime answers the
+newest waiting frame (a live source); frames it skips are ingested (history stays
+complete) and reported as not answered. Defaults take about 30 s of streaming plus start-up.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hit import paths
+from hit.errors import ConfigError, HitEdgeError
+
+# frames of the recording between two frames whose predictions are kept for the report
+SAMPLE_EVERY = 10
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """data: the recording (default: the shared US-101 extract); start_s / duration_s:
+    the clip, seconds into the recording (duration 0: to its end); speed: replay pace
+    factor; model: ONNX file for the runtime (None: ``hit-edge run``'s default model);
+    out: output directory; n_plot: objects in the PNG; wire_format: Zenoh payloads;
+    settle_s: wait after the runtime subscribed before publishing (its warm-up);
+    idle_s: the runtime stops this long after the last frame; timeout_s: hard limit on the
+    streaming phase (None: the clip's wall time + 120 s)."""
+
+    data: Path | None = None
+    start_s: float = 420.0
+    duration_s: float = 90.0
+    speed: float = 3.0
+    model: Path | None = None
+    out: Path = Path("runs/demo")
+    n_plot: int = 4
+    wire_format: str = "binary"
+    settle_s: float = 1.5
+    idle_s: float = 2.0
+    timeout_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.speed > 0:
+            raise ConfigError(f"demo --speed must be > 0, got {self.speed}")
+        if self.start_s < 0 or self.duration_s < 0:
+            raise ConfigError(f"demo --start / --duration must be >= 0 s, got {self.start_s} / {self.duration_s}")
+        if self.n_plot < 1:
+            raise ConfigError(f"demo --plot-objects must be >= 1, got {self.n_plot}")
+        if self.model is not None and not Path(self.model).is_file():
+            raise ConfigError(f"demo --model {self.model}: no such file")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = DemoConfig()
+    p.add_argument("--data", type=Path, default=None, help="recording to replay (default: the shared US-101 extract)")
+    p.add_argument("--start", type=float, default=d.start_s, metavar="S",
+                   help="clip start, seconds into the recording (default %(default)s: its densest minute)")
+    p.add_argument("--duration", type=float, default=d.duration_s, metavar="S",
+                   help="clip length in recorded seconds, 0 = to the end (default %(default)s)")
+    p.add_argument("--speed", type=float, default=d.speed,
+                   help="replay pace factor, 1 = recorded pace (default %(default)s)")
+    p.add_argument("--model", type=Path, default=None, metavar="FILE.onnx",
+                   help="ONNX model for the runtime (default: hit-edge run's default, hit/weights/)")
+    p.add_argument("--out", type=Path, default=d.out, help="output directory (default %(default)s)")
+    p.add_argument("--plot-objects", type=int, default=d.n_plot, help="objects in the PNG (default %(default)s)")
+    p.add_argument("--wire-format", choices=("binary", "json"), default=d.wire_format, help="Zenoh payloads")
+    p.add_argument("--timeout", type=float, default=None, metavar="S", help="hard limit on the streaming phase")
+
+
+def config_from_args(args) -> DemoConfig:
+    return DemoConfig(data=args.data, start_s=args.start, duration_s=args.duration, speed=args.speed,
+                      model=args.model, out=args.out, n_plot=args.plot_objects, wire_format=args.wire_format,
+                      timeout_s=args.timeout)
+
+
+def write_clip(tracks, start_s: float, duration_s: float, path: Path):
+    """Rows of ``tracks`` with ``start_s <= t - t_first < start_s + duration_s`` (duration 0:
+    to the end) saved as ``.npz`` at ``path``; returns (clip tracks, number of frames, t of the
+    recording's first sample)."""
+    from hit.data.store import save_tracks
+
+    t0 = float(tracks.t.min())
+    rel = tracks.t - t0
+    keep = rel >= start_s
+    if duration_s > 0:
+        keep &= rel < start_s + duration_s
+    clip = tracks.take(np.nonzero(keep)[0])
+    if len(clip) == 0:
+        span = float(rel.max())
+        raise ConfigError(f"demo: the clip [{start_s}, {start_s + duration_s}) s is empty; the recording spans "
+                          f"0-{span:.1f} s")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_tracks(path, clip)
+    n_frames = len(np.unique(clip.t))          # one source: one frame per timestamp
+    return clip, n_frames, t0
+
+
+def prewarm_featurizer() -> float:
+    """Compile (or load) the featurizer's numba kernels into the on-disk cache here, before
+    the runtime process starts: on a fresh machine the first compile takes tens of seconds,
+    and the runtime would spend them after subscribing while frames pile up. Returns s."""
+    t = time.monotonic()
+    from .config import EdgeConfig
+    from .runtime import EdgeRuntime
+
+    EdgeRuntime(EdgeConfig()).warmup()      # constant-velocity predictor: only the featurizer
+    return time.monotonic() - t
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("NUMBA_CACHE_DIR", str(paths.REPO_ROOT / ".numba_cache"))
+    env["PYTHONPATH"] = os.pathsep.join([str(paths.REPO_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return env
+
+
+def runtime_command(endpoint: str, cfg: DemoConfig, deadline_ms: float) -> list[str]:
+    """The runtime process: ``hit-edge run --source zenoh --sink zenoh`` as a client of
+    ``endpoint``."""
+    cmd = [sys.executable, "-m", "hit.cli", "run", "--source", "zenoh", "--sink", "zenoh", "--connect", endpoint,
+           "--zenoh-mode", "client", "--wire-format", cfg.wire_format, "--idle-timeout", str(cfg.idle_s),
+           "--deadline-ms", f"{deadline_ms:.3f}"]
+    if cfg.model is not None:
+        cmd += ["--model", str(cfg.model)]
+    return cmd
+
+
+def publisher_command(endpoint: str, clip: Path, cfg: DemoConfig) -> list[str]:
+    """The replay publisher process (``transports.publish``) of ``clip`` at ``cfg.speed``."""
+    return [sys.executable, "-m", "transports.publish", str(clip), "--connect", endpoint, "--mode", "client",
+            "--realtime", "--speed", str(cfg.speed), "--wire-format", cfg.wire_format, "--wait-subscriber", "20"]
+
+
+def _wait_for_runtime(session, key: str, runtime: subprocess.Popen, timeout: float) -> None:
+    """Block until a subscriber (the runtime's) matches ``key``; raise if the runtime died or
+    ``timeout`` s passed."""
+    pub = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout
+        while not pub.matching_status.matching:
+            if runtime.poll() is not None:
+                raise HitEdgeError(f"the runtime process exited with code {runtime.returncode} before subscribing")
+            if time.monotonic() > deadline:
+                raise HitEdgeError(f"the runtime did not subscribe to {key} within {timeout:.0f} s")
+            time.sleep(0.02)
+    finally:
+        pub.undeclare()
+
+
+def _stop(proc: subprocess.Popen, grace: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _tail(path: Path, n: int = 6) -> str:
+    try:
+        return "\n".join(path.read_text().splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def stream(cfg: DemoConfig, clip_path: Path, n_frames: int, deadline_ms: float, truth) -> tuple[dict, list]:
+    """The streaming phase: router, runtime, subscriber, publisher; returns (summary dict,
+    samples)."""
+    from tqdm import tqdm
+
+    from transports.zenoh_io import EmbeddedRouter, open_session
+
+    from .demo_watch import Watcher, percentiles
+
+    out = cfg.out
+    clip_wall_s = n_frames * deadline_ms / 1e3
+    timeout = cfg.timeout_s if cfg.timeout_s is not None else clip_wall_s + 120.0
+    env = _child_env()
+    with EmbeddedRouter() as router, open_session(router.client_config()) as session, \
+            open(out / "runtime.log", "w") as rt_log, open(out / "publisher.log", "w") as pub_log:
+        runtime = subprocess.Popen(runtime_command(router.endpoint, cfg, deadline_ms), stdout=rt_log,
+                                   stderr=subprocess.STDOUT, env=env, cwd=paths.REPO_ROOT)
+        publisher = None
+        watcher = None
+        try:
+            source_key = f"hit/tracks/{truth.source_name}"
+            print(f"[2/3] router {router.endpoint}; runtime pid {runtime.pid} (hit-edge run --source zenoh "
+                  f"--sink zenoh); waiting for it to subscribe ...", flush=True)
+            _wait_for_runtime(session, source_key, runtime, timeout=60.0)
+            time.sleep(cfg.settle_s)               # its warm-up (numba cache, ONNX session) runs after subscribing
+            watcher = Watcher(session, truth.table, sample_every=SAMPLE_EVERY)
+            publisher = subprocess.Popen(publisher_command(router.endpoint, clip_path, cfg), stdout=pub_log,
+                                         stderr=subprocess.STDOUT, env=env, cwd=paths.REPO_ROOT)
+            print(f"      publisher pid {publisher.pid}: {n_frames} frames at {cfg.speed:g}x the recorded pace "
+                  f"(~{clip_wall_s:.0f} s); deadline {deadline_ms:.1f} ms per frame", flush=True)
+            t_begin = time.monotonic()
+            bar = tqdm(total=n_frames, unit="frame", desc="answered", dynamic_ncols=True, mininterval=0.5)
+            answered = 0
+            try:
+                while True:
+                    try:
+                        time.sleep(0.1)
+                    except KeyboardInterrupt:
+                        print("\nhit-edge demo: interrupted; summarising what arrived", file=sys.stderr)
+                        break
+                    watcher.drain()
+                    now = watcher.counts["frames answered"]
+                    if now > answered:
+                        bar.update(now - answered)
+                        answered = now
+                    bar.set_postfix_str(watcher.status(), refresh=False)
+                    if runtime.poll() is not None:
+                        break                      # the runtime stopped itself (idle after the last frame)
+                    if publisher.poll() is not None and publisher.returncode != 0:
+                        raise HitEdgeError(f"the publisher failed (code {publisher.returncode}):\n"
+                                           f"{_tail(out / 'publisher.log')}")
+                    if time.monotonic() - t_begin > timeout:
+                        print(f"\nhit-edge demo: streaming phase hit its {timeout:.0f} s limit; stopping",
+                              file=sys.stderr)
+                        break
+                time.sleep(0.3)
+                watcher.drain()
+                bar.update(watcher.counts["frames answered"] - answered)
+                bar.set_postfix_str(watcher.status())
+            finally:
+                bar.close()
+            wall = time.monotonic() - t_begin
+        finally:
+            if publisher is not None:
+                _stop(publisher)
+            _stop(runtime)
+            if watcher is not None:
+                watcher.close()
+    if runtime.returncode not in (0, -signal.SIGINT):
+        raise HitEdgeError(f"the runtime failed (code {runtime.returncode}):\n{_tail(out / 'runtime.log')}")
+    c = watcher.counts
+    published = _published_frames(out / "publisher.log")
+    summary = {
+        "frames published": published,
+        "frames seen by the subscriber": c["track frames"],
+        "frames answered": c["frames answered"],
+        "frames not answered (skipped by the runtime)": (published or c["track frames"]) - c["frames answered"],
+        "objects received": c["track objects"],
+        "objects predicted": c["objects predicted"],
+        "objects predicted by the model": c["objects model"],
+        "objects predicted by constant velocity (short history)": c["objects cv"],
+        "objects not answered": c["objects not answered"],
+        "id mismatches": c["id mismatches"],
+        "answers without a seen track frame": watcher.unmatched,
+        "runtime ingest->publish ms": percentiles(watcher.processing_ms),
+        "end-to-end ms (track frame seen -> prediction seen)": percentiles(watcher.e2e_ms),
+        "deadline ms": deadline_ms,
+        "deadline misses": c["deadline misses"],
+        "shed / invalid": {k: v for k, v in c.items() if k.startswith(("shed", "invalid"))},
+        "undecodable messages": dict(watcher.undecodable),
+        "streaming wall time s": wall,
+        "runtime summary": _runtime_summary(out / "runtime.log"),
+    }
+    return summary, watcher.samples
+
+
+def _published_frames(log: Path) -> int | None:
+    for line in _tail(log, 20).splitlines():
+        if line.startswith("published "):
+            return int(line.split()[1])
+    return None
+
+
+def _runtime_summary(log: Path) -> str:
+    for line in reversed(_tail(log, 20).splitlines()):
+        if line.startswith("hit-edge run: answered"):
+            return line[len("hit-edge run: "):]
+    return ""
+
+
+@dataclass
+class _Truth:
+    table: object
+    source_name: str
+
+
+def format_summary(s: dict) -> str:
+    """The end-of-run summary, human-readable."""
+    lat, e2e = s["runtime ingest->publish ms"], s["end-to-end ms (track frame seen -> prediction seen)"]
+    err = s.get("prediction error vs the recording (m)", {})
+    lines = [
+        (f"frames      published {s['frames published']}, answered {s['frames answered']} "
+         f"(not answered: {s['frames not answered (skipped by the runtime)']}), id mismatches {s['id mismatches']}"),
+        (f"objects     {s['objects predicted']} predicted ({s['objects predicted by the model']} model, "
+         f"{s['objects predicted by constant velocity (short history)']} constant velocity: short history), "
+         f"{s['objects not answered']} not answered"),
+        (f"latency     runtime ingest->publish p50 {lat['p50']:.2f} / p99 {lat['p99']:.2f} / max {lat['max']:.2f} ms; "
+         f"end-to-end p50 {e2e['p50']:.2f} / p99 {e2e['p99']:.2f} / max {e2e['max']:.2f} ms"),
+        f"deadlines   {s['deadline misses']} misses of {s['deadline ms']:.1f} ms",
+    ]
+    if err:
+        lines.append(f"accuracy    {err['n']} model predictions vs what happened: ADE {err['ade']:.2f} m, "
+                     f"FDE {err['fde']:.2f} m (most probable mode); minADE {err['min_ade']:.2f}, "
+                     f"minFDE {err['min_fde']:.2f} m (best of the modes)")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    cfg = config_from_args(args)
+    return run_demo(cfg)
+
+
+def run_demo(cfg: DemoConfig) -> int:
+    """The whole demo (module docstring); returns the exit code."""
+    # before numba is imported (it reads the variable once); the children inherit it
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(paths.REPO_ROOT / ".numba_cache"))
+    from hit.data.loaders import load
+
+    from .demo_plot import TruthTable, pick_samples, plot_samples, summarize_errors
+
+    t_all = time.monotonic()
+    data = Path(cfg.data) if cfg.data is not None else paths.us101_extract()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"[1/3] loading {data} ...", flush=True)
+    tracks, _ = load(data)
+    if len(tracks.sources) != 1:
+        raise ConfigError(f"demo: {data} holds {len(tracks.sources)} sources; the demo replays one")
+    clip, n_frames, t0 = write_clip(tracks, cfg.start_s, cfg.duration_s, out / "clip.npz")
+    period = float(np.median(np.diff(np.unique(clip.t)))) if n_frames > 1 else 0.1
+    deadline_ms = 1e3 * period / cfg.speed
+    print(f"      clip {cfg.start_s:g}-{cfg.start_s + (clip.t.max() - clip.t.min()):.0f} s: {n_frames} frames, "
+          f"{len(np.unique(clip.track_id))} vehicles, {len(clip)} rows -> {out / 'clip.npz'}", flush=True)
+    truth = _Truth(TruthTable(tracks), tracks.sources[0])
+    print(f"      featurizer kernels ready in {prewarm_featurizer():.1f} s (numba cache "
+          f"{os.environ['NUMBA_CACHE_DIR']}; the first run on a machine compiles them)", flush=True)
+    summary, samples = stream(cfg, out / "clip.npz", n_frames, deadline_ms, truth)
+    summary["prediction error vs the recording (m)"] = summarize_errors(samples)
+    summary["config"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+    print("[3/3] summary")
+    print(format_summary(summary))
+    picked = pick_samples(samples, cfg.n_plot)
+    if picked:
+        png = plot_samples(picked, out / "predictions.png", t_origin=t0,
+                           title=f"HiT (S) on the NGSIM US-101 extract, streamed over Zenoh ({data.name}); "
+                                 f"t = seconds into the recording")
+        summary["plotted objects"] = [{"track_id": s.track_id, "t_s": s.t_obj - t0} for s in picked]
+        print(f"plot        {png}")
+    else:
+        print("plot        none: no object had a model prediction with 5 s of recorded future", file=sys.stderr)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    print(f"summary     {out / 'summary.json'}; logs {out / 'runtime.log'}, {out / 'publisher.log'}")
+    print(f"demo finished in {time.monotonic() - t_all:.1f} s")
+    ok = summary["frames answered"] > 0 and summary["id mismatches"] == 0
+    return 0 if ok else 1

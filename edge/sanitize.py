@@ -1,0 +1,238 @@
+"""Per-frame checks of tracked objects and frame times, before anything enters the runtime's
+buffers (``EdgeRuntime.process`` / ``ingest`` call these for every source).
+
+**Frame time** (``FrameSanitizer.frame_time``), against the last *accepted* frame time
+``t_prev``. A rejected frame counts every one of its objects in ``invalid[reason]`` (the
+runtime's invariant ``received == predicted + shed + invalid`` holds) and changes no state:
+
+- ``|t| > max_abs_time_s``: ``"time extreme"`` (no grid tick could be formed from it).
+- ``t == t_prev``: ``"time duplicated"`` (a repeated frame; its twin was answered).
+- ``t_prev - backward_jump_s <= t < t_prev``: ``"time not increasing"`` (out of order / late;
+  history stays causal, so a late frame cannot be inserted).
+- ``t < t_prev - backward_jump_s`` or ``t > t_prev + forward_jump_s``: a clock jump. Such a
+  frame is a *suspect*: its objects are checked and answered by constant velocity from
+  their own states (``cv_answer``; ``cv_fallback`` set, nothing lost), but the frame is not
+  taken into the buffers, and its time is remembered; counted in ``stats["time jump
+  forward (answered by CV, not ingested)"]`` / ``"time jump backward (...)"``. If the next
+  frame continues from the suspect (``0 < t - t_suspect <= confirm_window_s``) and not from
+  ``t_prev``, the source's clock really moved (or a recording has a long gap): the runtime
+  restarts its track state (the old times are meaningless on the new clock), counted in
+  ``stats["clock reset"]``, and that frame is processed. A frame that continues from
+  ``t_prev`` instead shows the suspect was a one-frame glitch: it is accepted, the suspect
+  forgotten, and no history was touched. Either way a wrong clock costs no answer and at
+  most one frame of history, never minutes of frames.
+- Forward jumps up to ``forward_jump_s`` are accepted: the buffers treat a pause longer than
+  ``GridConfig.max_gap_s`` as a gap (every track restarts, ``restarts["gap"]``).
+- An *empty* frame (no objects) is answered with an empty prediction frame but not taken
+  into the buffers (``stats["empty frames (not ingested)"]``): it carries no state, and
+  finalising grid ticks with nobody present would punch a hole into every track's history
+  (a one-frame sensor hiccup would cost every object its model prediction for T ticks).
+  The next frame interpolates across it as across any short pause. The same holds for a
+  frame none of whose objects passes the object checks (``stats["frames with no valid
+  object (not ingested)"]``; its objects are counted in ``invalid``).
+
+**Objects** (``FrameSanitizer.objects``): a row is rejected, counted in ``invalid`` by the
+first reason that applies, in this order:
+
+- ``"non-finite state"``: x, y, vx or vy is NaN / inf;
+- ``"extreme position"``: ``|x|`` or ``|y|`` > ``max_abs_position_m``;
+- ``"extreme speed"``: ``hypot(vx, vy)`` > ``max_speed_mps``;
+- ``"extreme acceleration"``: a finite ``|ax|`` or ``|ay|`` > ``max_abs_accel_mps2``.
+
+A non-finite ax / ay alone is taken as 0 (a source that does not measure acceleration),
+counted in ``stats["acceleration missing"]``. The other rows of the frame go on.
+
+Handled elsewhere, documented here so the list is complete: duplicate ids in one frame are
+refused by ``TrackFrame``; the sources keep the first row and count the rest in their
+``dropped`` (``transports.replay``, ``transports.wire.decode(..., repairs=)``); an id reused
+by another object after a gap, and a physically impossible jump (faster than
+``GridConfig.max_speed``), start a new track instance (``edge.buffers``, counted in
+``restarts["gap"]`` / ``restarts["jump"]``): the object is still answered (constant velocity
+until its new history is long enough); more objects than ``budget.max_objects`` are shed
+farthest first (``shed["object capacity"]``); an empty frame: see above.
+
+**Logging.** Every rejection is logged through ``transports.ratelimit.RateLimitedLog`` (logger
+``hit_edge.sanitize``): the first occurrence of a
+reason at once, then at most one line per reason every ``log_interval_s`` seconds, carrying
+the count since the previous line -- a broken sensor cannot flood the log.
+"""
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from hit.errors import ConfigError
+from transports.frames import TrackFrame
+from transports.ratelimit import RateLimitedLog
+
+__all__ = ["ACCEPT", "CV_ONLY", "REJECT", "RESET", "FrameSanitizer", "RateLimitedLog", "SanitizeConfig"]
+
+log = logging.getLogger("hit_edge.sanitize")
+
+_STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
+
+#: what ``FrameSanitizer.frame_time`` tells the runtime
+ACCEPT, REJECT, RESET, CV_ONLY = "accept", "reject", "reset", "cv only"
+
+
+@dataclass(frozen=True)
+class SanitizeConfig:
+    """Bounds of plausible input (see the module docstring).
+
+    max_abs_position_m: metres, source frame (radar range is ~250 m, a road extract a few km);
+    max_speed_mps: m/s (100 m/s = 360 km/h); max_abs_accel_mps2: m/s² per axis (~5 g);
+    max_abs_time_s: s (1e10 s is year 2286 as a Unix time); backward_jump_s: s, a frame
+    further back than this is a clock jump, not a late frame; forward_jump_s: s, a pause
+    longer than this is a clock jump; confirm_window_s: s, how far after a suspect time the
+    next frame must be to confirm a clock jump; log_interval_s: s between log lines per
+    reason.
+    """
+
+    max_abs_position_m: float = 1.0e5
+    max_speed_mps: float = 100.0
+    max_abs_accel_mps2: float = 50.0
+    max_abs_time_s: float = 1.0e10
+    backward_jump_s: float = 5.0
+    forward_jump_s: float = 60.0
+    confirm_window_s: float = 2.0
+    log_interval_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("max_abs_position_m", "max_speed_mps", "max_abs_accel_mps2", "max_abs_time_s",
+                     "backward_jump_s", "forward_jump_s", "confirm_window_s", "log_interval_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ConfigError(f"SanitizeConfig.{name}={v!r}: must be a finite number > 0")
+
+
+class FrameSanitizer:
+    """The frame-time gate and the object checks of one runtime (one source clock).
+    Not thread-safe (the runtime's single caller)."""
+
+    def __init__(self, cfg: SanitizeConfig | None = None, log_: RateLimitedLog | None = None):
+        self.cfg = cfg or SanitizeConfig()
+        self.log = log_ or RateLimitedLog(log, interval_s=self.cfg.log_interval_s)
+        self.t_prev: float | None = None
+        self._suspect: float | None = None
+
+    # ---- frame time -------------------------------------------------------------------------
+    def frame_time(self, frame: TrackFrame, invalid: Counter, stats: Counter) -> str:
+        """``ACCEPT``, ``REJECT`` (every object counted in ``invalid``), ``CV_ONLY`` (a clock
+        jump suspect: answer with ``cv_answer``, do not ingest) or ``RESET`` (accept, after the
+        caller restarted its track state; counted in ``stats["clock reset"]``)."""
+        c, t, prev = self.cfg, float(frame.t), self.t_prev
+        reason = None
+        if len(frame) == 0:
+            stats["empty frames (not ingested)"] += 1
+            return REJECT
+        if abs(t) > c.max_abs_time_s:
+            reason = "time extreme"
+        elif prev is not None:
+            if t == prev:
+                reason = "time duplicated"
+            elif prev - c.backward_jump_s <= t < prev:
+                reason = "time not increasing"
+            elif t < prev - c.backward_jump_s:
+                reason = "time jump backward"
+            elif t > prev + c.forward_jump_s:
+                reason = "time jump forward"
+        if reason is None:
+            self.t_prev, self._suspect = t, None
+            return ACCEPT
+        s = self._suspect
+        if reason.startswith("time jump") and s is not None and 0.0 < t - s <= c.confirm_window_s:
+            stats["clock reset"] += 1
+            self.log.warn("clock reset", 1, f"{frame.source!r}: frame time moved from {prev!r} s to {s!r} s "
+                                            f"and continued at {t!r} s; track histories restarted")
+            self.t_prev, self._suspect = t, None
+            return RESET
+        detail = f"{frame.source!r} seq {frame.seq}: t={t!r} s after t={prev!r} s ({len(frame)} objects)"
+        if reason.startswith("time jump"):
+            self._suspect = t
+            stats[f"{reason} (answered by CV, not ingested)"] += 1
+            self.log.warn(f"frame not ingested: {reason}", 1, detail)
+            return CV_ONLY
+        invalid[reason] += len(frame)
+        self.log.warn(f"frame rejected: {reason}", 1, detail)
+        return REJECT
+
+    def cv_answer(self, frame: TrackFrame, invalid: Counter, shed: Counter, stats: Counter, cfg):
+        """A ``PredictionFrame`` of constant velocity from each valid object's own state
+        (``cfg``: the runtime's ``EdgeConfig``: target budget, CV noise, grid dt), nearest
+        ``max_targets`` first (the rest ``shed["target budget"]``); nothing is stored."""
+        from transports.frames import HORIZON, MAX_MODES, N_FIELDS, PredictionFrame
+
+        from .assemble import nearest_first
+        from .predictor import cv_points
+
+        _, ids, st = self.objects(frame, invalid, stats)
+        targets, lost = nearest_first(st[:, :2], cfg.budget.reference_xy, cfg.budget.max_targets)
+        if len(lost):
+            shed["target budget"] += len(lost)
+        targets = np.sort(targets)
+        n = len(targets)
+        probs = np.zeros((n, MAX_MODES), np.float32)
+        points = np.zeros((n, MAX_MODES, HORIZON, N_FIELDS), np.float32)
+        probs[:, 0] = 1.0
+        points[:, 0] = cv_points(st[targets, 0:2], st[targets, 2:4], cfg.cv, cfg.grid.dt, HORIZON)
+        stats["cv predictions"] += n
+        return PredictionFrame(frame.source, frame.t, frame.seq, track_id=ids[targets], t_obj=np.full(n, frame.t),
+                               cv_fallback=np.ones(n, bool), n_modes=np.ones(n, np.int64), probs=probs,
+                               points=points)
+
+    # ---- objects ----------------------------------------------------------------------------
+    def objects(self, frame: TrackFrame, invalid: Counter, stats: Counter
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The frame's acceptable rows: (row index (M,) int64, track ids (M,) int64, states
+        (M, 6) float64 x, y [m], vx, vy [m/s], ax, ay [m/s²], non-finite ax/ay set to 0).
+        Rejected rows are counted in ``invalid`` by reason (module docstring)."""
+        tr = frame.tracks
+        st = np.stack([getattr(tr, col) for col in _STATE_COLS], axis=1).astype(np.float64)   # (N, 6)
+        idx = self.check_states(st, invalid, stats, where=f"{frame.source!r} seq {frame.seq}",
+                                ids=tr.track_id)
+        if len(tr) and not len(idx):
+            stats["frames with no valid object (not ingested)"] += 1
+        st = st[idx]
+        return idx, tr.track_id[idx].astype(np.int64), st
+
+    def check_states(self, st: np.ndarray, invalid: Counter, stats: Counter, where: str = "",
+                     ids: np.ndarray | None = None) -> np.ndarray:
+        """Rows of ``st (N, 6) float64`` (x, y, vx, vy, ax, ay) that pass, as an (M,) int64
+        index; rejected rows counted in ``invalid``. Non-finite ax/ay are set to 0 in place
+        (counted in ``stats["acceleration missing"]``)."""
+        c = self.cfg
+        n = st.shape[0]
+        if n == 0:
+            return np.zeros(0, np.int64)
+        fin = np.isfinite(st)                                               # (N, 6)
+        if fin.all():                                                       # the usual case: one pass
+            a = np.abs(st)
+            if (a[:, :2].max() <= c.max_abs_position_m and a[:, 4:6].max() <= c.max_abs_accel_mps2
+                    and float((st[:, 2] ** 2 + st[:, 3] ** 2).max()) <= c.max_speed_mps ** 2):
+                return np.arange(n, dtype=np.int64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            finite = fin[:, :4].all(axis=1)
+            pos_bad = (np.abs(st[:, :2]) > c.max_abs_position_m).any(axis=1)
+            spd_bad = np.hypot(st[:, 2], st[:, 3]) > c.max_speed_mps
+            acc_fin = fin[:, 4:6]
+            acc_bad = (acc_fin & (np.abs(st[:, 4:6]) > c.max_abs_accel_mps2)).any(axis=1)
+        ok = finite & ~pos_bad & ~spd_bad & ~acc_bad
+        if not ok.all():
+            for reason, bad in (("non-finite state", ~finite), ("extreme position", finite & pos_bad),
+                                ("extreme speed", finite & ~pos_bad & spd_bad),
+                                ("extreme acceleration", finite & ~pos_bad & ~spd_bad & acc_bad)):
+                k = int(bad.sum())
+                if k:
+                    invalid[reason] += k
+                    i = int(np.argmax(bad))
+                    who = f"id {int(ids[i])}" if ids is not None else f"row {i}"
+                    self.log.warn(f"object rejected: {reason}", k,
+                                  f"{where} {who}: x, y, vx, vy, ax, ay = {st[i].tolist()}")
+        miss = ok & ~acc_fin.all(axis=1)
+        if miss.any():
+            stats["acceleration missing"] += int(miss.sum())
+            st[:, 4:6] = np.where(acc_fin, st[:, 4:6], 0.0)
+        return np.nonzero(ok)[0]

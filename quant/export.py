@@ -1,0 +1,398 @@
+"""NPU-friendly ONNX export of a ``hit.model`` checkpoint: every GRU unrolled into plain ops.
+
+Why: onnxruntime's quantizer leaves the ``GRU`` operator in fp32, and NPU toolchains (TI TIDL,
+NXP Neutron) have no GRU/LSTM/RNN operator. ``export_model(model, out)`` therefore exports an
+*export-only* copy of the model in which
+
+* every ``nn.GRU`` (any input/hidden size, any number of layers, ``batch_first``,
+  unidirectional) is replaced by ``UnrolledGRU``: one input projection for all T steps
+  (a MatMul over ``(..., T, I) x (I, 3H)``), then per step one recurrent MatMul
+  ``(., H) x (H, 3H)`` and the gate arithmetic (Split, Add, Sigmoid, Tanh, Mul, Sub) of
+  PyTorch's GRU (gate order r, z, n; ``n = tanh(W_in x + b_in + r * (W_hn h + b_hn))``).
+  The loop runs in Python at trace time over the fixed T, so the graph has no Loop/Scan/If.
+  At step 0 (h0 = 0) the recurrent product is skipped: ``W_hh·0 + b_hh = b_hh`` (same maths).
+* the multimodal decoder's GRU gets ``ConstantInputGRU``: its input ``[z ; one-hot(mode)]``
+  is the same at all F = 25 steps, so the input projection ``W_ih x + b_ih`` is computed
+  **once**, not 25 times, and split as ``W_z z`` (one (B, d) x (d, 3H) MatMul) plus a per-mode
+  bias ``W_onehot·one-hot(m) + b_ih`` (a (9, 3H) constant folded at export). This is the same
+  arithmetic as ``nn.GRU`` on the repeated sequence, up to float rounding order.
+
+Shapes: feature sizes fixed (T, 6/4/3 channels, 9 modes, F steps from the checkpoint's config),
+batch axis ``batch`` dynamic, node axis ``nodes`` dynamic (the model is permutation invariant
+and absent nodes contribute exactly nothing, so the runtime may trim a batch to the nodes
+present, as training does). Inputs ``hit.inputs.INPUT_NAMES``: ``hist (B,T,N,6) float32,
+hist_mask (B,T,N) bool, node_mask (B,N) bool, polar (B,T,N,4), bie (B,T,N,3), bfe (B,T,N,3),
+H (B,N,3)``; outputs ``traj (B,9,F,5) float32`` and ``mode_logp (B,9) float32``.
+
+Traced via ``torch.onnx.export(dynamo=False, opset_version=17)`` with a batch of ``batch`` >= 2
+random windows (a batch of 1 lets the tracer fold the batch size into reshapes). ``parity``
+checks against the *original* PyTorch model on fresh inputs; ``check_ops`` checks the
+operator allow-list (``ALLOWED_OPS``; never ``FORBIDDEN_OPS``).
+
+    python -m quant.export hit/weights/hit-s.pt hit-s-npu.onnx       (unrolled, the default)
+    python -m quant.export hit/weights/hit-s.pt hit-s.onnx --keep-gru (the legacy GRU-op graph)
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hit.errors import ConfigError, ModelLoadError
+from hit.model import (
+    INPUT_NAMES,
+    N_MODES,
+    HiT,
+    MultimodalDecoder,
+    gaussian_params,
+    load_checkpoint,
+)
+
+OUTPUT_NAMES = ("traj", "mode_logp")
+
+#: recurrent / control-flow operators an NPU graph must not contain
+FORBIDDEN_OPS = frozenset({"GRU", "LSTM", "RNN", "Loop", "Scan", "If"})
+#: every operator the unrolled fp32 export (and its int8 QDQ / dynamic versions) may contain
+ALLOWED_OPS = frozenset({
+    # linear algebra and element-wise arithmetic
+    "MatMul", "Gemm", "Add", "Sub", "Mul", "Div", "Neg", "Pow", "Sqrt", "Reciprocal", "Exp", "Log",
+    "Sigmoid", "Tanh", "Relu", "LeakyRelu", "Softplus", "Sin", "Cos", "Max", "Min", "Clip", "Abs",
+    # reductions and normalisation
+    "ReduceSum", "ReduceMean", "ReduceMax", "Softmax", "LogSoftmax", "LayerNormalization",
+    "InstanceNormalization",
+    # shapes, indexing, masks
+    "Reshape", "Transpose", "Concat", "Split", "Slice", "Gather", "Unsqueeze", "Squeeze", "Expand",
+    "Tile", "Shape", "Constant", "ConstantOfShape", "Range", "Identity", "Cast", "Where", "Not", "And",
+    "Or", "Equal", "Greater", "Less", "GreaterOrEqual", "LessOrEqual",
+    # int8 (QDQ static, dynamic)
+    "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear", "MatMulInteger",
+})
+
+
+# ------------------------------------------------------------------ export-only GRU replacements
+
+def _gru_cell(gi: tuple, h: torch.Tensor | None, w_hh: torch.Tensor, b_hh: torch.Tensor | None):
+    """One PyTorch GRU step. gi = (i_r, i_z, i_n), each (..., H): the gates' parts of
+    W_ih x + b_ih; h: (..., H) or None (= zeros at step 0).
+
+    r = σ(i_r + h_r), z = σ(i_z + h_z), n = tanh(i_n + r ⊙ h_n), h' = n + z ⊙ (h - n)
+    (= (1 - z) n + z h), with (h_r, h_z, h_n) = W_hh h + b_hh, which is b_hh when h is None
+    (the step-0 product with h0 = 0 is skipped). Gates are cut with static ``torch.split``
+    sizes so the export is one Split per step, not shape arithmetic.
+    """
+    i_r, i_z, i_n = gi
+    if h is None:
+        gh = b_hh if b_hh is not None else torch.zeros(3 * w_hh.shape[1], dtype=i_r.dtype)
+    else:
+        gh = torch.nn.functional.linear(h, w_hh, b_hh)  # Gemm for 2-D h
+    h_r, h_z, h_n = torch.split(gh, w_hh.shape[1], dim=-1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    return n - z * n if h is None else n + z * (h - n)
+
+
+def _check_gru(gru: nn.GRU) -> None:
+    if not gru.batch_first or gru.bidirectional or getattr(gru, "proj_size", 0):
+        raise ConfigError(f"UnrolledGRU supports batch_first, unidirectional nn.GRU without projection; got {gru}")
+
+
+class UnrolledGRU(nn.Module):
+    """Drop-in, export-only replacement of a ``batch_first`` unidirectional ``nn.GRU``.
+
+    forward(x (B, T, I) float32, h0 must be None) -> (y (B, T, H) of the last layer,
+    h_n (L, B, H)). T is read from the traced input and unrolled in Python.
+    Shares (does not copy) the GRU's parameters.
+    """
+
+    def __init__(self, gru: nn.GRU):
+        super().__init__()
+        _check_gru(gru)
+        self.gru = gru
+        self.num_layers = gru.num_layers
+
+    def _layer(self, k: int):
+        g = self.gru
+        return (getattr(g, f"weight_ih_l{k}"), getattr(g, f"weight_hh_l{k}"),
+                getattr(g, f"bias_ih_l{k}", None) if g.bias else None,
+                getattr(g, f"bias_hh_l{k}", None) if g.bias else None)
+
+    def forward(self, x: torch.Tensor, h0: torch.Tensor | None = None):
+        if h0 is not None:
+            raise ConfigError("UnrolledGRU: an initial state is not supported (HiT starts from zeros)")
+        finals = []
+        seq = x
+        for k in range(self.num_layers):
+            w_ih, w_hh, b_ih, b_hh = self._layer(k)
+            hid = w_hh.shape[1]
+            gi = torch.nn.functional.linear(seq, w_ih, b_ih)  # all T steps in one MatMul  (B,T,3H)
+            gates = torch.split(gi, hid, dim=-1)  # 3 x (B,T,H)
+            h = None
+            outs = []
+            for t in range(gi.shape[1]):  # T fixed at trace time
+                h = _gru_cell(tuple(g[:, t] for g in gates), h, w_hh, b_hh)
+                outs.append(h)
+            seq = torch.stack(outs, dim=1)  # (B,T,H)
+            finals.append(h)
+        return seq, torch.stack(finals, dim=0)
+
+
+class ConstantInputGRU(nn.Module):
+    """Single-layer GRU over ``steps`` steps whose input is the same at every step.
+
+    forward(gi (B, 3H) = the input projection W_ih x + b_ih, computed once) -> y (B, steps, H).
+    """
+
+    def __init__(self, gru: nn.GRU, steps: int):
+        super().__init__()
+        _check_gru(gru)
+        if gru.num_layers != 1:
+            raise ConfigError(f"ConstantInputGRU needs a 1-layer GRU, got {gru.num_layers} layers")
+        self.gru, self.steps = gru, int(steps)
+
+    def forward(self, gi: torch.Tensor) -> torch.Tensor:
+        g = self.gru
+        b_hh = g.bias_hh_l0 if g.bias else None
+        gates = tuple(torch.split(gi, g.hidden_size, dim=-1))  # once, not per step
+        h = None
+        outs = []
+        for _ in range(self.steps):
+            h = _gru_cell(gates, h, g.weight_hh_l0, b_hh)
+            outs.append(h)
+        return torch.stack(outs, dim=1)
+
+
+class ExportDecoder(nn.Module):
+    """``hit.model.MultimodalDecoder`` for export: input projection of the decoder GRU once.
+
+    The GRU input of mode m is ``x_m = [z ; onehot_m]`` (d + 6) at all F steps, so
+    ``W_ih x_m + b_ih = W_ih[:, :d] z + (W_ih[:, d:] onehot_m + b_ih)``: one (B, d) x (d, 3H)
+    MatMul plus the constant per-mode bias ``mode_bias (9, 3H)``. Same outputs as the original
+    decoder (checked by ``parity``). Works for any GRU hidden size H (pruned models).
+    """
+
+    def __init__(self, dec: MultimodalDecoder):
+        super().__init__()
+        self.dec = dec
+        gru = dec.gru
+        n_oh = dec.mode_onehot.shape[1]
+        d_z = gru.input_size - n_oh
+        with torch.no_grad():
+            w_ih = gru.weight_ih_l0.detach()
+            bias = dec.mode_onehot @ w_ih[:, d_z:].t()  # (M,3H)
+            if gru.bias:
+                bias = bias + gru.bias_ih_l0.detach()
+        self.register_buffer("w_z", w_ih[:, :d_z].clone(), persistent=False)  # (3H, d_z)
+        self.register_buffer("mode_bias", bias.clone(), persistent=False)  # (M, 3H)
+        self.rnn = ConstantInputGRU(gru, dec.cfg.fut_steps)
+
+    def forward(self, O_beh, O_int, anchor):
+        dec, cfg = self.dec, self.dec.cfg
+        B = O_int.shape[0]
+        fused = dec.phi_int(O_int)
+        if dec.phi_beh is not None:
+            fused = dec.phi_beh(O_beh) * fused
+        z = dec.gn(fused)  # (B,d)
+        lat_logits, lon_logits = dec.lat_head(z), dec.lon_head(z)
+        mode_logp = (torch.log_softmax(lat_logits, -1)[:, :, None]
+                     + torch.log_softmax(lon_logits, -1)[:, None, :]).reshape(B, N_MODES)
+        gi = (torch.matmul(z, self.w_z.t())[:, None, :] + self.mode_bias[None]).reshape(B * N_MODES, -1)
+        y = self.rnn(gi)  # (B·M,F,H)
+        raw = dec.out(y).reshape(B, N_MODES, cfg.fut_steps, 5)
+        traj = gaussian_params(raw, anchor[:, None], cfg)
+        return traj, mode_logp
+
+
+class _Exportable(nn.Module):
+    """HiT with a tuple output (traj, mode_logp) for the exporter."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, hist, hist_mask, node_mask, polar, bie, bfe, H):
+        out = self.model(hist, hist_mask, node_mask, polar, bie, bfe, H)
+        return (out[0], out[1]) if isinstance(out, tuple) and len(out) == 2 else (out.traj, out.mode_logp)
+
+
+def unrolled_copy(model: HiT) -> nn.Module:
+    """A deep copy of ``model`` with every ``nn.GRU`` unrolled (the decoder's via ``ExportDecoder``).
+
+    Generic: any ``nn.GRU`` anywhere in the module tree is replaced, whatever its sizes.
+    The decoder gets the constant-input form only if it is a ``MultimodalDecoder``; the
+    copy's forward returns ``HiTOutput`` or ``(traj, mode_logp)``.
+    """
+    m = copy.deepcopy(model).eval()
+    dec = getattr(m, "decoder", None)
+    if isinstance(dec, MultimodalDecoder) and isinstance(dec.gru, nn.GRU) and dec.gru.num_layers == 1:
+        m.decoder = ExportDecoder(dec)
+    for name, mod in list(m.named_modules()):
+        for child_name, child in list(mod.named_children()):
+            if isinstance(child, nn.GRU) and not isinstance(mod, (ConstantInputGRU, UnrolledGRU)):
+                setattr(mod, child_name, UnrolledGRU(child))
+    return m
+
+
+# ------------------------------------------------------------------------------ export, checks
+
+def random_inputs(cfg, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Plausible random model inputs (numpy, ``INPUT_NAMES``) of ``cfg.n_nodes`` nodes."""
+    T, N = cfg.hist_steps, cfg.n_nodes
+    mask = rng.random((batch, T, N)) < 0.6
+    mask[:, :, 0] = True
+    f = np.float32
+    return {"hist": (rng.normal(size=(batch, T, N, 6)) * [5, 20, 1, 10, 0.5, 0.5]).astype(f),
+            "hist_mask": mask, "node_mask": mask[:, -1].copy(),
+            "polar": (np.abs(rng.normal(size=(batch, T, N, 4))) * [20, 1, 10, 1]).astype(f),
+            "bie": np.abs(rng.normal(size=(batch, T, N, 3))).astype(f),
+            "bfe": np.abs(rng.normal(size=(batch, T, N, 3))).astype(f),
+            "H": np.eye(3, dtype=f)[rng.integers(0, 3, size=(batch, N))]}
+
+
+def torch_outputs(model: HiT, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """PyTorch traj (B,9,F,5) and mode_logp (B,9) as float32 numpy."""
+    with torch.no_grad():
+        out = model(**{k: torch.from_numpy(np.ascontiguousarray(inputs[k])) for k in INPUT_NAMES})
+    return out.traj.numpy(), out.mode_logp.numpy()
+
+
+def export_model(model: HiT, out, batch: int = 4, seed: int = 0, dynamic_nodes: bool = True,
+                 unroll: bool = True) -> Path:
+    """Export ``model`` (eval mode) to ``out`` (unrolled GRUs unless ``unroll=False``)."""
+    if batch < 2:
+        raise ConfigError(f"export batch must be >= 2 (got {batch}): batch 1 gets folded into the graph")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    net = unrolled_copy(model) if unroll else model
+    x = random_inputs(model.cfg, batch, np.random.default_rng(seed))
+    args = tuple(torch.from_numpy(x[k]) for k in INPUT_NAMES)
+    dyn = {k: {0: "batch"} for k in (*INPUT_NAMES, *OUTPUT_NAMES)}
+    if dynamic_nodes:
+        for k in ("hist", "hist_mask", "polar", "bie", "bfe"):
+            dyn[k][2] = "nodes"
+        for k in ("node_mask", "H"):
+            dyn[k][1] = "nodes"
+    with torch.no_grad():
+        torch.onnx.export(_Exportable(net), args, str(out), input_names=list(INPUT_NAMES),
+                          output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, opset_version=17,
+                          dynamo=False)
+    return out
+
+
+def onnx_outputs(onnx_path, inputs: dict[str, np.ndarray], threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """ONNX Runtime (CPU) traj and mode_logp of ``onnx_path`` on numpy ``inputs``."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    names = {i.name for i in sess.get_inputs()}  # an unused input (e.g. bie of -BA) is not in the graph
+    traj, logp = sess.run(list(OUTPUT_NAMES), {k: inputs[k] for k in INPUT_NAMES if k in names})
+    return traj, logp
+
+
+def parity_errors(model: HiT, onnx_path, batch: int = 3, seed: int = 1, n_nodes: int | None = None) -> dict:
+    """PyTorch vs ONNX Runtime on ``batch`` random windows of ``n_nodes`` nodes (default the config's).
+
+    Returns ``abs``: max |onnx - torch| over traj and mode_logp; ``scaled``: max of
+    |onnx - torch| / max(1, s), s = |torch value| (for μ: the larger of |μ| and the
+    constant-velocity anchor |p0 + v0 t| it is added to), i.e. absolute for values up to 1
+    and relative to the largest addend beyond. Why: μ = anchor + deviation is a position of
+    up to ~130 m on these inputs, where float32's spacing is 1.5e-5 m, so a 1-ULP rounding
+    difference of the sum (the legacy GRU-op export shows the same) already exceeds an
+    absolute 1e-5; σ, ρ and log P(mode) are O(1) and so checked absolutely.
+    """
+    cfg = model.cfg if n_nodes is None else replace(model.cfg, n_nodes=n_nodes)
+    x = random_inputs(cfg, batch, np.random.default_rng(seed))
+    traj, logp = onnx_outputs(onnx_path, x)
+    t_traj, t_logp = torch_outputs(model, x)
+    scale = np.abs(t_traj)
+    scale[..., :2] = np.maximum(scale[..., :2], np.abs(_cv_anchor_np(x["hist"], model.cfg))[:, None])
+    errs = [(np.abs(traj - t_traj), scale), (np.abs(logp - t_logp), np.abs(t_logp))]
+    return {"abs": float(max(e.max() for e, _ in errs)),
+            "scaled": float(max((e / np.maximum(1.0, r)).max() for e, r in errs))}
+
+
+def _cv_anchor_np(hist: np.ndarray, cfg) -> np.ndarray:
+    """(B, F, 2) float64 constant-velocity anchor p0 + v0·k·dt of the target (``hit.model.cv_anchor``)."""
+    t = cfg.dt * np.arange(1, cfg.fut_steps + 1)
+    p0, v0 = hist[:, -1, 0, 0:2].astype(np.float64), hist[:, -1, 0, 2:4].astype(np.float64)
+    return p0[:, None] + v0[:, None] * t[None, :, None]
+
+
+def parity(model: HiT, onnx_path, batch: int = 3, seed: int = 1, n_nodes: int | None = None) -> float:
+    """Max abs difference of traj and mode_logp between PyTorch and ONNX Runtime (``parity_errors``)."""
+    return parity_errors(model, onnx_path, batch, seed, n_nodes)["abs"]
+
+
+def op_counts(onnx_path) -> dict[str, int]:
+    """Operator type -> node count over the graph (and any subgraphs)."""
+    import onnx
+
+    counts: dict[str, int] = {}
+
+    def walk(graph):
+        for node in graph.node:
+            counts[node.op_type] = counts.get(node.op_type, 0) + 1
+            for attr in node.attribute:
+                if attr.g is not None and attr.g.node:
+                    walk(attr.g)
+                for g in attr.graphs:
+                    walk(g)
+
+    walk(onnx.load(str(onnx_path)).graph)
+    return counts
+
+
+def check_ops(onnx_path) -> dict[str, int]:
+    """``ModelLoadError`` if the graph has a ``FORBIDDEN_OPS`` op or one outside ``ALLOWED_OPS``."""
+    counts = op_counts(onnx_path)
+    bad = sorted(set(counts) & FORBIDDEN_OPS)
+    unknown = sorted(set(counts) - ALLOWED_OPS)
+    if bad or unknown:
+        raise ModelLoadError(f"{onnx_path}: operators not NPU-friendly: forbidden {bad}, not allow-listed {unknown}")
+    return counts
+
+
+def export_checkpoint(checkpoint, out, batch: int = 4, tol: float = 1e-5, unroll: bool = True) -> Path:
+    """Load a HiT checkpoint, export it, check parity at batch 1, 24, 64 and at N = 7 nodes
+    (``parity_errors`` "scaled"; ``ModelLoadError`` if > ``tol``) and, if unrolled, the operator allow-list."""
+    model, _ = load_checkpoint(checkpoint)
+    if not isinstance(model, HiT):
+        raise ModelLoadError(f"{checkpoint}: only HiT checkpoints are exported, got {type(model).__name__}")
+    path = export_model(model, out, batch, unroll=unroll)
+    err = max(parity_errors(model, path, batch=b, seed=s, n_nodes=n)["scaled"]
+              for b, s, n in ((1, 1, None), (24, 2, None), (64, 3, None), (5, 4, 7)))
+    if err > tol:
+        raise ModelLoadError(f"{path}: ONNX differs from PyTorch by {err:.2e} > {tol:.0e} "
+                             "(abs for |values| <= 1, relative beyond)")
+    if unroll:
+        check_ops(path)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m quant.export", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", help="a hit.model HiT checkpoint (.pt)")
+    p.add_argument("out", help="the .onnx file to write")
+    p.add_argument("--batch", type=int, default=4, help="trace batch size (>= 2; default %(default)s)")
+    p.add_argument("--keep-gru", action="store_true", help="export nn.GRU as the ONNX GRU op (legacy, not NPU-friendly)")
+    args = p.parse_args(argv)
+    path = export_checkpoint(args.checkpoint, args.out, args.batch, unroll=not args.keep_gru)
+    counts = op_counts(path)
+    print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB, {sum(counts.values())} nodes: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:8]) + ", ...)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

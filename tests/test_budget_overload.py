@@ -1,0 +1,157 @@
+"""The runtime's overload policy (edge.overload): the cost model, the plan, and that the farthest
+targets go to constant velocity first, counted in diagnostics, with the invariant intact."""
+import math
+
+import numpy as np
+import pytest
+
+from edge.budget_load import LoadConfig, make_load
+from edge.cli import DEFAULT_ONNX
+from edge.config import BudgetConfig, EdgeConfig, LoopConfig, ModelConfig
+from edge.overload import OVERLOAD_REASON, CostModel, plan
+from edge.runtime import EdgeRuntime
+
+
+def test_calibrate_is_the_least_squares_line():
+    samples = [(1, 2.1), (4, 4.9), (16, 17.2), (8, 9.0)]
+    c = CostModel()
+    c.calibrate(samples)
+    slope, icpt = np.polyfit([n for n, _ in samples], [t for _, t in samples], 1)
+    assert c.per_target_ms == pytest.approx(slope) and c.fixed_ms == pytest.approx(icpt)
+    assert c.predict(10) == pytest.approx(icpt + 10 * slope) and c.predict(0) == 0.0
+
+
+def test_one_stall_does_not_shut_the_model_out_a_sustained_slowdown_is_believed():
+    c = CostModel(fixed_ms=0.0, per_target_ms=1.0, window=16)
+    for _ in range(10):
+        c.observe(8, 8.0)                      # 1 ms per target
+    c.observe(8, 560.0)                        # one call stalled 70 ms per target
+    assert c.per_target_ms == pytest.approx(1.0)
+    for _ in range(8):
+        c.observe(8, 16.0)                     # then 2 ms per target, sustained
+    assert c.per_target_ms == pytest.approx(2.0)
+    assert c.per_target_ms == pytest.approx(np.percentile([1.0] * 7 + [70.0] + [2.0] * 8, 75))
+
+
+def test_forgetting_returns_to_the_calibration_so_the_policy_cannot_lock_out():
+    c = CostModel(fixed_ms=0.5, window=4)
+    c.calibrate([(1, 1.5), (4, 4.5), (16, 16.5)])
+    assert c.prior_ms == pytest.approx(1.0) and c.fixed_ms == pytest.approx(0.5)
+    for _ in range(4):
+        c.observe(4, 400.5)                    # everything stalled: 100 ms per target
+    assert c.affordable(20.0) == 0
+    for _ in range(4):                         # frames that could afford nothing
+        c.forget()
+    assert c.per_target_ms == pytest.approx(1.0) and c.affordable(20.0) == 19
+
+
+def _plan_reference(n_need, budget, margin, elapsed, c):
+    """Slow reference: the largest n <= n_need whose predicted frame cost fits."""
+    if budget is None:
+        return n_need
+    best = 0
+    for n in range(n_need + 1):
+        if elapsed + c.predict(n) + c.output_ms <= margin * budget + 1e-12:
+            best = n
+    return best
+
+
+@pytest.mark.parametrize("budget", [None, 0.1, 5.0, 20.0, 100.0])
+@pytest.mark.parametrize("elapsed", [0.0, 1.3, 7.0])
+def test_plan_matches_the_reference(budget, elapsed):
+    c = CostModel(fixed_ms=0.7, per_target_ms=0.45, output_ms=0.3)
+    for n_need in (0, 1, 8, 64):
+        assert plan(n_need, budget, 0.8, elapsed, c) == _plan_reference(n_need, budget, 0.8, elapsed, c)
+
+
+class TokenCost(CostModel):
+    """A cost model that affords exactly ``tokens`` more targets in this frame (deterministic:
+    the test, not the clock, decides how many targets fit)."""
+
+    def __init__(self, tokens):
+        super().__init__()
+        self.tokens = tokens
+
+    def predict(self, n):
+        return 0.0 if n <= self.tokens else math.inf
+
+    def affordable(self, remaining_ms):
+        return self.tokens
+
+    def observe(self, n, ms):
+        self.tokens -= n
+
+    def observe_output(self, ms):
+        pass
+
+
+def _runtime(budget_ms):
+    if not DEFAULT_ONNX.is_file():
+        pytest.fail(f"{DEFAULT_ONNX} (shipped weights) missing")
+    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(DEFAULT_ONNX)),
+                     budget=BudgetConfig(frame_budget_ms=budget_ms, overload_margin=1.0, overload_chunk=4),
+                     loop=LoopConfig(warmup=False))
+    return EdgeRuntime(cfg)
+
+
+def test_overload_sends_the_farthest_targets_to_cv_first():
+    ld = make_load(LoadConfig(n_objects=24))
+    frames = [ld.frame(k) for k in range(41)]
+    free, tight = _runtime(None), _runtime(1000.0)
+    tight.cost = TokenCost(10_000)
+    for f in frames[:40]:
+        free.process(f)
+        tight.process(f)
+    last = frames[40]                           # t = 1004.0 s: a grid tick, nothing cached
+    p_free, d_free = free.process(last)
+    tight.cost.tokens = 5
+    p, d = tight.process(last)
+    eligible = ~p_free.cv_fallback                # targets with full history (the model answers them)
+    assert eligible.sum() > 8 and d_free.shed.get(OVERLOAD_REASON, 0) == 0
+    assert np.array_equal(p.track_id, p_free.track_id)
+    model = ~p.cv_fallback
+    assert model.sum() == 5 and not (model & ~eligible).any()
+    assert d.shed[OVERLOAD_REASON] == eligible.sum() - 5
+    # the 5 nearest eligible targets kept the model; every moved one is farther than all kept
+    xy = np.stack([last.tracks.x, last.tracks.y], axis=1)
+    by_id = {int(i): k for k, i in enumerate(last.tracks.track_id)}
+    dist = np.array([np.hypot(*xy[by_id[int(i)]]) for i in p.track_id])
+    moved = eligible & p.cv_fallback
+    assert dist[model].max() <= dist[moved].min()
+    assert set(np.argsort(np.where(eligible, dist, np.inf), kind="stable")[:5]) == set(np.nonzero(model)[0])
+    # the moved targets carry constant velocity from their latest sample: one mode, probability 1
+    assert np.all(p.n_modes[moved] == 1) and np.all(p.probs[moved, 0] == 1.0)
+    # kept targets got exactly the unbudgeted model answer
+    np.testing.assert_allclose(p.points[model], p_free.points[model], atol=1e-5)
+    # overload moves objects to CV, it does not drop them: the invariant still holds
+    assert d.received == d.predicted + d.shed.get("object capacity", 0) + d.shed.get("target budget", 0) \
+        + d.invalid_total
+    assert d.predicted == len(last)
+    assert tight.stats[OVERLOAD_REASON] == d.shed[OVERLOAD_REASON]
+
+
+def test_next_frame_before_the_tick_gives_moved_targets_the_model_when_it_can():
+    ld = make_load(LoadConfig(n_objects=24))
+    frames = [ld.frame(k) for k in range(42)]
+    rt = _runtime(1000.0)
+    rt.cost = TokenCost(10_000)
+    for f in frames[:40]:
+        rt.process(f)
+    rt.cost.tokens = 5
+    p40, d40 = rt.process(frames[40])
+    rt.cost.tokens = 10_000
+    p41, d41 = rt.process(frames[41])          # same tick: the cached 5 plus the rest now
+    assert d40.shed[OVERLOAD_REASON] > 0 and d41.shed.get(OVERLOAD_REASON, 0) == 0
+    assert (~p41.cv_fallback).sum() == (~p40.cv_fallback).sum() + d40.shed[OVERLOAD_REASON]
+
+
+def test_stage_timings_are_recorded_per_frame():
+    ld = make_load(LoadConfig(n_objects=16))
+    rt = _runtime(None)
+    for k in range(36):
+        _, d = rt.process(ld.frame(k))
+    st = rt.last_stages
+    assert set(st) == {"buffering", "featurize", "infer", "output"}
+    assert all(v >= 0 for v in st.values()) and st["buffering"] > 0 and st["output"] > 0
+    # the stages are parts of processing_time_ms
+    assert sum(st.values()) <= d.processing_time_ms + 1e-6

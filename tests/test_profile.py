@@ -1,0 +1,112 @@
+"""hit-edge profile (--quick) on a small real sample: a row per requested variant, fp32 metrics
+equal to hit.eval's on the same windows, skipped pruned checkpoints noted, CSV/PNG/Markdown
+written; and the shipped-default rule (item 5) on hand-made rows."""
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.profile import choose_default
+from hit.metrics import HORIZONS_S
+
+WEIGHTS = Path(__file__).resolve().parent.parent / "hit" / "weights"
+RMSE = [f"rmse_{int(h)}s" for h in HORIZONS_S]
+
+
+@pytest.fixture(scope="module")
+def us101_sample(us101_path, tmp_path_factory):
+    """330 train-split + 48 test-split windows of the real US-101 extract."""
+    from hit.data.loaders import load
+    from hit.data.windows import make_windows, save_windows
+
+    tracks, _ = load(us101_path)
+    w = make_windows(tracks, progress=False)
+    rng = np.random.default_rng(0)
+    idx = np.sort(np.concatenate([rng.choice(np.flatnonzero(w.split == 0), 330, replace=False),
+                                  rng.choice(np.flatnonzero(w.split == 2), 48, replace=False)]))
+    return save_windows(tmp_path_factory.mktemp("prof") / "us.npz", w.take(idx))
+
+
+@pytest.fixture(scope="module")
+def quick_run(us101_sample, tmp_path_factory):
+    from hit.cli import main
+
+    d = tmp_path_factory.mktemp("profile")
+    rc = main(["profile", "--quick", "--us101", str(us101_sample), "--sim", str(us101_sample),
+               "--calib-windows", str(us101_sample), "--max-windows", "40", "--threads", "1",
+               "--pruned", str(d / "hit-s-p25.pt"), "--work", str(d / "work"), "--out", str(d / "docs"),
+               "--no-progress"])
+    assert rc == 0
+    return d / "docs", us101_sample
+
+
+def _rows(out):
+    with (out / "profile" / "profile.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_quick_profile_has_a_row_per_variant_with_all_measurements(quick_run):
+    out, _ = quick_run
+    rows = _rows(out)
+    assert [r["variant"] for r in rows] == ["fp32", "int8-minmax", "int8-dynamic"]
+    for r in rows:
+        for ds in ("us101", "sim"):
+            vals = [float(r[f"{ds}_{k}"]) for k in (*RMSE, "ade", "fde", "maneuver_acc")]
+            assert all(np.isfinite(vals)) and vals[0] < vals[4]  # RMSE grows with the horizon
+        for b in (1, 24):
+            assert 0 < float(r[f"lat_b{b}_t1_median_ms"]) <= float(r[f"lat_b{b}_t1_p99_ms"])
+        assert int(r["parameters"]) > 80_000 and float(r["size_kib"]) > 100
+    assert rows[1]["int8_matmul"].split("/")[0] == rows[1]["int8_matmul"].split("/")[1] != "0"  # all int8
+    assert rows[0]["int8_matmul"].startswith("0/")
+
+
+def test_quick_profile_fp32_equals_hit_eval_on_the_same_windows(quick_run):
+    from hit.eval import evaluate
+
+    out, sample = quick_run
+    fp32 = _rows(out)[0]
+    ref = evaluate([sample], "test", {"hit": WEIGHTS / "hit-s.pt"}, baselines=False, max_windows=40, seed=0,
+                   threads=1, progress=False)
+    assert ref["windows"] == json.loads((out / "profile" / "profile.json").read_text())["meta"]["windows"]["us101"]
+    r = ref["results"]["hit"]
+    for k in (*RMSE, "ade", "fde", "min_ade", "maneuver_acc"):
+        assert float(fp32[f"us101_{k}"]) == pytest.approx(r[k], abs=2e-4), k
+
+
+def test_quick_profile_writes_report_plots_and_skip_note(quick_run):
+    out, _ = quick_run
+    md = (out / "quant-profile.md").read_text()
+    for v in ("fp32", "int8-minmax", "int8-dynamic"):
+        assert f"| {v} |" in md
+    assert "hit-s-p25.pt` not found" in md and "wall time" in md
+    for png in ("rmse_horizon.png", "accuracy_latency.png"):
+        data = (out / "profile" / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    res = json.loads((out / "profile" / "profile.json").read_text())
+    want, _ = choose_default([{**r, **{k: float(r[k]) for k in r if k.startswith("us101_rmse")}}
+                              for r in _rows(out)])
+    assert (res["default"] or {}).get("variant") == (want or {}).get("variant")
+
+
+def _row(name, prune, precision, rmse):
+    return {"variant": name, "prune": prune, "precision": precision,
+            **{f"us101_{k}": v for k, v in zip(RMSE, rmse)}}
+
+
+def test_choose_default_is_the_most_pruned_int8_within_two_percent():
+    base = [1.0, 2.0, 3.0, 4.0, 5.0]
+    rows = [_row("fp32", "-", "fp32", base),
+            _row("int8-minmax", "-", "int8 static", [v * 1.01 for v in base]),
+            _row("p25-fp32", "p25", "fp32", base),
+            _row("p25-int8-minmax", "p25", "int8 static", [v * 1.019 for v in base]),
+            _row("p25-int8-entropy", "p25", "int8 static", [v * 1.005 for v in base]),
+            _row("p50-int8-minmax", "p50", "int8 static", [1.0, 2.0, 3.0, 4.0, 5.0 * 1.021]),  # 5 s misses
+            _row("int8-dynamic", "-", "int8 dynamic", base)]
+    best, why = choose_default(rows)
+    assert best["variant"] == "p25-int8-entropy" and "(3 qualify)" in why
+    rows[-2] = _row("p50-int8-minmax", "p50", "int8 static", [v * 1.02 for v in base])  # exactly +2 %: allowed
+    assert choose_default(rows)[0]["variant"] == "p50-int8-minmax"
+    worse = [rows[0], _row("int8-minmax", "-", "int8 static", [1.1, 2.0, 3.0, 4.0, 5.0])]
+    assert choose_default(worse)[0] is None

@@ -1,0 +1,140 @@
+"""Issue 5, test (a): three processes over Zenoh on loopback -- replay publisher -> runtime
+(`hit-edge run`) -> subscriber -- every published frame answered, ids matching.
+
+The router is embedded in the test process on a free port; the three others are clients of
+it (multicast scouting off, ``ZenohConfig`` enforces it). Real zenoh, the real US-101
+extract, the shipped fp32 model. The runtime answers every frame (``loop.answer="every"``
+from a --config file) so the check is exact; the live default (newest frame only) is the
+demo's. Every process has a deadline and is killed if it outlives it.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from hit import paths
+from hit.data.loaders import load
+from hit.data.store import save_tracks
+from transports.replay import TracksReplaySource
+from transports.zenoh_io import EmbeddedRouter, pick_free_port
+
+N_FRAMES = 120          # 12 s of the recording at 10 Hz
+CLIP_START_S = 420.0    # a dense part: 20-30 vehicles per frame
+
+# The subscriber process: client of the router, collects predictions and diagnostics, prints
+# one JSON document when it has N of each (or gives up after an idle / total timeout).
+SUBSCRIBER = textwrap.dedent("""
+    import json, sys, threading, time
+    import numpy as np
+    from transports import wire
+    from transports.frames import Diagnostics, PredictionFrame
+    from transports.zenoh_io import ZenohConfig, open_session
+
+    endpoint, n = sys.argv[1], int(sys.argv[2])
+    lock, items = threading.Lock(), []
+    def on_sample(s):
+        with lock:
+            items.append((str(s.key_expr), s.payload.to_bytes()))
+    cfg = ZenohConfig(mode="client", connect=(endpoint,), listen=())
+    preds, diags, keys = [], [], set()
+    with open_session(cfg) as session:
+        subs = [session.declare_subscriber(k, on_sample) for k in ("hit/predictions/**", "hit/diagnostics/**")]
+        print("ready", flush=True)
+        t_end, last = time.monotonic() + 120.0, None
+        while time.monotonic() < t_end and (len(preds) < n or len(diags) < n):
+            with lock:
+                batch, items[:] = list(items), []
+            for key, payload in batch:
+                keys.add(key)
+                f = wire.decode(payload)
+                if isinstance(f, PredictionFrame):
+                    preds.append({"source": f.source, "seq": f.seq, "t": f.t, "ids": f.track_id.tolist(),
+                                  "cv": f.cv_fallback.tolist(), "n_modes": f.n_modes.tolist(),
+                                  "finite": bool(np.isfinite(f.points).all())})
+                elif isinstance(f, Diagnostics):
+                    diags.append({"seq": f.seq, "received": f.received, "predicted": f.predicted})
+                last = time.monotonic()
+            if last is not None and time.monotonic() - last > 15.0:
+                break
+            time.sleep(0.01)
+        for s in subs:
+            s.undeclare()
+    print(json.dumps({"predictions": preds, "diagnostics": diags, "keys": sorted(keys)}), flush=True)
+""")
+
+
+def _kill(*procs):
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory, us101_path):
+    """N_FRAMES frames of the US-101 extract from CLIP_START_S, as an .npz the publisher plays,
+    and the frames a local replay of it yields (what the runtime must answer)."""
+    tracks, _ = load(us101_path)
+    t = np.unique(tracks.t)
+    t_first = t[np.searchsorted(t, t[0] + CLIP_START_S)]
+    keep = (tracks.t >= t_first) & (tracks.t <= t[np.searchsorted(t, t_first) + N_FRAMES - 1])
+    path = save_tracks(tmp_path_factory.mktemp("three_process") / "clip.npz", tracks.take(np.nonzero(keep)[0]))
+    with TracksReplaySource(path) as src:
+        frames = list(src)
+    assert len(frames) == N_FRAMES
+    return path, frames
+
+
+def test_publisher_runtime_subscriber_processes(clip, tmp_path):
+    clip_path, frames = clip
+    cfg = tmp_path / "edge.json"
+    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.REPO_ROOT / "hit/weights/hit-s.onnx")},
+                               "loop": {"answer": "every", "publish_full": "wait", "deadline_ms": 1000.0}}))
+    sub = rt = pub = None
+    with EmbeddedRouter(pick_free_port()) as router:
+        ep = router.endpoint
+        try:
+            sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, ep, str(N_FRAMES)], stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True, cwd=paths.REPO_ROOT)
+            assert sub.stdout.readline().strip() == "ready", sub.stderr.read()
+            rt = subprocess.Popen([sys.executable, "-m", "hit.cli", "run", "--source", "zenoh", "--sink", "zenoh",
+                                   "--connect", ep, "--zenoh-mode", "client", "--config", str(cfg),
+                                   "--idle-timeout", "5"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=paths.REPO_ROOT)
+            # the publisher waits until the runtime's subscriber matches hit/tracks/<source>
+            pub = subprocess.Popen([sys.executable, "-m", "transports.publish", str(clip_path), "--connect", ep,
+                                    "--mode", "client", "--realtime", "--speed", "5", "--wait-subscriber", "60"],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=paths.REPO_ROOT)
+            pub_out, pub_err = pub.communicate(timeout=120)
+            sub_out, sub_err = sub.communicate(timeout=150)
+            _, rt_err = rt.communicate(timeout=60)
+        finally:
+            _kill(pub, sub, rt)
+    assert pub.returncode == 0, pub_err + pub_out
+    assert f"published {N_FRAMES} frames" in pub_out
+    assert sub.returncode == 0, sub_err
+    assert rt.returncode == 0, rt_err
+    assert f"answered {N_FRAMES} of {N_FRAMES} frames" in rt_err, rt_err
+
+    got = json.loads(sub_out.strip().splitlines()[-1])
+    preds, diags = got["predictions"], got["diagnostics"]
+    source = frames[0].source
+    assert got["keys"] == ["hit/diagnostics/hit-edge", f"hit/predictions/{source}"]
+    # every published frame answered exactly once, in order, with the frame's ids
+    assert [p["seq"] for p in preds] == [f.seq for f in frames] == list(range(N_FRAMES))
+    assert [d["seq"] for d in diags] == list(range(N_FRAMES))
+    n_model = 0
+    for f, p, d in zip(frames, preds, diags):
+        assert (p["source"], p["t"]) == (f.source, f.t)
+        assert sorted(p["ids"]) == sorted(f.tracks.track_id.tolist())
+        assert (d["received"], d["predicted"]) == (len(f), len(p["ids"]))
+        assert p["finite"]
+        n_model += sum(not c for c in p["cv"])
+        assert all((m == 1) if c else (m >= 1) for c, m in zip(p["cv"], p["n_modes"]))
+    # objects present since before the clip reach 3 s of history within it: the model answers
+    assert n_model > 0.3 * sum(len(f) for f in frames)
