@@ -30,7 +30,9 @@ Outputs in ``--out`` (default ``docs``): ``quant-profile.md`` and ``profile/prof
 
 The windows files are not in git: ``scripts/train_all.sh`` builds them (its "scenes" and
 "windows" steps: ``hit-edge sim`` for SUMO seeds 1, 2, 3 and 101, then ``hit-edge data windows``
-for ``w-sim-train.npz``, ``w-sim-test.npz`` and ``w-us101.npz`` in ``runs/train``).
+for ``w-sim-train.npz``, ``w-sim-test.npz`` and ``w-us101.npz`` in ``runs/train``). When the
+default files are missing (a clean checkout) the command builds them first with
+``PREP_ONLY=1 bash scripts/train_all.sh runs/train`` (~2 min, deterministic by seed).
 """
 from __future__ import annotations
 
@@ -38,6 +40,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -428,10 +432,25 @@ def config_from_args(args: argparse.Namespace) -> ProfileConfig:
                    eval_threads=args.threads, work=args.work, out=args.out)
 
 
+def build_default_windows(paths) -> None:
+    """Missing windows files at their default place (``runs/train``) are built by
+    ``PREP_ONLY=1 bash scripts/train_all.sh runs/train`` (SUMO scenes + windows, deterministic by
+    seed, ~2 min), so the profile runs on a clean checkout; others must exist."""
+    missing = [Path(p) for p in paths if not Path(p).is_file()]
+    if missing and all(p.resolve().parent == RUNS.resolve() for p in missing):
+        print(f"hit-edge profile: building the missing windows files {[p.name for p in missing]} "
+              "(PREP_ONLY=1 bash scripts/train_all.sh runs/train)", file=sys.stderr)
+        env = {**os.environ, "PREP_ONLY": "1"}
+        done = subprocess.run(["bash", str(ROOT / "scripts" / "train_all.sh"), str(RUNS)], cwd=ROOT, env=env)
+        if done.returncode:
+            raise ConfigError(f"scripts/train_all.sh (PREP_ONLY=1) failed with exit code {done.returncode}")
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if not Path(cfg.checkpoint).is_file():
         raise ConfigError(f"--checkpoint {cfg.checkpoint}: not found")
+    build_default_windows([cfg.us101, cfg.sim, *cfg.calib.paths])
     res = profile(cfg, progress=not args.no_progress)
     command = "hit-edge profile" + (" --quick" if args.quick else "")
     for p in write_outputs(res, Path(cfg.out), command):

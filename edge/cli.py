@@ -149,4 +149,17 @@ def run(args) -> int:
     print(f"hit-edge run: {summary(loop)}", file=sys.stderr)
     if source.dropped:
         print(f"hit-edge run: source dropped {dict(source.dropped)}", file=sys.stderr)
+    outages = source_outages(source.counts)
+    if outages:
+        print(f"hit-edge run: source outages {outages}", file=sys.stderr)
     return 0
+
+
+#: source counters that say the input was interrupted (Zenoh link / frame gaps, CAN bus loss)
+OUTAGE_COUNTS = ("link lost", "link restored", "input gaps", "frames missed", "input gap ms",
+                 "bus lost", "bus reconnected", "reconnect attempts failed")
+
+
+def source_outages(counts) -> dict[str, int]:
+    """The interruption counters of a source's ``counts`` that are non-zero, in ``OUTAGE_COUNTS`` order."""
+    return {k: int(counts[k]) for k in OUTAGE_COUNTS if counts.get(k)}

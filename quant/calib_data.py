@@ -33,8 +33,8 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CALIB_WINDOWS = (ROOT / "runs/train/w-sim-train.npz", ROOT / "runs/train/w-us101.npz")
 MIN_SAMPLES = 300  # issue 4: calibrate on >= 300 windows
 
-REGENERATE_HINT = ("build them with the 'scenes' and 'windows' steps of scripts/train_all.sh "
-                   "(hit-edge sim ...; hit-edge data windows ... --out runs/train/w-*.npz)")
+REGENERATE_HINT = ("build them with `PREP_ONLY=1 bash scripts/train_all.sh runs/train` (its scenes and "
+                   "windows steps only, ~2 min; `hit-edge profile` does this itself for its default files)")
 
 
 @dataclass(frozen=True)

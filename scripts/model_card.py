@@ -3,11 +3,17 @@ hit/weights/, export HiT (S) to fp32 ONNX for the runtime, and write hit/weights
 sha256 of each artifact).
 
     .venv/bin/python scripts/model_card.py [RUN_DIR]      (default runs/train)
+    .venv/bin/python scripts/model_card.py --derived      (after scripts/derive_weights.sh)
+
+A new card lists the pruned / int8 files already in hit/weights/ as STALE (they were made from the
+previous weights); ``--derived`` rewrites just those rows once ``scripts/derive_weights.sh`` has
+regenerated them from the shipped ``hit-s.pt``.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -54,6 +60,26 @@ def module_gains(sim: dict, us: dict) -> str:
     return "\n".join(rows) + "\n\n(negative = the module lowers the error)"
 
 
+_DERIVED_ROW = re.compile(r"^\| `(?P<name>[^`]+)` \| derived by .*$", re.M)
+
+
+def refresh_derived(out: Path = ROOT / "hit" / "weights") -> int:
+    """Rewrite the card's derived-artifact rows: current size and sha256, made from which hit-s.pt."""
+    card = out / "MODEL_CARD.md"
+    text = card.read_text()
+    src = sha256(out / "hit-s.pt")
+
+    def row(m: re.Match) -> str:
+        p = out / m["name"]
+        return (f"| `{p.name}` | derived from `hit-s.pt` (sha256 `{src[:12]}`...) by `scripts/derive_weights.sh` | "
+                f"{p.stat().st_size / 1024:.0f} KiB | - | `{sha256(p)}` |")
+
+    text, n = _DERIVED_ROW.subn(row, text)
+    card.write_text(text)
+    print(f"{card}: {n} derived rows refreshed")
+    return 0
+
+
 def main(run_dir: Path) -> int:
     out = ROOT / "hit" / "weights"
     out.mkdir(parents=True, exist_ok=True)
@@ -68,12 +94,12 @@ def main(run_dir: Path) -> int:
     # the runtime's model boundary: fp32 ONNX of HiT (S), parity-checked against PyTorch at export
     from quant.export_fp32 import export_fp32  # noqa: PLC0415 (torch only here)
     onnx_path = export_fp32(out / "hit-s.pt", out / "hit-s.onnx")
-    rows.append(f"| `{onnx_path.name}` | hit (fp32 ONNX, opset 17, parity <= 1e-5) | "
+    rows.append(f"| `{onnx_path.name}` | hit (fp32 ONNX, opset 17, scaled parity <= 1e-5) | "
                 f"{onnx_path.stat().st_size / 1024:.0f} KiB | - | `{sha256(onnx_path)}` |")
     # artifacts other tools put next to ours (int8 / pruned variants): listed, with their sha256, as derived
     ours = set(ARTIFACTS.values()) | {onnx_path.name}
     derived = sorted(p for p in out.iterdir() if p.suffix in (".pt", ".onnx") and p.name not in ours)
-    derived_rows = "\n".join(f"| `{p.name}` | derived (older than these weights if listed before a retrain) | "
+    derived_rows = "\n".join(f"| `{p.name}` | derived by `quant.*` from the hit-s weights present before this card: STALE, regenerate | "
                               f"{p.stat().st_size / 1024:.0f} KiB | - | `{sha256(p)}` |" for p in derived)
     budget = (run_dir / "budget.txt").read_text().strip() if (run_dir / "budget.txt").exists() else ""
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
@@ -155,4 +181,6 @@ maneuvers at test time; every RMSE below is of the most likely predicted mode.
 
 
 if __name__ == "__main__":
+    if sys.argv[1:] == ["--derived"]:
+        sys.exit(refresh_derived())
     sys.exit(main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "runs" / "train"))

@@ -13,7 +13,9 @@
 # e.g. EPOCHS=4 EPOCH_WINDOWS=40000 (one cycle, 1,252 steps). TRAIN_MIN (minutes per model,
 # default 44) is only a safety net: an epoch cut by it is never kept as best.pt. The two HiT
 # variants train side by side, V-LSTM after them.
-# Then ship: .venv/bin/python scripts/model_card.py OUT_DIR
+# Then ship: .venv/bin/python scripts/model_card.py OUT_DIR, and regenerate the derived (pruned,
+# int8) artifacts and the profile: bash scripts/derive_weights.sh. PREP_ONLY=1 stops after the
+# scenes and windows.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
@@ -55,6 +57,7 @@ if need "$OUT/w-us101.npz"; then
     $BIN/hit-edge data windows "$US101" --out "$OUT/w-us101.npz"
 fi
 prep=$(( $(date +%s) - start ))
+if [[ "${PREP_ONLY:-0}" == 1 ]]; then echo "scenes + windows in $prep s (PREP_ONLY=1: no training)"; exit 0; fi
 
 echo "== train ($EPOCHS epochs x $EPOCH_WINDOWS windows each, safety net ${TRAIN_MIN} min)"
 echo "EPOCHS=$EPOCHS EPOCH_WINDOWS=$EPOCH_WINDOWS TRAIN_MIN=$TRAIN_MIN" > "$OUT/budget.txt"

@@ -166,3 +166,19 @@ def test_cli_run_replay_to_file(onnx_path, us101_path, tmp_path):
     assert len(preds) == len(diags) == 40
     assert [p.seq for p in preds] == list(range(40))
     assert all(d.predicted == len(p) for p, d in zip(preds, diags))
+
+
+def test_run_summary_reports_source_outages_by_the_sources_own_counter_names():
+    from collections import Counter
+    from pathlib import Path
+
+    from edge.cli import OUTAGE_COUNTS, source_outages
+
+    counts = Counter({"frames": 120, "objects": 900, "link lost": 1, "link restored": 1, "frames missed": 18,
+                      "bus lost": 0})
+    assert source_outages(counts) == {"link lost": 1, "link restored": 1, "frames missed": 18}
+    assert source_outages(Counter(frames=3)) == {}
+    # every name is one a transport really counts (a renamed counter would silently vanish here)
+    code = "".join(p.read_text() for p in (Path(__file__).parent.parent / "transports").glob("*.py"))
+    missing = [k for k in OUTAGE_COUNTS if f'"{k}"' not in code]
+    assert not missing, missing

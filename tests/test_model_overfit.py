@@ -29,6 +29,19 @@ def synthetic_batch(B=32, seed=0):
     return inp, torch.from_numpy(fut), torch.from_numpy(lat), torch.from_numpy(lon)
 
 
+def save_synthetic_windows(path, B: int, seed: int):
+    """``synthetic_batch`` as a windows file (splits 0/1/2 in turn) for the train/eval/prune CLIs."""
+    from hit.data.windows import Windows, save_windows
+
+    inp, fut, lat, lon = synthetic_batch(B=B, seed=seed)
+    W = len(lat)
+    node_ids = np.where(inp["hist_mask"].numpy().any(1), np.arange(inp["hist"].shape[2])[None], -1)
+    w = Windows(hist=inp["hist"].numpy(), hist_mask=inp["hist_mask"].numpy(), fut=fut.numpy(), lat=lat.numpy(),
+                lon=lon.numpy(), node_ids=node_ids, t0=np.arange(W) * 0.2, source=np.zeros(W),
+                split=np.arange(W) % 3, n_shed=np.zeros(W), sources=("synthetic",))
+    return save_windows(path, w)
+
+
 def test_overfits_32_windows():
     torch.manual_seed(0)
     model = HiT(HiTConfig())

@@ -7,23 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from hit.data.windows import Windows, save_windows
 from hit.errors import ModelLoadError
 from hit.model import load_checkpoint
-from test_model_overfit import synthetic_batch
+from test_model_overfit import save_synthetic_windows
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
 def windows_file(tmp_path_factory):
-    inp, fut, lat, lon = synthetic_batch(B=96, seed=3)
-    W = len(lat)
-    node_ids = np.where(inp["hist_mask"].numpy().any(1), np.arange(inp["hist"].shape[2])[None], -1)
-    w = Windows(hist=inp["hist"].numpy(), hist_mask=inp["hist_mask"].numpy(), fut=fut.numpy(), lat=lat.numpy(),
-                lon=lon.numpy(), node_ids=node_ids, t0=np.arange(W) * 0.2, source=np.zeros(W),
-                split=np.arange(W) % 3, n_shed=np.zeros(W), sources=("synthetic",))
-    return save_windows(tmp_path_factory.mktemp("win") / "w.npz", w)
+    return save_synthetic_windows(tmp_path_factory.mktemp("win") / "w.npz", B=96, seed=3)
 
 
 def test_train_resume_and_eval(windows_file, tmp_path):

@@ -200,10 +200,14 @@ def test_new_config_fields_are_validated():
 
 
 def test_shipped_hit_s_is_unchanged_by_the_new_fields():
-    """hit-s.pt (saved before the fields existed) loads with the defaults, same tensors, same outputs as
-    the shipped ONNX exported by the earlier code and as an explicitly spelled-out full-size config."""
+    """hit-s.pt loads with the pruning fields at their defaults (a config saved before the fields
+    existed, i.e. without them, gives the same model), same tensors, same outputs as the shipped
+    ONNX and as an explicitly spelled-out full-size config."""
     model, payload = load_checkpoint(WEIGHTS / "hit-s.pt")
-    assert "enc_units" not in payload["config"]
+    new_fields = ("enc_units", "enc_channels", "head_dim", "dec_units")
+    old_style = HiT(HiTConfig(**{k: v for k, v in payload["config"].items() if k not in new_fields})).eval()
+    old_style.load_state_dict(payload["state_dict"])
+    assert old_style.cfg == model.cfg
     c = model.cfg
     assert (c.enc_units, c.enc_channels, c.head_dim, c.dec_units) == (0, (), 0, 0)
     assert (c.enc_hidden, c.dec_hidden, c.d_k) == (64, 64, 16) and model.interaction.enc_scatter is None
@@ -303,17 +307,9 @@ def test_shipped_pruned_checkpoints(tmp_path, name):
 
 @pytest.fixture(scope="module")
 def windows_file(tmp_path_factory):
-    from test_model_overfit import synthetic_batch
+    from test_model_overfit import save_synthetic_windows
 
-    from hit.data.windows import Windows, save_windows
-
-    inp, fut, lat, lon = synthetic_batch(B=48, seed=3)
-    W = len(lat)
-    node_ids = np.where(inp["hist_mask"].numpy().any(1), np.arange(inp["hist"].shape[2])[None], -1)
-    w = Windows(hist=inp["hist"].numpy(), hist_mask=inp["hist_mask"].numpy(), fut=fut.numpy(), lat=lat.numpy(),
-                lon=lon.numpy(), node_ids=node_ids, t0=np.arange(W) * 0.2, source=np.zeros(W),
-                split=np.arange(W) % 3, n_shed=np.zeros(W), sources=("synthetic",))
-    return save_windows(tmp_path_factory.mktemp("win") / "w.npz", w)
+    return save_synthetic_windows(tmp_path_factory.mktemp("win") / "w.npz", B=48, seed=3)
 
 
 @pytest.mark.parametrize("criterion", ["ablation", "l2"])

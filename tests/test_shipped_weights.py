@@ -41,8 +41,11 @@ def test_hit_s_checkpoint_loads_with_paper_size():
 def test_shipped_onnx_matches_shipped_checkpoint():
     pytest.importorskip("torch")
     from hit.model import load_checkpoint
-    from quant.export_fp32 import parity
+    from quant.export_fp32 import parity_errors
 
     model, _ = load_checkpoint(WEIGHTS / "hit-s.pt")
-    assert parity(model, WEIGHTS / "hit-s.onnx", batch=3, seed=5) <= 1e-5
-    assert parity(model, WEIGHTS / "hit-s.onnx", batch=2, seed=6, n_nodes=4) <= 1e-5
+    # "scaled": absolute up to 1, relative to the value (for μ: to the CV anchor it is added to) beyond; an
+    # absolute 1e-5 is below float32's spacing at the ~130 m positions of these inputs (quant.export.parity_errors)
+    for batch, seed, n_nodes in ((3, 5, None), (2, 6, 4)):
+        err = parity_errors(model, WEIGHTS / "hit-s.onnx", batch=batch, seed=seed, n_nodes=n_nodes)
+        assert err["scaled"] <= 1e-5 and err["abs"] <= 1e-4, err
