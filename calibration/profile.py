@@ -436,7 +436,7 @@ def build_default_windows(paths) -> None:
     """Missing windows files at their default place (``runs/train``) are built by
     ``PREP_ONLY=1 bash scripts/train_all.sh runs/train`` (SUMO scenes + windows, deterministic by
     seed, ~2 min), so the profile runs on a clean checkout; others must exist."""
-    missing = [Path(p) for p in paths if not Path(p).is_file()]
+    missing = list(dict.fromkeys(Path(p) for p in paths if not Path(p).is_file()))
     if missing and all(p.resolve().parent == RUNS.resolve() for p in missing):
         print(f"hit-edge profile: building the missing windows files {[p.name for p in missing]} "
               "(PREP_ONLY=1 bash scripts/train_all.sh runs/train)", file=sys.stderr)
