@@ -59,39 +59,30 @@ def _report():
     print("\n".join(lines))
 
 
-@pytest.mark.parametrize("n_obj", [24, 64, 128])
-def test_stream_frame(benchmark, n_obj):
-    cfg = FeaturizerConfig()
-    n_warm, n_rounds = 20, 60
+def _bench_stream(benchmark, n_obj: int, n_rounds: int, n_threads: int, n_warm: int = 20) -> float:
+    """Median seconds of one ``StreamingFeaturizer.step`` over ``n_obj`` objects of a synthetic
+    scene, after ``n_warm`` frames of history; one frame per round."""
     sc = make_scene(SceneConfig(n_vehicles=n_obj, n_frames=n_warm + n_rounds + 1, spacing=14.0, seed=1))
-    s = StreamingFeaturizer(cfg)
+    s = StreamingFeaturizer(FeaturizerConfig(), n_threads=n_threads)
     for f in range(n_warm):
         s.step(sc.ids, sc.states[f])
     frame = iter(range(n_warm, n_warm + n_rounds + 1))
 
     def one():
-        f = next(frame)
-        s.step(sc.ids, sc.states[f])
+        s.step(sc.ids, sc.states[next(frame)])
 
     benchmark.pedantic(one, rounds=n_rounds, iterations=1, warmup_rounds=0)
-    RESULTS[f"stream_{n_obj}"] = benchmark.stats.stats.median
+    return benchmark.stats.stats.median
+
+
+@pytest.mark.parametrize("n_obj", [24, 64, 128])
+def test_stream_frame(benchmark, n_obj):
+    RESULTS[f"stream_{n_obj}"] = _bench_stream(benchmark, n_obj, n_rounds=60, n_threads=1)
 
 
 def test_stream_frame_2_threads(benchmark):
     """64 objects with the targets split over 2 numba threads (StreamingFeaturizer(n_threads=2))."""
-    n_warm, n_rounds = 20, 40
-    sc = make_scene(SceneConfig(n_vehicles=64, n_frames=n_warm + n_rounds + 1, spacing=14.0, seed=1))
-    s = StreamingFeaturizer(FeaturizerConfig(), n_threads=2)
-    for f in range(n_warm):
-        s.step(sc.ids, sc.states[f])
-    frame = iter(range(n_warm, n_warm + n_rounds + 1))
-
-    def one():
-        f = next(frame)
-        s.step(sc.ids, sc.states[f])
-
-    benchmark.pedantic(one, rounds=n_rounds, iterations=1, warmup_rounds=0)
-    RESULTS["stream_64_2thr"] = benchmark.stats.stats.median
+    RESULTS["stream_64_2thr"] = _bench_stream(benchmark, 64, n_rounds=40, n_threads=2)
 
 
 def test_offline_windows(benchmark):

@@ -7,11 +7,12 @@ field. ``load_presets()`` reads the file, ``spec_from(preset, **overrides)`` bui
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from hit.errors import ConfigError
+
+from .config import read_config_file
 
 PRESETS_FILE = Path(__file__).resolve().parent / "budget_presets.toml"
 PRESET_KEYS = ("description", "cpus", "cpu_quota", "cgroup_period_us", "threads", "featurizer_threads", "sched_fifo", "mlock",
@@ -110,12 +111,7 @@ class BudgetSpec:
 def load_presets(path: Path | str = PRESETS_FILE) -> dict[str, dict]:
     """Preset name -> its fields (``PRESET_KEYS``), from a TOML file of ``[name]`` tables."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: budget presets file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    data = read_config_file(path, "budget presets", fmt="TOML")
     for name, table in data.items():
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: preset {name!r} must be a [table]")

@@ -9,6 +9,7 @@ override the defaults field by field (unknown keys raise ``ConfigError``)::
 from __future__ import annotations
 
 import json
+import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -226,13 +227,19 @@ def config_from_dict(d: dict, base: EdgeConfig | None = None) -> EdgeConfig:
     return EdgeConfig(**parts)
 
 
-def load_config(path) -> EdgeConfig:
-    """An ``EdgeConfig`` from a JSON file (see the module docstring)."""
+def read_config_file(path, what: str, fmt: str = "JSON"):
+    """The parsed content of a ``fmt`` ("JSON" or "TOML") file; ``ConfigError`` naming the file,
+    ``what`` it is, and why, if it is missing or does not parse."""
+    parse, error = (json.loads, json.JSONDecodeError) if fmt == "JSON" else (tomllib.loads, tomllib.TOMLDecodeError)
     path = Path(path)
     try:
-        d = json.loads(path.read_text())
+        return parse(path.read_text())
     except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: edge config file not found") from exc
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
-    return config_from_dict(d)
+        raise ConfigError(f"{path}: {what} file not found") from exc
+    except error as exc:
+        raise ConfigError(f"{path}: not valid {fmt} ({exc})") from exc
+
+
+def load_config(path) -> EdgeConfig:
+    """An ``EdgeConfig`` from a JSON file (see the module docstring)."""
+    return config_from_dict(read_config_file(path, "edge config"))

@@ -155,3 +155,25 @@ def test_generous_budget_passes_with_exit_0(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rc == 0 and rep["verdict"]["passed"] is True and rep["verdict"]["frames_published"] == 20
     assert rep["limits"]["onnxruntime_session"] is None and rep["limits"]["model"] == "cv"
+
+
+def test_config_files_fail_with_the_file_and_the_reason(tmp_path):
+    from edge.budget_spec import load_presets
+    from edge.config import load_config
+    from hit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"nope\.json: edge config file not found"):
+        load_config(tmp_path / "nope.json")
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text('{"budget": ')
+    with pytest.raises(ConfigError, match=r"bad\.json: not valid JSON"):
+        load_config(bad_json)
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("[2core\ncpus = ")
+    with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
+        load_presets(bad_toml)
+    with pytest.raises(ConfigError, match="budget presets file not found"):
+        load_presets(tmp_path / "none.toml")
+    good = tmp_path / "p.toml"
+    good.write_text('[mine]\ncpus = [0]\n')
+    assert load_presets(good) == {"mine": {"cpus": [0]}}
