@@ -26,8 +26,9 @@ Figures per frame (median and p99, ms):
   is not in it).
 
 Models: ``--model`` (repeatable) or the environment variable ``HIT_BENCH_ONNX`` (paths
-separated by ``:``); default: the shipped ``hit/weights/hit-s.onnx`` (fp32) and, if it
-exists, ``hit/weights/hit-s-int8.onnx``. "2 cores": ONNX Runtime intra-op threads
+separated by ``:``); default: the shipped ones -- the runtime default
+``hit-s-scene-int8.onnx`` (scene-level, pruned, int8), ``hit-s-scene.onnx`` (scene-level fp32),
+``hit-s-int8.onnx`` (per-target, pruned, int8) and ``hit-s.onnx`` (per-target fp32, GRU ops). "2 cores": ONNX Runtime intra-op threads
 (``--threads``, default 2); the featurizer runs on 1 numba thread. The machine's load average
 is printed with the figures: the cores are shared, so the figures are noisy.
 """
@@ -67,10 +68,8 @@ def default_models() -> list[Path]:
     env = os.environ.get("HIT_BENCH_ONNX")
     if env:
         return [Path(p) for p in env.split(":") if p]
-    models = [WEIGHTS / "hit-s.onnx"]
-    if (WEIGHTS / "hit-s-int8.onnx").is_file():
-        models.append(WEIGHTS / "hit-s-int8.onnx")
-    return models
+    names = ("hit-s-scene-int8.onnx", "hit-s-scene.onnx", "hit-s-int8.onnx", "hit-s.onnx")
+    return [WEIGHTS / n for n in names if (WEIGHTS / n).is_file()]
 
 
 def scene_tracks(n_objects: int, n_frames: int, seed: int = 1) -> Tracks:
@@ -133,12 +132,26 @@ def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 2, 
         feeder.start()
         batches = {"last": 0}
         model_seqs = set()
+        stages: dict[int, dict] = {}
+        calls = {"ms": 0.0}
+        predict = runtime.predictor.predict
+
+        def timed_predict(inputs):            # the model call's share of "infer"
+            t0 = time.perf_counter()
+            try:
+                return predict(inputs)
+            finally:
+                calls["ms"] += (time.perf_counter() - t0) * 1e3
+
+        runtime.predictor.predict = timed_predict
 
         def on_answer(pred, diag):            # loop thread, right after each answer
             cpu[diag.seq] = (time.thread_time() - cpu0[diag.seq]) * 1e3
             n = runtime.stats["model batches"]
             if n > batches["last"]:
                 model_seqs.add(diag.seq)
+                stages[diag.seq] = {**runtime.last_stages, "model call": calls["ms"]}
+            calls["ms"] = 0.0
             batches["last"] = n
 
         loop = StreamingLoop(src, sink, runtime, max_frames=n_frames, on_answer=on_answer)
@@ -156,7 +169,10 @@ def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 2, 
     def q(a):
         return (float(np.median(a)), float(np.percentile(a, 99))) if len(a) else (float("nan"),) * 2
 
+    st = [stages[d.seq] for d in diags if d.seq in stages]
+    stage_med = {k: float(np.median([x[k] for x in st])) for k in (st[0] if st else {})}
     return {"model": model.name, "objects": n_objects, "frames": len(diags), "threads": threads,
+            "stages": stage_med,
             "all": q(proc), "model_frames": q(model_frames), "other_frames": q(other_frames), "wire": q(wire),
             "cpu": q(cpu_ms), "cpu_model": q(cpu_model),
             "n_model_frames": len(model_frames),
@@ -173,7 +189,8 @@ def format_row(r: dict) -> str:
             f"p99 {r['other_frames'][1]:5.2f} | loop-thread CPU p99 {r['cpu'][1]:6.2f}, model frames median "
             f"{r['cpu_model'][0]:6.2f} "
             f"| to the wire median {r['wire'][0]:6.2f} p99 {r['wire'][1]:6.2f} | "
-            f"{verdict}")
+            f"{verdict}\n    model frames, median ms per stage: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items()))
 
 
 def header(threads: int, speed: float) -> str:

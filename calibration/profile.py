@@ -91,6 +91,7 @@ class ProfileConfig:
     calib: CalibConfig = field(default_factory=CalibConfig)
     latency: LatencyConfig = field(default_factory=LatencyConfig)
     max_windows: int = 0  # per test set, 0 = all
+    decode_modes: int = 9  # modes the exported decoders run (quant.export; < 9: NLL/minADE not computable)
     eval_threads: int = 2
     eval_batch: int = 256
     qdq_debug: bool = True
@@ -154,18 +155,18 @@ def build(v: Variant, work: Path, calib_inputs: dict, cfg: ProfileConfig, cache:
 
     stem = Path(v.checkpoint).stem
     if v.checkpoint not in cache:
-        cache[v.checkpoint] = export_fp32_npu(v.checkpoint, work / f"{stem}-fp32.onnx")
+        cache[v.checkpoint] = export_fp32_npu(v.checkpoint, work / f"{stem}-fp32.onnx", cfg.decode_modes)
     fp32 = cache[v.checkpoint]
     out = work / f"{stem}-{v.name}.onnx"
     if v.precision == "fp32":
         return fp32
     if v.precision == "fp32 (GRU op)":
-        return export_checkpoint(v.checkpoint, out, unroll=False)
+        return export_checkpoint(v.checkpoint, out, unroll=False)  # always 9 modes (top-k needs unroll)
     if v.precision == "int8 dynamic":
         return quantize_dynamic_model(fp32, out)
     op_types = None if v.precision.endswith("all ops") else ("MatMul", "Gemm")
     return quantize_static_model(fp32, out, calib_inputs, Int8Config(method=v.method, op_types=op_types,
-                                                                     calib=cfg.calib))
+                                                                     calib=cfg.calib, decode_modes=cfg.decode_modes))
 
 
 def _parameters(checkpoint: str) -> int:
@@ -270,6 +271,7 @@ def markdown(res: dict, command: str) -> str:
     ref = next(r for r in rows if r["variant"] == "fp32")
     d = res["default"]
     lat = cfg.latency
+    artifact = f"hit/weights/{Path(cfg.checkpoint).stem}-int8.onnx"  # hit-s-int8.onnx, hit-s-scene-int8.onnx
     parts = [
         "# Quantization and pruning profile: accuracy vs latency",
         "",
@@ -279,11 +281,12 @@ def markdown(res: dict, command: str) -> str:
         f"Regenerate with `hit-edge profile` (module `calibration/profile.py`; "
         "`hit-edge profile --help`). Windows files: see \"Data\" below.",
         "",
-        "## Shipped runtime default",
+        "## Shipped int8 file",
         "",
-        (f"**{d['variant']}** — {res['default_reason']}. Artifact: `hit/weights/hit-s-int8.onnx`, built by "
-         f"`.venv/bin/python -m quant.int8 {_rel(d['checkpoint_path'])} hit/weights/hit-s-int8.onnx "
-         f"--method {d['method']}` (sha256 and calibration data in `hit/weights/MODEL_CARD.md`)."
+        (f"**{d['variant']}** — {res['default_reason']}. Artifact: `{artifact}`, built by "
+         f"`.venv/bin/python -m quant.int8 {_rel(d['checkpoint_path'])} {artifact} --method {d['method']}"
+         + (f" --decode-modes {cfg.decode_modes}" if cfg.decode_modes != 9 else "")
+         + "` (sha256 and calibration data in `hit/weights/MODEL_CARD.md`)."
          if d is not None else f"**none**: {res['default_reason']}."),
         "",
     ]
@@ -418,6 +421,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CI size: 64 windows per test set, 300 calibration windows, MinMax only, short latency")
     parser.add_argument("--work", default=d.work, help="where the ONNX variants are built (default %(default)s)")
     parser.add_argument("--out", default=d.out, help="output directory: quant-profile.md and profile/ (default %(default)s)")
+    parser.add_argument("--decode-modes", type=int, default=d.decode_modes,
+                        help="modes the exported decoders run (e.g. 3 for the scene-level runtime graph; NLL and "
+                             "minADE over 9 modes are then not computed; default %(default)s)")
+    parser.add_argument("--no-extras", action="store_true", help="skip the fp32 GRU-op and int8 all-ops rows")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -429,7 +436,8 @@ def config_from_args(args: argparse.Namespace) -> ProfileConfig:
     return replace(base, checkpoint=args.checkpoint, pruned=tuple(args.pruned), us101=args.us101, sim=args.sim,
                    calib=calib, methods=tuple(args.methods) if args.methods else base.methods,
                    max_windows=args.max_windows if args.max_windows is not None else base.max_windows,
-                   eval_threads=args.threads, work=args.work, out=args.out)
+                   eval_threads=args.threads, work=args.work, out=args.out, decode_modes=args.decode_modes,
+                   extras=base.extras and not args.no_extras)
 
 
 def build_default_windows(paths) -> None:
@@ -446,13 +454,34 @@ def build_default_windows(paths) -> None:
             raise ConfigError(f"scripts/train_all.sh (PREP_ONLY=1) failed with exit code {done.returncode}")
 
 
+def _non_default_options(args: argparse.Namespace) -> str:
+    """The options of ``args`` that differ from the defaults, as command-line text (for the report)."""
+    d = ProfileConfig()
+    out = []
+    if args.checkpoint != d.checkpoint:
+        out.append(f"--checkpoint {_rel(args.checkpoint)}")
+    if tuple(args.pruned) != d.pruned:
+        out.append("--pruned " + " ".join(_rel(p) for p in args.pruned))
+    if args.methods:
+        out.append("--methods " + " ".join(args.methods))
+    if args.decode_modes != d.decode_modes:
+        out.append(f"--decode-modes {args.decode_modes}")
+    if args.no_extras:
+        out.append("--no-extras")
+    if args.work != d.work:
+        out.append(f"--work {_rel(args.work)}")
+    if args.out != d.out:
+        out.append(f"--out {_rel(args.out)}")
+    return "".join(" " + o for o in out)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if not Path(cfg.checkpoint).is_file():
         raise ConfigError(f"--checkpoint {cfg.checkpoint}: not found")
     build_default_windows([cfg.us101, cfg.sim, *cfg.calib.paths])
     res = profile(cfg, progress=not args.no_progress)
-    command = "hit-edge profile" + (" --quick" if args.quick else "")
+    command = "hit-edge profile" + (" --quick" if args.quick else "") + _non_default_options(args)
     for p in write_outputs(res, Path(cfg.out), command):
         print(f"wrote {p}")
     print(f"default: {res['default_reason']}; wall time {res['meta']['wall_s']:.0f} s")

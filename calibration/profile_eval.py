@@ -2,7 +2,9 @@
 
 * ``onnx_predict(path, data)``: run an ONNX export of HiT over a ``hit.train.WindowData`` in
   batches trimmed to the nodes present (as ``hit.train.predict`` does): ``traj (W,9,F,5)``,
-  ``mode_logp (W,9)`` float32.
+  ``mode_logp (W,9)`` float32. Scene-level graphs get ``scene_from_windows`` batches; a graph
+  that decodes only its k most probable modes returns NaN for the other modes (so NLL and
+  minADE over 9 modes are NaN; the most likely mode's metrics are exact).
 * ``prediction_metrics(traj, mode_logp, data, dt)``: the ``hit.eval`` metrics (RMSE at 1-5 s,
   ADE, FDE, minADE of the most likely *predicted* mode, metres; NLL nats/point; maneuver,
   lateral and longitudinal accuracy). Lateral/longitudinal accuracy come from the marginals of
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from hit.inputs import INPUT_NAMES, model_inputs_np
+from hit.inputs import INPUT_NAMES, model_inputs_np, scene_from_windows
 from quant.calib_data import trimmed_batches
 
 OUTPUT_NAMES = ("traj", "mode_logp")
@@ -44,13 +46,34 @@ def onnx_predict(path, data, batch: int = 256, threads: int = 2, progress: bool 
     sess = session(path, threads)
     inputs = model_inputs_np({"hist": data.hist, "hist_mask": data.hist_mask}, data.features)
     names = {i.name for i in sess.get_inputs()}  # unused inputs are not in the graph
+    outs = [o.name for o in sess.get_outputs()]
+    top_k = "mode_index" in outs  # decode_modes < 9: the other modes come back NaN
     trajs, logps = [], []
     it = trimmed_batches(inputs, batch, shuffle_seed=None)
     for b in tqdm(it, total=-(-len(data) // batch), desc=desc, unit="batch", disable=not progress, leave=False):
-        traj, logp = sess.run(list(OUTPUT_NAMES), {k: v for k, v in b.items() if k in names})
+        if "agent_hist" in names:  # a scene-level graph (hit.model choice 9)
+            b = scene_from_windows(b)
+        res = sess.run(list(OUTPUT_NAMES) + (["mode_index"] if top_k else []), {k: v for k, v in b.items() if k in names})
+        traj, logp = res[0], res[1]
+        if top_k:
+            full = np.full((len(traj), logp.shape[1], *traj.shape[2:]), np.nan, np.float32)
+            np.put_along_axis(full, res[2][:, :, None, None], traj, axis=1)
+            traj = full
         trajs.append(traj)
         logps.append(logp)
     return np.concatenate(trajs), np.concatenate(logps)
+
+
+def latency_feed(x: dict[str, np.ndarray], names: set[str]) -> dict[str, np.ndarray]:
+    """The graph's inputs from random windows ``x`` (``INPUT_NAMES``). A scene-level graph gets
+    B agents for B windows, as at run time when every object is a target: agent i = window i's
+    target history, node n of window i = agent (i + n) mod B."""
+    if "agent_hist" not in names:
+        return {k: x[k] for k in INPUT_NAMES if k in names}
+    b, _, n = x["hist_mask"].shape
+    scene = {"agent_hist": np.ascontiguousarray(x["hist"][:, :, 0]), "agent_mask": np.ones(x["hist_mask"].shape[:2], bool),
+             "node_agent": (np.arange(b)[:, None] + np.arange(n)[None, :]) % b}
+    return {k: (scene[k] if k in scene else x[k]) for k in names}
 
 
 def prediction_metrics(traj: np.ndarray, mode_logp: np.ndarray, data, dt: float = 0.2) -> dict:
@@ -96,8 +119,7 @@ def latency(path, batch: int, threads: int, cfg: LatencyConfig = LatencyConfig()
     sess = session(path, threads)
     x = random_inputs(replace(HiTConfig(), hist_steps=cfg.hist_steps, n_nodes=cfg.n_nodes), batch,
                       np.random.default_rng(cfg.seed))
-    names = {i.name for i in sess.get_inputs()}
-    x = {k: x[k] for k in INPUT_NAMES if k in names}
+    x = latency_feed(x, {i.name for i in sess.get_inputs()})
     for _ in range(cfg.warmup):
         sess.run(None, x)
     n = cfg.reps_b1 if batch == 1 else cfg.reps
@@ -126,8 +148,7 @@ def latency_interleaved(paths: dict, batch: int, threads: int, cfg: LatencyConfi
     sess, feeds = {}, {}
     for n in names:
         sess[n] = session(paths[n], threads)
-        keep = {i.name for i in sess[n].get_inputs()}
-        feeds[n] = {k: x[k] for k in INPUT_NAMES if k in keep}
+        feeds[n] = latency_feed(x, {i.name for i in sess[n].get_inputs()})
         for _ in range(cfg.warmup):
             sess[n].run(None, feeds[n])
     reps = cfg.reps_b1 if batch == 1 else cfg.reps

@@ -90,7 +90,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--overload-chunk", type=int, default=None,
                    help="targets per model call under the overload policy (default 8)")
     g.add_argument("--no-overload", action="store_true", help="switch the runtime's overload policy off")
-    g.add_argument("--model", metavar="FILE.onnx", help="ONNX model (default the shipped runtime default hit/weights/hit-s-int8.onnx; "
+    g.add_argument("--model", metavar="FILE.onnx", help="ONNX model (default the shipped runtime default hit/weights/hit-s-scene-int8.onnx; "
                    "e.g. hit/weights/hit-s.onnx for fp32)")
     g.add_argument("--cv", action="store_true", help="constant velocity only (no model)")
     g.add_argument("--config", metavar="FILE", help="edge config JSON (budget/grid/cv/loop parts)")

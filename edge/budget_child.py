@@ -131,8 +131,8 @@ def _ort_options(runtime) -> dict | None:
 
 def _cost(runtime) -> dict:
     c = runtime.cost
-    return {"fixed_ms": c.fixed_ms, "per_target_ms": c.per_target_ms, "output_ms": c.output_ms,
-            "observed": c.observed}
+    return {"fixed_ms": c.fixed_ms, "per_target_ms": c.per_target_ms, "scale": c.scale,
+            "output_ms": c.output_ms, "observed": c.observed}
 
 
 def encode_load(load, n: int) -> list[bytes]:

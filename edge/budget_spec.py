@@ -37,7 +37,7 @@ class BudgetSpec:
     budget_ms: our share of it (pickup -> answer published), also the runtime's overload
     budget. overload: run the overload policy (``BudgetConfig.frame_budget_ms = budget_ms``,
     ``overload_margin``, ``overload_chunk`` targets per model call).
-    Runtime -- model: ONNX file (None: the shipped runtime default hit/weights/hit-s-int8.onnx); cv: constant
+    Runtime -- model: ONNX file (None: the shipped runtime default hit/weights/hit-s-scene-int8.onnx); cv: constant
     velocity only; config: an ``edge.config`` JSON file (budget/grid/cv/loop parts).
     """
 

@@ -30,7 +30,9 @@ from hit.errors import ConfigError
 
 from .config import EdgeConfig, ModelConfig, load_config
 
-DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit-s-int8.onnx"
+#: the runtime's default model: the scene-level HiT (S) variant (each agent encoded once per frame),
+#: 25 %-pruned, int8 static QDQ, decoding its 3 most probable modes (hit/weights/MODEL_CARD.md)
+DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit-s-scene-int8.onnx"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -34,7 +34,8 @@ class BudgetConfig:
     frame_budget_ms: the overload policy's per-frame processing budget, ms (None: off): when
     a frame's predicted cost exceeds ``overload_margin * frame_budget_ms`` the farthest
     targets get constant velocity, counted in ``shed["overload: cv fallback"]``
-    (``edge.overload``); overload_chunk: targets per model call under a frame budget (the
+    (``edge.overload``); overload_chunk: the fewest targets per model call under a frame
+    budget (a call takes more while it is predicted to fit in half the planned time left; the
     policy re-plans from the measured time between calls).
     """
 

@@ -22,6 +22,14 @@ and future step ``t0 + dt·(1..F)``, same frame; probs ``(B, M) float32`` summin
   constant velocity, flagged ``cv_fallback``, and counts them in the frame's
   ``shed["inference failed: cv fallback"]`` and in ``stats`` (``note_inference_failure``;
   logged rate-limited, the first one with its exception).
+- Scene-level graphs (``hit.model`` choice 9; inputs ``SCENE_INPUT_NAMES``: ``agent_hist
+  (A,T,6)``, ``agent_mask (A,T)``, ``node_agent (B,N) int64`` and the window features) encode
+  each agent once; the runtime builds their inputs (``EdgeRuntime.scene_inputs``); ``predict``
+  also takes window inputs for them (``hit.inputs.scene_from_windows``, one agent per node).
+  ``is_scene`` says which kind a predictor is.
+- Graphs exported with ``decode_modes`` = k < 9 (output ``mode_index (B,k)``) return only those
+  k modes: traj ``(B,k,F,5)``, probs ``(B,k)`` = their share of the 9-mode distribution (not
+  renormalised over k, so they sum to at most 1).
 - ``CVPredictor(cv, dt, fut_steps)``: one mode, probability 1, from the target's state at t0
   (``hist[:, -1, 0]``), σ growing with the horizon as ``CVConfig`` documents.
 """
@@ -36,6 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from hit.errors import ConfigError, HitEdgeError, ModelLoadError
+
+from hit.inputs import SCENE_INPUT_NAMES, scene_from_windows
 
 from .assemble import INPUT_NAMES
 from .config import CVConfig
@@ -137,22 +147,34 @@ class Predictor(ABC):
     n_modes: int = 9
     #: nodes per window it expects (None: any)
     n_nodes: int | None = None
+    #: True for a scene-level graph (inputs ``SCENE_INPUT_NAMES``)
+    is_scene: bool = False
 
     @abstractmethod
     def predict(self, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         ...
 
+    def zero_inputs(self, b: int, n: int, hist_steps: int = 16, all_present: bool = False) -> dict[str, np.ndarray]:
+        """Zero inputs of ``b`` targets x ``n`` nodes (targets present; the other nodes too if
+        ``all_present``), of this predictor's kind: windows, or for a scene-level graph ``b``
+        agents that make up every window's nodes (node n of window i = agent (i + n) mod b)."""
+        t = hist_steps
+        win = {"hist": np.zeros((b, t, n, 6), np.float32), "hist_mask": np.full((b, t, n), all_present),
+               "node_mask": np.full((b, n), all_present), "polar": np.zeros((b, t, n, 4), np.float32),
+               "bie": np.zeros((b, t, n, 3), np.float32), "bfe": np.zeros((b, t, n, 3), np.float32),
+               "H": np.zeros((b, n, 3), np.float32)}
+        win["hist_mask"][:, :, 0] = True
+        win["node_mask"][:, 0] = True
+        if not self.is_scene:
+            return win
+        return {**{k: win[k] for k in ("node_mask", "polar", "bie", "bfe", "H")},
+                "agent_hist": np.zeros((b, t, 6), np.float32), "agent_mask": np.ones((b, t), bool),
+                "node_agent": (np.arange(b)[:, None] + np.arange(n)[None, :]) % b}
+
     def warmup(self, n_nodes: int, hist_steps: int = 16) -> None:
         """Run once on a zero batch of 2 so first-frame costs (allocation, kernel selection)
         do not count against a frame's budget."""
-        b, t, n = 2, hist_steps, self.n_nodes or n_nodes
-        inputs = {"hist": np.zeros((b, t, n, 6), np.float32), "hist_mask": np.zeros((b, t, n), bool),
-                  "node_mask": np.zeros((b, n), bool), "polar": np.zeros((b, t, n, 4), np.float32),
-                  "bie": np.zeros((b, t, n, 3), np.float32), "bfe": np.zeros((b, t, n, 3), np.float32),
-                  "H": np.zeros((b, n, 3), np.float32)}
-        inputs["hist_mask"][:, :, 0] = True
-        inputs["node_mask"][:, 0] = True
-        self.predict(inputs)
+        self.predict(self.zero_inputs(2, self.n_nodes or n_nodes, hist_steps))
 
 
 class CVPredictor(Predictor):
@@ -190,44 +212,54 @@ class OnnxPredictor(Predictor):
             raise ModelLoadError(f"{self.path}: ONNX Runtime cannot load the model (sha256 {self.sha256}): "
                                  f"{type(exc).__name__}: {exc}") from exc
         names = tuple(i.name for i in self.session.get_inputs())
-        if set(names) != set(INPUT_NAMES):
-            raise ModelLoadError(f"{self.path}: model inputs {names}, expected {INPUT_NAMES}")
+        self.is_scene = set(names) == set(SCENE_INPUT_NAMES)
+        self.input_names = SCENE_INPUT_NAMES if self.is_scene else INPUT_NAMES
+        if set(names) != set(self.input_names):
+            raise ModelLoadError(f"{self.path}: model inputs {names}, expected {INPUT_NAMES} (windows) or "
+                                 f"{SCENE_INPUT_NAMES} (scene-level)")
         outs = [o.name for o in self.session.get_outputs()]
         for need in ("traj", "mode_logp"):
             if need not in outs:
                 raise ModelLoadError(f"{self.path}: model has no output {need!r} (outputs {outs})")
-        shape = {i.name: i.shape for i in self.session.get_inputs()}["hist"]
-        self.n_nodes = shape[2] if isinstance(shape[2], int) else None
-        self.hist_steps = shape[1] if isinstance(shape[1], int) else None
-        self._bool_inputs = {i.name for i in self.session.get_inputs() if i.type == "tensor(bool)"}
+        self._outputs = ["traj", "mode_logp"] + (["mode_index"] if "mode_index" in outs else [])
+        shapes = {i.name: i.shape for i in self.session.get_inputs()}
+        self.n_nodes = shapes["node_mask"][1] if isinstance(shapes["node_mask"][1], int) else None
+        self.hist_steps = shapes["polar"][1] if isinstance(shapes["polar"][1], int) else None
+        k = {o.name: o.shape for o in self.session.get_outputs()}["traj"][1]
+        self.n_modes = k if isinstance(k, int) else 9
+        self._types = {i.name: (np.bool_ if i.type == "tensor(bool)" else np.int64 if i.type == "tensor(int64)"
+                                else np.float32) for i in self.session.get_inputs()}
 
     def predict(self, inputs):
-        feed = {}
-        for name in INPUT_NAMES:
-            arr = np.asarray(inputs[name])
-            want = np.bool_ if name in self._bool_inputs else np.float32
-            feed[name] = np.ascontiguousarray(arr, dtype=want)
-        n = feed["hist"].shape[2]
+        if self.is_scene and "agent_hist" not in inputs:
+            inputs = scene_from_windows(inputs)
+        feed = {name: np.ascontiguousarray(np.asarray(inputs[name]), dtype=self._types[name])
+                for name in self.input_names}
+        n = feed["node_mask"].shape[1]
         if self.n_nodes is not None and n != self.n_nodes:
             raise ConfigError(f"{self.path}: the model takes {self.n_nodes} nodes per window, got {n} "
                               f"(set budget.max_neighbors = {self.n_nodes - 1})")
         try:
-            traj, logp = self.session.run(["traj", "mode_logp"], feed)
+            res = self.session.run(self._outputs, feed)
         except Exception as exc:  # onnxruntime raises its own exception types
             raise InferenceError(f"{self.path}: inference failed on a batch of {_batch_desc(feed)}: "
                                  f"{type(exc).__name__}: {exc}") from exc
+        traj, logp = res[0], res[1]
         if not (np.isfinite(traj).all() and np.isfinite(logp).all()):
             raise InferenceError(f"{self.path}: the model returned non-finite values for a batch of "
                                  f"{_batch_desc(feed)}")
         probs = np.exp(logp.astype(np.float64))
         probs /= probs.sum(axis=1, keepdims=True)
+        if len(res) > 2:                         # decode_modes < 9: the graph's k most probable modes
+            probs = np.take_along_axis(probs, res[2].astype(np.int64), axis=1)
         return traj.astype(np.float32, copy=False), probs.astype(np.float32)
 
 
 def _batch_desc(feed: dict[str, np.ndarray]) -> str:
     """"B targets x N nodes" of a model feed (for messages)."""
-    b, _, n = feed["hist"].shape[:3]
-    return f"{b} targets x {n} nodes"
+    b, n = feed["node_mask"].shape
+    extra = f" ({feed['agent_hist'].shape[0]} agents)" if "agent_hist" in feed else ""
+    return f"{b} targets x {n} nodes{extra}"
 
 
 def make_predictor(model_cfg, cv: CVConfig, dt: float = 0.2) -> Predictor:

@@ -18,7 +18,9 @@
 5. *Predict*: a target present at all T ticks of the window ending at the newest tick gets
    the model (``edge.assemble``: the featurizer's node set, the buffers' history, the numpy
    twin of ``hit.model.model_inputs``; the node axis trimmed to the nodes present when the
-   model allows it), anchored at that tick (``t_obj`` = tick time, which
+   model allows it; for a scene-level graph, ``scene_inputs``: every agent of the batch's
+   windows once, so each history is encoded once per tick however many windows hold it),
+   anchored at that tick (``t_obj`` = tick time, which
    is at most one grid step before the frame time). A model prediction is computed once per
    tick and reused by later frames before the next tick (10 Hz input: every other frame).
    Any other target (too little history, not on the newest tick) gets constant velocity
@@ -35,9 +37,10 @@ the runtime predicts the frame's cost from a learnt linear model of the model ca
 exceeds ``overload_margin * frame_budget_ms`` only the nearest affordable targets get the
 model, the farthest get constant velocity, counted in ``shed["overload: cv fallback"]``
 (they are still predicted, so the invariant below is unchanged). The model then runs in
-chunks of ``budget.overload_chunk`` targets, nearest first, re-planning from the measured
-time before each chunk, so a slow chunk (a throttled CPU) moves more targets to CV instead
-of overrunning the budget.
+chunks, nearest first -- at least ``budget.overload_chunk`` targets, more while one call is
+predicted to fit in half of the planned time left (``_chunk_size``) -- re-planning from the
+measured time before each chunk, so a slow chunk (a throttled CPU) moves more targets to CV
+instead of overrunning the budget.
 
 Stage timings: after each ``process`` call ``last_stages`` holds the wall time, ms, of
 "buffering" (validation, capacity, resampling), "featurize" (featurizer steps), "infer"
@@ -114,21 +117,24 @@ class EdgeRuntime:
         if self.use_model and self.cfg.budget.frame_budget_ms is not None:
             self._calibrate_cost()
 
-    def _calibrate_cost(self, sizes: tuple[int, ...] = (1, 4, 16)) -> None:
-        """Time the model on zero batches of ``sizes`` targets x all nodes (twice each, the
-        second counts) to start the overload policy's cost model from this machine."""
+    def _calibrate_cost(self, sizes: tuple[int, ...] = (4, 16, 32, 64), reps: int = 3) -> None:
+        """Time the model on zero batches of ``sizes`` targets x all nodes (one untimed call, then
+        the fastest of ``reps``: the least disturbed by other work) to give the overload policy's
+        cost model its shape on this machine. No batch of 1: under a CPU quota with a short
+        period a call shorter than the period's budget runs unthrottled while longer ones are
+        slowed, which bends the line (intercept ~0, slope doubled; seen under the 2 ms real-time
+        budget of ``2core-50pct``)."""
         n, t = self.predictor.n_nodes or self.cfg.budget.n_nodes, self.cfg.grid.hist_steps
         samples = []
         for b in sizes:
-            inputs = {"hist": np.zeros((b, t, n, 6), np.float32), "hist_mask": np.ones((b, t, n), bool),
-                      "node_mask": np.ones((b, n), bool), "polar": np.zeros((b, t, n, 4), np.float32),
-                      "bie": np.zeros((b, t, n, 3), np.float32), "bfe": np.zeros((b, t, n, 3), np.float32),
-                      "H": np.zeros((b, n, 3), np.float32)}
-            for _ in range(2):
+            inputs = self.predictor.zero_inputs(b, n, t, all_present=True)
+            self.predictor.predict(inputs)
+            times = []
+            for _ in range(reps):
                 t0 = time.perf_counter()
                 self.predictor.predict(inputs)
-                ms = (time.perf_counter() - t0) * 1e3
-            samples.append((b, ms))
+                times.append((time.perf_counter() - t0) * 1e3)
+            samples.append((b, min(times)))
         self.cost.calibrate(samples)
 
     # ---- the pipeline -------------------------------------------------------------------------
@@ -272,8 +278,8 @@ class EdgeRuntime:
     def _run_model_budgeted(self, need: list[int], xy: np.ndarray, keys: np.ndarray, use_model: np.ndarray,
                             shed: Counter, t_start: float) -> None:
         """The model for targets ``need`` (indices into ``keys``; ``xy`` (len(need), 2) metres their
-        positions), under the overload policy: nearest first, in chunks of
-        ``budget.overload_chunk``; before each chunk the frame's cost is re-predicted from the
+        positions), under the overload policy: nearest first, in chunks (``_chunk_size``);
+        before each chunk the frame's cost is re-predicted from the
         time actually spent, and the targets that no longer fit (the farthest) get CV
         (``use_model`` cleared, counted in ``shed``). Without a frame budget: one call."""
         b = self.cfg.budget
@@ -290,7 +296,7 @@ class EdgeRuntime:
                         (time.perf_counter() - t_start) * 1e3, self.cost)
             if n_ok <= 0:
                 break
-            take = sorted(order[done:done + min(n_ok, b.overload_chunk)])
+            take = sorted(order[done:done + min(n_ok, self._chunk_size(t_start))])
             t_m = time.perf_counter()
             self._run_model(keys[take])
             self.cost.observe(len(take), (time.perf_counter() - t_m) * 1e3)
@@ -303,13 +309,22 @@ class EdgeRuntime:
             shed[OVERLOAD_REASON] += len(far)
             self.stats[OVERLOAD_REASON] += len(far)
 
-    def window_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of
-        ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame).
+    def _chunk_size(self, t_start: float) -> int:
+        """Targets in the next model call under a frame budget: at least ``budget.overload_chunk``,
+        more while one call is predicted to take at most half of the frame's planned time left
+        (``overload_margin * frame_budget_ms`` - elapsed - output). Few large calls when there is
+        time (each call has a fixed cost: ~1 ms here, so 16 calls of 4 cost twice one call of 64);
+        short ones near the end, so a call that runs slow (a throttled CPU) overruns by little."""
+        b = self.cfg.budget
+        left = b.overload_margin * b.frame_budget_ms - (time.perf_counter() - t_start) * 1e3 - self.cost.output_ms
+        return max(b.overload_chunk, self.cost.affordable(0.5 * left))
 
-        trim: cut the node axis after the last node present in any window of the batch
-        (exact: absent nodes contribute nothing to HiT; the ONNX export has a dynamic node
-        axis). Default: trim when the predictor takes any node count."""
+    def _node_keys(self, keys: np.ndarray, trim: bool | None) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Featurizer rows (B,), node instance keys (B,N') (-1 absent; N' = N, or trimmed after
+        the last node present in any window of the batch) and the window features of targets
+        ``keys`` at the newest tick. Trimming is exact: absent nodes contribute nothing to HiT
+        and the ONNX exports have a dynamic node axis. Default: trim when the predictor takes
+        any node count."""
         if trim is None:
             trim = self.predictor.n_nodes is None
         rows = np.array([self._feat_row[int(k)] for k in keys], np.int64)
@@ -319,27 +334,60 @@ class EdgeRuntime:
             used = np.nonzero((node_keys >= 0).any(axis=0))[0]
             n_keep = int(used[-1]) + 1 if used.size else 1
             node_keys = node_keys[:, :n_keep]
+        f = self._feat.features
+        feats = {"polar": f.polar[rows, :, :n_keep], "bie": f.bie[rows, :, :n_keep],
+                 "bfe": f.bfe[rows, :, :n_keep], "H": f.H[rows, :n_keep]}
+        return rows, node_keys, feats
+
+    def window_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of
+        ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame).
+        trim: see ``_node_keys``."""
+        _, node_keys, feats = self._node_keys(keys, trim)
         node_slots = np.array([[self.buffers.slot_of_key(k) if k >= 0 else -1 for k in row]
                                for row in node_keys.tolist()], np.int64)
         hist, mask = self.buffers.history(node_slots, self._feat_tick)
         hist, origin = translate_to_target(hist, mask)
-        f = self._feat.features
-        feats = {"polar": f.polar[rows, :, :n_keep], "bie": f.bie[rows, :, :n_keep],
-                 "bfe": f.bfe[rows, :, :n_keep], "H": f.H[rows, :n_keep]}
         return model_inputs_np({"hist": hist, "hist_mask": mask}, feats), origin
 
+    def scene_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Inputs of a scene-level graph (``SCENE_INPUT_NAMES``) for targets ``keys`` at the
+        newest tick -- every agent that is a target or a node of one appears **once** in
+        ``agent_hist (A,T,6) float32`` -- and the origin (B, 2) float64 metres (each target at
+        t0, source frame; the graph's μ are relative to it). ``agent_hist`` is translated by
+        the first target's t0 position (float64 subtraction, then float32: source frames may
+        have large coordinates; the model is translation-invariant). trim: see ``_node_keys``."""
+        _, node_keys, feats = self._node_keys(keys, trim)
+        present = node_keys >= 0
+        uniq, inv = np.unique(node_keys[present], return_inverse=True)
+        node_agent = np.zeros(node_keys.shape, np.int64)
+        node_agent[present] = inv
+        slots = np.array([self.buffers.slot_of_key(k) for k in uniq.tolist()], np.int64)
+        hist, mask = self.buffers.history(slots[None, :], self._feat_tick)      # (1,T,A,6), (1,T,A)
+        hist, mask = hist[0].transpose(1, 0, 2), mask[0].T                      # (A,T,6), (A,T)
+        if not mask[node_agent[:, 0], -1].all():
+            raise ConfigError("scene_inputs: every target must be present at t0")
+        origin = hist[node_agent[:, 0], -1, 0:2].copy()                         # (B,2)
+        agent_hist = hist.copy()
+        agent_hist[..., 0:2] -= origin[0]
+        agent_hist *= mask[..., None]
+        node_mask = present & mask[node_agent, -1]
+        inputs = {"agent_hist": agent_hist.astype(np.float32), "agent_mask": np.ascontiguousarray(mask),
+                  "node_agent": node_agent, "node_mask": node_mask,
+                  **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in feats.items()}}
+        return inputs, origin
+
     def _run_model(self, keys: np.ndarray) -> None:
-        inputs, origin = self.window_inputs(keys)
+        inputs, origin = (self.scene_inputs if self.predictor.is_scene else self.window_inputs)(keys)
         traj, probs = self.predictor.predict(inputs)
-        traj = traj.astype(np.float64)
-        traj[..., 0:2] += origin[:, None, None, :]
-        order = np.argsort(-probs, axis=1, kind="stable")
         mc = self.cfg.model
+        order = np.argsort(-probs, axis=1, kind="stable")[:, :mc.max_modes]      # most probable first
+        p = np.take_along_axis(probs, order, axis=1).astype(np.float32)          # (B,k)
+        sel = np.take_along_axis(traj, order[:, :, None, None], axis=1).astype(np.float64)   # (B,k,F,5)
+        sel[..., 0:2] += origin[:, None, None, :]
+        sel = sel.astype(np.float32)
+        n_keep = 1 + (p[:, 1:] >= mc.min_prob).sum(axis=1)    # p is sorted: the kept modes are a prefix
         for b, key in enumerate(keys.tolist()):
-            o = order[b, :mc.max_modes]
-            p = probs[b, o]
-            keep = np.ones(len(o), bool)
-            keep[1:] = p[1:] >= mc.min_prob
-            o, p = o[keep], p[keep]
-            self._cache[int(key)] = (p.astype(np.float32), traj[b, o].astype(np.float32))
+            m = int(n_keep[b])
+            self._cache[int(key)] = (p[b, :m], sel[b, :m])
         self.stats["model batches"] += 1

@@ -48,3 +48,25 @@ def model_inputs_np(windows, features) -> dict[str, np.ndarray]:
             raise ConfigError(f"model_inputs_np: feature {name!r} has shape {arr.shape}, expected {shape}")
         out[name] = np.ascontiguousarray(arr)
     return {k: out[k] for k in INPUT_NAMES}
+
+
+#: inputs of a scene-level model's runtime graph (``hit.model`` choice 9, ``HiT.forward_scene``)
+SCENE_INPUT_NAMES = ("agent_hist", "agent_mask", "node_agent", "node_mask", "polar", "bie", "bfe", "H")
+
+
+def scene_from_windows(inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Window inputs (``INPUT_NAMES`` -> (W, ...)) -> the equivalent scene-level inputs
+    (``SCENE_INPUT_NAMES``), one agent per window node: ``agent_hist (W·N, T, 6) float32``,
+    ``agent_mask (W·N, T) bool``, ``node_agent (W, N) int64`` = w·N + n; the rest unchanged.
+
+    A scene-level model gives the same outputs on both (its tokens do not depend on the target).
+    Used to calibrate and check scene-level exports on training windows; the runtime builds
+    scene inputs with each agent once (``edge.runtime``)."""
+    hist, mask = np.asarray(inputs["hist"], np.float32), np.asarray(inputs["hist_mask"], bool)
+    W, T, N, C = hist.shape
+    out = {"agent_hist": np.ascontiguousarray(hist.transpose(0, 2, 1, 3).reshape(W * N, T, C)),
+           "agent_mask": np.ascontiguousarray(mask.transpose(0, 2, 1).reshape(W * N, T)),
+           "node_agent": np.arange(W * N, dtype=np.int64).reshape(W, N)}
+    for k in ("node_mask", "polar", "bie", "bfe", "H"):
+        out[k] = np.ascontiguousarray(inputs[k])
+    return {k: out[k] for k in SCENE_INPUT_NAMES}

@@ -100,6 +100,22 @@ Choices where the paper is ambiguous or inconsistent (each is tested or stated):
    (units, d) MatMul and the pruned channels are exactly 0, so PE, residuals, W_q/W_k/W_v
    and everything after keep width d.
 
+9. **Scene-level variant** (``scene_level=True``, issue 8 item 7; its own rows in every
+   table, not a replacement). The faithful model encodes every node of every window in the
+   *target's* frame (node features of choice 1 hold target-relative x, y and polar values), so
+   a neighbour shared by 24 targets is encoded 24 times. The variant makes the GRU input
+   target-independent -- per step the agent's own displacement from its own t0 position, its
+   velocity and acceleration (road axes; translation-invariant) and the presence bit, 7 numbers
+   -- so at run time each agent is encoded **once per frame** (``forward_scene``) and its token
+   gathered into every window that holds it. The target-relative geometry the GRU no longer
+   sees enters inside the attention: at t0, G_j = W_geo [Δx, Δy, Δvx, Δvy (node minus target,
+   scaled), ρ, sin θ, cos θ] is added to the keys' positional term and to the values,
+   K = W_k(O_tok + PE + G), V = W_v(O_tok + G); the query is the target's O_tok + PE + G_0.
+   Lost relative to the faithful model: the per-step target-relative history (ρ_t, θ_t over
+   the 3 s); BIE/BFE, H and the decoder are unchanged. ``forward`` (windows, for training and
+   evaluation) and ``forward_scene`` (agents + node indices, for the runtime) are the same
+   function of the same data (tested).
+
 ONNX: ``forward`` has no data-dependent Python control flow; GRUs are single
 ``nn.GRU`` modules (``batch_first``) that issue 4 may unroll into MatMul ops;
 masking uses ``torch.where``/``masked_fill`` with finite constants. Checked once by hand:
@@ -141,6 +157,8 @@ N_LAT = 3  # keep, left, right
 N_LON = 3  # keep, brake, accelerate
 N_MODES = N_LAT * N_LON
 NODE_FEATURES = 12  # x y vx vy ax ay, ρ sinθ cosθ speed accel, present
+OWN_FEATURES = 7  # scene-level variant: x-x0 y-y0 (own t0), vx vy ax ay, present
+GEO_FEATURES = 7  # scene-level variant, target-relative at t0: Δx Δy Δvx Δvy, ρ sinθ cosθ
 BEH_CHANNELS = 6  # 3 BIE + 3 BFE
 _NEG = -1.0e9  # logit of a masked key (finite: exact zero after softmax, ONNX/int8 friendly)
 
@@ -163,6 +181,7 @@ class HiTConfig:
     enc_layers: int = 1  # GRU stack depth in the interaction module
     group_norm_groups: int = 8
     use_behavior: bool = True  # False = the "-BA" ablation (no behavior module)
+    scene_level: bool = False  # True = the scene-level variant (choice 9): each agent encoded once per frame
     cv_anchor: bool = True  # predict the deviation from constant velocity (choice 7)
     pos_scale: float = 10.0
     vel_scale: float = 10.0
@@ -309,6 +328,15 @@ class BehaviorEncoder(nn.Module):
         )
         self.hconv = HypergraphConv(d, d)
 
+    def encode_raw(self, bie, bfe, step_mask, H, mean, std) -> torch.Tensor:
+        """Raw BIE/BFE (B,T,N,3) each, step_mask (B,T,N) bool, H (B,N,3) masked, per-channel
+        mean/std (6,) of log1p -> O_beh (B,d): log1p (heavy tails), standardise, zero where absent."""
+        beh = torch.cat([bie, bfe], dim=-1)  # (B,T,N,6), raw |dJ/dt|, |d²J/dt²| >= 0
+        beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh)).clamp_min(0.0)
+        beh = (torch.log1p(beh) - mean) / std
+        beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh))
+        return self(beh, H)
+
     def forward(self, beh: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
         B, T, N, C = beh.shape
         X_bar = beh.permute(0, 2, 1, 3).reshape(B, N, T * C)  # X̄: {I^t, F^t} over t   (B,N,T·6)
@@ -328,7 +356,9 @@ class InteractionModule(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.d, self.h = d, cfg.n_heads
-        self.embed = nn.Linear(NODE_FEATURES, cfg.d_embed)
+        self.scene_level = cfg.scene_level
+        self.embed = nn.Linear(OWN_FEATURES if cfg.scene_level else NODE_FEATURES, cfg.d_embed)
+        self.W_geo = nn.Linear(GEO_FEATURES, d) if cfg.scene_level else None  # choice 9
         self.act = nn.LeakyReLU(cfg.leaky_slope)
         self.dk, hd = cfg.d_k, cfg.n_heads * cfg.d_k  # hd = d unless pruned (quant.prune)
         self.gru = nn.GRU(cfg.d_embed, cfg.enc_hidden, num_layers=cfg.enc_layers, batch_first=True)
@@ -348,20 +378,34 @@ class InteractionModule(nn.Module):
         self.norm_ffn = nn.LayerNorm(d)
         self.mlp = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope))
 
-    def forward(self, x, rho0, theta0, key_mask):
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """GRU encoder: x (S, T, F) per-step features of S sequences -> tokens (S, d)."""
+        e = self.act(self.embed(x))  # (S,T,E)
+        _, h_n = self.gru(e)  # (layers,S,units)
+        return h_n[-1] if self.enc_scatter is None else torch.matmul(h_n[-1], self.enc_scatter)
+
+    def forward(self, x, rho0, theta0, key_mask, geo=None):
+        """x (B,T,N,F) node features; see ``attend`` for the rest."""
         B, T, N, _ = x.shape
-        d, h = self.d, self.h
-        dk = self.dk
-        e = self.act(self.embed(x))  # (B,T,N,E)
-        e = e.permute(0, 2, 1, 3).reshape(B * N, T, -1)  # (B·N,T,E)
-        _, h_n = self.gru(e)  # (layers,B·N,d)
-        O_tok = h_n[-1] if self.enc_scatter is None else torch.matmul(h_n[-1], self.enc_scatter)  # (B·N,d)
-        O_tok = O_tok.reshape(B, N, d)  # one token per agent
+        O_tok = self.encode(x.permute(0, 2, 1, 3).reshape(B * N, T, -1)).reshape(B, N, self.d)  # one token per node
+        return self.attend(O_tok, rho0, theta0, key_mask, geo)
+
+    def attend(self, O_tok, rho0, theta0, key_mask, geo=None):
+        """O_tok (B,N,d) node tokens, rho0/theta0 (B,N) polar position at t0, key_mask (B,N)
+        bool, geo (B,N,7) target-relative geometry (scene-level variant, choice 9; else None).
+        Returns O_int (B,d)."""
+        B, N, d = O_tok.shape
+        h, dk = self.h, self.dk
         PE = torch.cat([sinusoidal_encoding(rho0, d // 2), sinusoidal_encoding(theta0, d // 2)], dim=-1)  # (B,N,d)
+        O_val = O_tok
+        if self.W_geo is not None:
+            G = self.W_geo(geo)  # (B,N,d)
+            PE = PE + G
+            O_val = O_tok + G
         O_pos = O_tok + PE
         q = self.W_q(O_pos[:, :1]).reshape(B, 1, h, dk).transpose(1, 2)  # (B,h,1,dk)
         k = self.W_k(O_pos).reshape(B, N, h, dk).transpose(1, 2)  # (B,h,N,dk)
-        v = self.W_v(O_tok).reshape(B, N, h, dk).transpose(1, 2)  # (B,h,N,dk)
+        v = self.W_v(O_val).reshape(B, N, h, dk).transpose(1, 2)  # (B,h,N,dk)
         logits = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(dk)  # (B,h,1,N)
         logits = logits.masked_fill(~key_mask[:, None, None, :], _NEG)
         att = torch.softmax(logits, dim=-1)
@@ -450,6 +494,29 @@ def node_features(hist, polar, step_mask, cfg: HiTConfig) -> torch.Tensor:
     return torch.where(step_mask.unsqueeze(-1), x, torch.zeros_like(x))
 
 
+def own_features(hist, step_mask, cfg: HiTConfig) -> torch.Tensor:
+    """Target-independent per-step GRU input of the scene-level variant (choice 9).
+
+    hist (..., T, 6) one agent's history in any translated frame with road axes, step_mask
+    (..., T) bool, present at t0 (step T-1). Returns (..., T, 7): x - x0, y - y0 (own
+    position at t0) / pos_scale, vx, vy / vel_scale, ax, ay / acc_scale, present; 0 where absent.
+    """
+    rel = hist[..., 0:2] - hist[..., -1:, 0:2]
+    x = torch.cat([rel / cfg.pos_scale, hist[..., 2:4] / cfg.vel_scale, hist[..., 4:6] / cfg.acc_scale,
+                   torch.ones_like(hist[..., :1])], dim=-1)
+    return torch.where(step_mask.unsqueeze(-1), x, torch.zeros_like(x))
+
+
+def geometry_features(state0, rho0, theta0, cfg: HiTConfig) -> torch.Tensor:
+    """Target-relative geometry at t0 (choice 9): state0 (B,N,6) nodes' states at t0 (node 0
+    the target; absent nodes zeroed by the caller), rho0/theta0 (B,N) metres / rad ->
+    (B,N,7): Δx, Δy / pos_scale, Δvx, Δvy / vel_scale (node minus target), ρ / pos_scale,
+    sin θ, cos θ."""
+    d = state0[..., 0:4] - state0[:, :1, 0:4]
+    return torch.cat([d[..., 0:2] / cfg.pos_scale, d[..., 2:4] / cfg.vel_scale, (rho0 / cfg.pos_scale)[..., None],
+                      torch.sin(theta0)[..., None], torch.cos(theta0)[..., None]], dim=-1)
+
+
 class HiT(nn.Module):
     """HiT (S) (§4): behavior encoder + interaction module + multimodal decoder.
 
@@ -482,20 +549,64 @@ class HiT(nn.Module):
         # node 0 (the target) always exists; absent nodes never count, whatever their slots hold
         node_mask = torch.cat([torch.ones_like(node_mask[:, :1]), node_mask[:, 1:]], dim=1)  # (B,N)
         step_mask = hist_mask & node_mask[:, None, :]  # (B,T,N)
+        hist = torch.where(step_mask.unsqueeze(-1), hist, torch.zeros_like(hist))
+        if cfg.scene_level:  # choice 9: target-independent tokens, geometry inside the attention
+            B, T, N, _ = hist.shape
+            x = own_features(hist.permute(0, 2, 1, 3), step_mask.permute(0, 2, 1), cfg)  # (B,N,T,7)
+            O_tok = self.interaction.encode(x.reshape(B * N, T, -1)).reshape(B, N, -1)
+            return self._rest(O_tok, hist[:, -1], step_mask, node_mask, polar, bie, bfe, H)
         x = node_features(hist, polar, step_mask, cfg)  # (B,T,N,12)
+        rho0, theta0 = self._polar0(polar, step_mask)
+        O_int = self.interaction(x, rho0, theta0, node_mask)  # (B,d)
+        return self._decode(O_int, hist[:, -1, 0], step_mask, node_mask, bie, bfe, H)
+
+    def forward_scene(self, agent_hist, agent_mask, node_agent, node_mask, polar, bie, bfe, H) -> HiTOutput:
+        """Scene-level variant at run time (choice 9): each agent encoded once, then gathered.
+
+        agent_hist (A,T,6) float32, metres / m/s / m/s², any common translated frame with road
+        axes; agent_mask (A,T) bool; node_agent (B,N) int64: row of ``agent_hist`` for node n of
+        window b (node 0 = the target; any valid row where ``node_mask`` is False); node_mask
+        (B,N) bool; polar, bie, bfe (B,T,N,·) and H (B,N,3) as in ``forward``. Returns the same
+        as ``forward`` on the windows these describe, with μ relative to each target's position
+        at t0 (the windows' origin).
+        """
+        if not self.cfg.scene_level:
+            raise ConfigError("forward_scene needs a scene-level model (HiTConfig.scene_level=True)")
+        node_mask = torch.cat([torch.ones_like(node_mask[:, :1]), node_mask[:, 1:]], dim=1)  # (B,N)
+        agent_hist = torch.where(agent_mask.unsqueeze(-1), agent_hist, torch.zeros_like(agent_hist))
+        tokens = self.interaction.encode(own_features(agent_hist, agent_mask, self.cfg))  # (A,d), once per agent
+        O_tok = tokens[node_agent]  # (B,N,d)
+        # an absent node's token is never attended to (weight exactly 0), but 0 x NaN is NaN: zero it
+        O_tok = torch.where(node_mask.unsqueeze(-1), O_tok, torch.zeros_like(O_tok))
+        step_mask = agent_mask[node_agent].permute(0, 2, 1) & node_mask[:, None, :]  # (B,T,N)
+        state0 = agent_hist[:, -1][node_agent]  # (B,N,6)
+        state0 = torch.where(step_mask[:, -1].unsqueeze(-1), state0, torch.zeros_like(state0))
+        state0 = torch.cat([state0[..., 0:2] - state0[:, :1, 0:2], state0[..., 2:]], dim=-1)  # origin = target at t0
+        state0 = torch.where(step_mask[:, -1].unsqueeze(-1), state0, torch.zeros_like(state0))
+        return self._rest(O_tok, state0, step_mask, node_mask, polar, bie, bfe, H)
+
+    def _polar0(self, polar, step_mask):
         last = step_mask[:, -1]  # (B,N)
         rho0 = torch.where(last, polar[:, -1, :, 0], torch.zeros_like(polar[:, -1, :, 0]))
         theta0 = torch.where(last, polar[:, -1, :, 1], torch.zeros_like(polar[:, -1, :, 1]))
-        O_int = self.interaction(x, rho0, theta0, node_mask)  # (B,d)
+        return rho0, theta0
+
+    def _rest(self, O_tok, state0, step_mask, node_mask, polar, bie, bfe, H) -> HiTOutput:
+        """Scene-level variant after the encoder: O_tok (B,N,d), state0 (B,N,6) at t0 (0 where absent)."""
+        rho0, theta0 = self._polar0(polar, step_mask)
+        geo = geometry_features(state0, rho0, theta0, self.cfg)
+        geo = torch.where(step_mask[:, -1].unsqueeze(-1), geo, torch.zeros_like(geo))
+        O_int = self.interaction.attend(O_tok, rho0, theta0, node_mask, geo)
+        return self._decode(O_int, state0[:, 0], step_mask, node_mask, bie, bfe, H)
+
+    def _decode(self, O_int, target0, step_mask, node_mask, bie, bfe, H) -> HiTOutput:
+        """Behavior encoder + decoder. target0 (B,6): the target's state at t0 (CV anchor)."""
+        cfg = self.cfg
         O_beh = None
         if self.behavior is not None:  # static (config), not data-dependent
-            beh = torch.cat([bie, bfe], dim=-1)  # (B,T,N,6), raw |dJ/dt|, |d²J/dt²| >= 0
-            beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh)).clamp_min(0.0)
-            beh = (torch.log1p(beh) - self.beh_mean) / self.beh_std  # heavy tails -> log1p, then standardise
-            beh = torch.where(step_mask.unsqueeze(-1), beh, torch.zeros_like(beh))
             Hm = torch.where(node_mask.unsqueeze(-1), H, torch.zeros_like(H))  # (B,N,3)
-            O_beh = self.behavior(beh, Hm)  # (B,d)
-        anchor = cv_anchor(torch.where(step_mask.unsqueeze(-1), hist, torch.zeros_like(hist)), cfg)  # (B,F,2)
+            O_beh = self.behavior.encode_raw(bie, bfe, step_mask, Hm, self.beh_mean, self.beh_std)  # (B,d)
+        anchor = cv_anchor(target0[:, None, None, :], cfg)  # (B,F,2)
         return self.decoder(O_beh, O_int, anchor)
 
 

@@ -59,6 +59,7 @@ from hit.model import (
 MODEL_CHOICES = {
     "hit": ("hit", {}),
     "hit-ba": ("hit", {"use_behavior": False}),
+    "hit-scene": ("hit", {"scene_level": True}),
     "vlstm": ("vlstm", {}),
 }
 SPLIT_NAMES = {"train": 0, "val": 1, "test": 2}
@@ -368,7 +369,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="windows files (hit-edge data windows); split 0 trains, split 1 validates")
     parser.add_argument("--out", type=Path, required=True, help="output directory (last.pt, best.pt, history.json)")
     parser.add_argument("--model", choices=sorted(MODEL_CHOICES), default=d.model,
-                        help="hit = HiT (S); hit-ba = without the behavior module; vlstm = target-only LSTM")
+                        help="hit = HiT (S); hit-ba = without the behavior module; hit-scene = the scene-level "
+                             "variant (each agent encoded once per frame, hit.model choice 9); vlstm = target-only LSTM")
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--batch-size", type=int, default=d.batch_size)
     parser.add_argument("--lr", type=float, default=d.lr, help="initial learning rate (default %(default)s)")

@@ -27,7 +27,7 @@ from onnxruntime.quantization import CalibrationDataReader
 
 from hit.data.split import TRAIN
 from hit.errors import ConfigError
-from hit.inputs import INPUT_NAMES, model_inputs_np
+from hit.inputs import INPUT_NAMES, model_inputs_np, scene_from_windows
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CALIB_WINDOWS = (ROOT / "runs/train/w-sim-train.npz", ROOT / "runs/train/w-us101.npz")
@@ -125,7 +125,8 @@ class WindowCalibrationReader(CalibrationDataReader):
     ``get_next()`` returns the next trimmed batch (dict of numpy arrays) or None at the end;
     ``rewind()`` starts again (the calibrators and ``qdq_loss_debug`` read it several times).
     ``trim=False`` keeps all node slots (``qdq_loss_debug`` concatenates batches); ``names``: the
-    graph's input names (``graph_inputs``), default all of ``INPUT_NAMES``.
+    graph's input names (``graph_inputs``), default all of ``INPUT_NAMES``; for a scene-level
+    graph (``SCENE_INPUT_NAMES``) each batch is converted by ``hit.inputs.scene_from_windows``.
     """
 
     def __init__(self, inputs: dict[str, np.ndarray], batch: int = 32, trim: bool = True,
@@ -140,6 +141,8 @@ class WindowCalibrationReader(CalibrationDataReader):
 
     def get_next(self) -> dict[str, np.ndarray] | None:
         b = next(self._it, None)
+        if b is not None and "agent_hist" in self.names:  # a scene-level graph: one agent per window node
+            b = scene_from_windows(b)
         return None if b is None else {k: b[k] for k in self.names}
 
     def rewind(self) -> None:

@@ -45,10 +45,12 @@ import torch
 from torch import nn
 
 from hit.errors import ConfigError, ModelLoadError
+from hit.inputs import SCENE_INPUT_NAMES, scene_from_windows
 from hit.model import (
     INPUT_NAMES,
     N_MODES,
     HiT,
+    HiTOutput,
     MultimodalDecoder,
     gaussian_params,
     load_checkpoint,
@@ -70,6 +72,8 @@ ALLOWED_OPS = frozenset({
     "Reshape", "Transpose", "Concat", "Split", "Slice", "Gather", "Unsqueeze", "Squeeze", "Expand",
     "Tile", "Shape", "Constant", "ConstantOfShape", "Range", "Identity", "Cast", "Where", "Not", "And",
     "Or", "Equal", "Greater", "Less", "GreaterOrEqual", "LessOrEqual",
+    # top-k mode decoding (decode_modes < 9)
+    "TopK",
     # int8 (QDQ static, dynamic)
     "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear", "MatMulInteger",
 })
@@ -177,9 +181,12 @@ class ExportDecoder(nn.Module):
     decoder (checked by ``parity``). Works for any GRU hidden size H (pruned models).
     """
 
-    def __init__(self, dec: MultimodalDecoder):
+    def __init__(self, dec: MultimodalDecoder, decode_modes: int = N_MODES):
         super().__init__()
+        if not 1 <= decode_modes <= N_MODES:
+            raise ConfigError(f"decode_modes must be in 1..{N_MODES}, got {decode_modes}")
         self.dec = dec
+        self.decode_modes = int(decode_modes)
         gru = dec.gru
         n_oh = dec.mode_onehot.shape[1]
         d_z = gru.input_size - n_oh
@@ -202,26 +209,92 @@ class ExportDecoder(nn.Module):
         lat_logits, lon_logits = dec.lat_head(z), dec.lon_head(z)
         mode_logp = (torch.log_softmax(lat_logits, -1)[:, :, None]
                      + torch.log_softmax(lon_logits, -1)[:, None, :]).reshape(B, N_MODES)
-        gi = (torch.matmul(z, self.w_z.t())[:, None, :] + self.mode_bias[None]).reshape(B * N_MODES, -1)
-        y = self.rnn(gi)  # (B·M,F,H)
-        raw = dec.out(y).reshape(B, N_MODES, cfg.fut_steps, 5)
+        zw = torch.matmul(z, self.w_z.t())[:, None, :]  # (B,1,3H)
+        k = self.decode_modes
+        if k == N_MODES:
+            gi = (zw + self.mode_bias[None]).reshape(B * N_MODES, -1)
+        else:  # only the k most probable modes (TopK + Gather); same per-mode arithmetic
+            idx = torch.topk(mode_logp, k, dim=1).indices  # (B,k), most probable first
+            gi = (zw + self.mode_bias[idx]).reshape(B * k, -1)
+        y = self.rnn(gi)  # (B·k,F,H)
+        raw = dec.out(y).reshape(B, k, cfg.fut_steps, 5)
         traj = gaussian_params(raw, anchor[:, None], cfg)
-        return traj, mode_logp
+        return (traj, mode_logp) if k == N_MODES else (traj, mode_logp, idx)
+
+
+def _as_tuple(out):
+    """HiTOutput -> (traj, mode_logp); an ``ExportDecoder`` tuple passes through."""
+    return (out.traj, out.mode_logp) if isinstance(out, HiTOutput) else tuple(out)
+
+
+class ExportBehavior(nn.Module):
+    """``hit.model.BehaviorEncoder.encode_raw`` for export, rearranged for fewer and cheaper
+    element-wise ops over the (B,T,N,3) BIE/BFE tensors (on ONNX Runtime's CPU kernels the
+    behavior path's masking, log1p and transposes were its most expensive nodes).
+
+    - The standardisation is folded into the node MLP's first layer: the original
+      X̄ = where(m, (u - μ)/σ, 0) with u = log1p(where(m, x, 0)⁺) is u/σ - m·μ/σ exactly
+      (u = 0 where m is False), so W X̄ + b = (W/σ) u - m C + b with C (T, d) the per-step sums
+      of W's columns times μ/σ.
+    - BIE and BFE go through their own column blocks of W (no Concat of the two).
+    - The mask is a multiplication by m (0/1), not a Where: exact for finite inputs, which the
+      runtime guarantees (its sanitizer rejects non-finite states; the featurizer writes finite
+      values, 0 for absent nodes). The PyTorch model keeps its Where (NaN-proof, tested).
+    Same outputs up to float rounding (checked by ``parity``).
+    """
+
+    def __init__(self, beh, mean: torch.Tensor, std: torch.Tensor):
+        super().__init__()
+        self.beh = beh
+        first = beh.node_mlp[0]
+        W = first.weight.detach()  # (d, T·6): column t·6 + c
+        d, c = W.shape[0], mean.numel()
+        t = W.shape[1] // c
+        Ws = (W / std.repeat(t)).reshape(d, t, c)  # W/σ per column
+        half = c // 2  # 3 BIE channels, then 3 BFE channels
+        self.register_buffer("w_bie", Ws[:, :, :half].reshape(d, -1).clone(), persistent=False)  # (d, T·3)
+        self.register_buffer("w_bfe", Ws[:, :, half:].reshape(d, -1).clone(), persistent=False)
+        C = (W * (mean / std).repeat(t)).reshape(d, t, c).sum(dim=-1).t()  # (T,d)
+        self.register_buffer("c1", C.clone(), persistent=False)
+        self.register_buffer("b1", first.bias.detach().clone(), persistent=False)
+
+    def encode_raw(self, bie, bfe, step_mask, H, mean, std):
+        B, T, N, _ = bie.shape
+        m4 = step_mask.unsqueeze(-1).to(bie.dtype)  # (B,T,N,1)
+
+        def block(x, w):  # masked log1p of one (B,T,N,3) tensor through its columns of W/σ
+            u = torch.log1p((x * m4).clamp_min(0.0)).permute(0, 2, 1, 3).reshape(B, N, -1)  # (B,N,T·3)
+            return torch.matmul(u, w.t())
+
+        m = step_mask.permute(0, 2, 1).to(bie.dtype)  # (B,N,T)
+        y = block(bie, self.w_bie) + block(bfe, self.w_bfe) - torch.matmul(m, self.c1) + self.b1
+        X = self.beh.node_mlp[1:](y)  # the rest of the node MLP
+        return self.beh.hconv(X, H)[:, 0]
 
 
 class _Exportable(nn.Module):
-    """HiT with a tuple output (traj, mode_logp) for the exporter."""
+    """HiT with a tuple output (traj, mode_logp[, mode_index]) for the exporter."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
         self.model = model
 
     def forward(self, hist, hist_mask, node_mask, polar, bie, bfe, H):
-        out = self.model(hist, hist_mask, node_mask, polar, bie, bfe, H)
-        return (out[0], out[1]) if isinstance(out, tuple) and len(out) == 2 else (out.traj, out.mode_logp)
+        return _as_tuple(self.model(hist, hist_mask, node_mask, polar, bie, bfe, H))
 
 
-def unrolled_copy(model: HiT) -> nn.Module:
+class _SceneExportable(nn.Module):
+    """A scene-level HiT's ``forward_scene`` (``SCENE_INPUT_NAMES``) with a tuple output."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, agent_hist, agent_mask, node_agent, node_mask, polar, bie, bfe, H):
+        return _as_tuple(self.model.forward_scene(agent_hist, agent_mask, node_agent, node_mask, polar, bie, bfe, H))
+
+
+def unrolled_copy(model: HiT, decode_modes: int = N_MODES) -> nn.Module:
     """A deep copy of ``model`` with every ``nn.GRU`` unrolled (the decoder's via ``ExportDecoder``).
 
     Generic: any ``nn.GRU`` anywhere in the module tree is replaced, whatever its sizes.
@@ -231,7 +304,11 @@ def unrolled_copy(model: HiT) -> nn.Module:
     m = copy.deepcopy(model).eval()
     dec = getattr(m, "decoder", None)
     if isinstance(dec, MultimodalDecoder) and isinstance(dec.gru, nn.GRU) and dec.gru.num_layers == 1:
-        m.decoder = ExportDecoder(dec)
+        m.decoder = ExportDecoder(dec, decode_modes)
+    elif decode_modes != N_MODES:
+        raise ConfigError("decode_modes < 9 needs a HiT with a 1-layer decoder GRU")
+    if getattr(m, "behavior", None) is not None:
+        m.behavior = ExportBehavior(m.behavior, m.beh_mean, m.beh_std)
     for name, mod in list(m.named_modules()):
         for child_name, child in list(mod.named_children()):
             if isinstance(child, nn.GRU) and not isinstance(mod, (ConstantInputGRU, UnrolledGRU)):
@@ -262,32 +339,66 @@ def torch_outputs(model: HiT, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray
     return out.traj.numpy(), out.mode_logp.numpy()
 
 
+def translate_windows(inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Random windows with each target at t0 moved to the origin (what training windows and the
+    runtime's ``translate_to_target`` give; the scene-level path's μ is relative to it)."""
+    out = dict(inputs)
+    hist = inputs["hist"].copy()
+    hist[..., 0:2] -= hist[:, -1:, :1, 0:2]
+    out["hist"] = hist
+    return out
+
+
+def graph_names(model: HiT, decode_modes: int = N_MODES) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(input names, output names) of ``model``'s export: ``SCENE_INPUT_NAMES`` for a scene-level
+    model, else ``INPUT_NAMES``; outputs ``traj, mode_logp`` plus ``mode_index`` when fewer than 9
+    modes are decoded."""
+    ins = SCENE_INPUT_NAMES if model.cfg.scene_level else INPUT_NAMES
+    return ins, OUTPUT_NAMES + (("mode_index",) if decode_modes != N_MODES else ())
+
+
 def export_model(model: HiT, out, batch: int = 4, seed: int = 0, dynamic_nodes: bool = True,
-                 unroll: bool = True) -> Path:
-    """Export ``model`` (eval mode) to ``out`` (unrolled GRUs unless ``unroll=False``)."""
+                 unroll: bool = True, decode_modes: int = N_MODES) -> Path:
+    """Export ``model`` (eval mode) to ``out`` (unrolled GRUs unless ``unroll=False``).
+
+    A scene-level model (``cfg.scene_level``) is exported through ``forward_scene`` with inputs
+    ``SCENE_INPUT_NAMES`` (axis ``agents`` dynamic). ``decode_modes`` < 9: the decoder runs only
+    for the most probable modes, output ``traj (B,k,F,5)`` plus ``mode_index (B,k) int64`` (mode
+    numbers, most probable first); ``mode_logp`` stays (B,9). Needs ``unroll``."""
     if batch < 2:
         raise ConfigError(f"export batch must be >= 2 (got {batch}): batch 1 gets folded into the graph")
+    if decode_modes != N_MODES and not unroll:
+        raise ConfigError("decode_modes < 9 is implemented in the unrolled export only")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    net = unrolled_copy(model) if unroll else model
+    net = unrolled_copy(model, decode_modes) if unroll else model
+    ins, outs = graph_names(model, decode_modes)
     x = random_inputs(model.cfg, batch, np.random.default_rng(seed))
-    args = tuple(torch.from_numpy(x[k]) for k in INPUT_NAMES)
-    dyn = {k: {0: "batch"} for k in (*INPUT_NAMES, *OUTPUT_NAMES)}
+    dyn = {k: {0: "batch"} for k in (*ins, *outs)}
     if dynamic_nodes:
         for k in ("hist", "hist_mask", "polar", "bie", "bfe"):
-            dyn[k][2] = "nodes"
-        for k in ("node_mask", "H"):
-            dyn[k][1] = "nodes"
+            dyn.get(k, {})[2] = "nodes"
+        for k in ("node_mask", "H", "node_agent"):
+            dyn.get(k, {})[1] = "nodes"
+    if model.cfg.scene_level:
+        x = scene_from_windows(translate_windows(x))
+        dyn["agent_hist"] = {0: "agents"}
+        dyn["agent_mask"] = {0: "agents"}
+        wrapper = _SceneExportable(net)
+    else:
+        wrapper = _Exportable(net)
+    args = tuple(torch.from_numpy(x[k]) for k in ins)
     with torch.no_grad():
-        torch.onnx.export(_Exportable(net), args, str(out), input_names=list(INPUT_NAMES),
-                          output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, opset_version=17,
+        torch.onnx.export(wrapper, args, str(out), input_names=list(ins), output_names=list(outs),
+                          dynamic_axes={k: v for k, v in dyn.items() if k in (*ins, *outs)}, opset_version=17,
                           dynamo=False)
     return out
 
 
-def onnx_outputs(onnx_path, inputs: dict[str, np.ndarray], threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """ONNX Runtime (CPU) traj and mode_logp of ``onnx_path`` on numpy ``inputs``."""
+def onnx_outputs(onnx_path, inputs: dict[str, np.ndarray], threads: int = 1) -> tuple[np.ndarray, ...]:
+    """ONNX Runtime (CPU) outputs of ``onnx_path`` on numpy window ``inputs`` (``INPUT_NAMES``):
+    (traj, mode_logp[, mode_index]). A scene-level graph gets them through ``scene_from_windows``."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -295,12 +406,14 @@ def onnx_outputs(onnx_path, inputs: dict[str, np.ndarray], threads: int = 1) -> 
     so.inter_op_num_threads = 1
     sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
     names = {i.name for i in sess.get_inputs()}  # an unused input (e.g. bie of -BA) is not in the graph
-    traj, logp = sess.run(list(OUTPUT_NAMES), {k: inputs[k] for k in INPUT_NAMES if k in names})
-    return traj, logp
+    if "agent_hist" in names:
+        inputs = scene_from_windows(inputs)
+    return tuple(sess.run([o.name for o in sess.get_outputs()], {k: v for k, v in inputs.items() if k in names}))
 
 
 def parity_errors(model: HiT, onnx_path, batch: int = 3, seed: int = 1, n_nodes: int | None = None) -> dict:
-    """PyTorch vs ONNX Runtime on ``batch`` random windows of ``n_nodes`` nodes (default the config's).
+    """PyTorch vs ONNX Runtime on ``batch`` random windows of ``n_nodes`` nodes (default the config's),
+    each translated to its target (``translate_windows``).
 
     Returns ``abs``: max |onnx - torch| over traj and mode_logp; ``scaled``: max of
     |onnx - torch| / max(1, s), s = |torch value| (for μ: the larger of |μ| and the
@@ -308,12 +421,16 @@ def parity_errors(model: HiT, onnx_path, batch: int = 3, seed: int = 1, n_nodes:
     and relative to the largest addend beyond. Why: μ = anchor + deviation is a position of
     up to ~130 m on these inputs, where float32's spacing is 1.5e-5 m, so a 1-ULP rounding
     difference of the sum (the legacy GRU-op export shows the same) already exceeds an
-    absolute 1e-5; σ, ρ and log P(mode) are O(1) and so checked absolutely.
+    absolute 1e-5; σ, ρ and log P(mode) are O(1) and so checked absolutely. With a
+    ``mode_index`` output the PyTorch modes compared are the ones the graph chose.
     """
     cfg = model.cfg if n_nodes is None else replace(model.cfg, n_nodes=n_nodes)
-    x = random_inputs(cfg, batch, np.random.default_rng(seed))
-    traj, logp = onnx_outputs(onnx_path, x)
+    x = translate_windows(random_inputs(cfg, batch, np.random.default_rng(seed)))
+    res = onnx_outputs(onnx_path, x)
+    traj, logp = res[0], res[1]
     t_traj, t_logp = torch_outputs(model, x)
+    if len(res) > 2:  # decode_modes < 9
+        t_traj = np.take_along_axis(t_traj, res[2][:, :, None, None], axis=1)
     scale = np.abs(t_traj)
     scale[..., :2] = np.maximum(scale[..., :2], np.abs(_cv_anchor_np(x["hist"], model.cfg))[:, None])
     errs = [(np.abs(traj - t_traj), scale), (np.abs(logp - t_logp), np.abs(t_logp))]
@@ -362,13 +479,14 @@ def check_ops(onnx_path) -> dict[str, int]:
     return counts
 
 
-def export_checkpoint(checkpoint, out, batch: int = 4, tol: float = 1e-5, unroll: bool = True) -> Path:
+def export_checkpoint(checkpoint, out, batch: int = 4, tol: float = 1e-5, unroll: bool = True,
+                      decode_modes: int = N_MODES) -> Path:
     """Load a HiT checkpoint, export it, check parity at batch 1, 24, 64 and at N = 7 nodes
     (``parity_errors`` "scaled"; ``ModelLoadError`` if > ``tol``) and, if unrolled, the operator allow-list."""
     model, _ = load_checkpoint(checkpoint)
     if not isinstance(model, HiT):
         raise ModelLoadError(f"{checkpoint}: only HiT checkpoints are exported, got {type(model).__name__}")
-    path = export_model(model, out, batch, unroll=unroll)
+    path = export_model(model, out, batch, unroll=unroll, decode_modes=decode_modes)
     err = max(parity_errors(model, path, batch=b, seed=s, n_nodes=n)["scaled"]
               for b, s, n in ((1, 1, None), (24, 2, None), (64, 3, None), (5, 4, 7)))
     if err > tol:
@@ -386,8 +504,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out", help="the .onnx file to write")
     p.add_argument("--batch", type=int, default=4, help="trace batch size (>= 2; default %(default)s)")
     p.add_argument("--keep-gru", action="store_true", help="export nn.GRU as the ONNX GRU op (legacy, not NPU-friendly)")
+    p.add_argument("--decode-modes", type=int, default=N_MODES,
+                   help="decode only the K most probable of the 9 modes (output mode_index; default all %(default)s)")
     args = p.parse_args(argv)
-    path = export_checkpoint(args.checkpoint, args.out, args.batch, unroll=not args.keep_gru)
+    path = export_checkpoint(args.checkpoint, args.out, args.batch, unroll=not args.keep_gru,
+                             decode_modes=args.decode_modes)
     counts = op_counts(path)
     print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB, {sum(counts.values())} nodes: "
           + ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:8]) + ", ...)")

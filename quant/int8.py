@@ -64,7 +64,8 @@ class Int8Config:
 
     method: calibration (``CALIB_METHODS``); percentile: the Percentile calibrator's
     percentile (of |x|); op_types: operator types quantized (None = every type onnxruntime's
-    QDQ quantizer supports, the "all ops" comparison); nodes_to_exclude: node names kept fp32.
+    QDQ quantizer supports, the "all ops" comparison); nodes_to_exclude: node names kept fp32;
+    decode_modes: modes the exported decoder runs (``quant.export``; 9 = all).
     """
 
     method: str = "minmax"
@@ -73,6 +74,7 @@ class Int8Config:
     nodes_to_exclude: tuple[str, ...] = ()
     percentile: float = 99.999
     calib: CalibConfig = field(default_factory=CalibConfig)
+    decode_modes: int = 9
 
     def __post_init__(self):
         if self.method not in CALIB_METHODS:
@@ -248,13 +250,13 @@ def metadata(onnx_path) -> dict[str, str]:
     return {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
 
 
-def export_fp32_npu(checkpoint, out) -> Path:
+def export_fp32_npu(checkpoint, out, decode_modes: int = 9) -> Path:
     """Unrolled fp32 export (``quant.export.export_checkpoint``) then ``preprocess`` -> ``out``."""
     from quant.export import export_checkpoint
 
     out = Path(out)
     raw = out.with_name(out.stem + ".raw.onnx")
-    export_checkpoint(checkpoint, raw)
+    export_checkpoint(checkpoint, raw, decode_modes=decode_modes)
     try:
         return preprocess(raw, out)
     finally:
@@ -271,7 +273,7 @@ def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs:
     if inputs is None:
         inputs = calibration_inputs(cfg.calib, progress=progress)
     with tempfile.TemporaryDirectory() as d:
-        fp32 = export_fp32_npu(checkpoint, Path(d) / "fp32.onnx")
+        fp32 = export_fp32_npu(checkpoint, Path(d) / "fp32.onnx", cfg.decode_modes)
         quantize_static_model(fp32, out, inputs, cfg)
     stamp(out, {"hit_edge.source_checkpoint": Path(checkpoint).name,
                 "hit_edge.source_sha256": sha256(checkpoint),
@@ -279,7 +281,8 @@ def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs:
                                          f"int8 activations, op types {list(cfg.op_types or ['all'])}",
                 "hit_edge.calibration": f"{len(inputs['hist'])} train-split windows of "
                                         + ", ".join(Path(p).name for p in cfg.calib.paths)
-                                        + f" (seed {cfg.calib.seed})"})
+                                        + f" (seed {cfg.calib.seed})",
+                "hit_edge.decode_modes": str(cfg.decode_modes)})
     rep = require_int8_matmuls(out) if cfg.op_types is None or {"MatMul", "Gemm"} <= set(cfg.op_types) else \
         int8_matmul_report(out)
     return {"path": str(out), "sha256": sha256(out), "size_bytes": out.stat().st_size, "matmul": rep,
@@ -287,9 +290,16 @@ def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs:
 
 
 CARD_HEADING = "## int8 runtime model (issue 4)"
+#: why the shipped int8 file is the one it is (its card section says so)
+PROFILE_NOTE = ("Chosen by `hit-edge profile` (docs/quant-profile.md): the most pruned int8 static variant within "
+                "+2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split.")
+#: the same for the scene-level variant's int8 runtime graph (the runtime's default model)
+SCENE_CARD_HEADING = "## int8 runtime model, scene-level (the runtime's default, issue 5)"
+SCENE_PROFILE_NOTE = PROFILE_NOTE.replace("docs/quant-profile.md", "docs/profile-scene/quant-profile.md") + (
+    " The same rule as issue 4 item 5, applied to the scene-level variant.")
 
 
-def card_section(int8_path, weights_dir, profile_note: str = "") -> str:
+def card_section(int8_path, weights_dir, profile_note: str = "", heading: str = CARD_HEADING) -> str:
     """The MODEL_CARD section of a shipped int8 artifact, from its ``metadata_props`` and sha256.
 
     Flags the artifact as stale when its source checkpoint's sha256 no longer matches the file
@@ -301,7 +311,7 @@ def card_section(int8_path, weights_dir, profile_note: str = "") -> str:
     fresh = src.is_file() and sha256(src) == meta.get("hit_edge.source_sha256")
     rep = int8_matmul_report(int8_path)
     lines = [
-        CARD_HEADING, "",
+        heading, "",
         "| file | model | size | epochs run | sha256 |", "|---|---|---|---|---|",
         f"| `{int8_path.name}` | {meta.get('hit_edge.source_checkpoint', '?')} (int8 static QDQ, "
         f"{len(rep['int8'])}/{rep['total']} MatMul/Gemm int8) | {int8_path.stat().st_size / 1024:.0f} KiB | - | "
@@ -309,15 +319,18 @@ def card_section(int8_path, weights_dir, profile_note: str = "") -> str:
         f"- Source: `{meta.get('hit_edge.source_checkpoint', '?')}` (sha256 `{meta.get('hit_edge.source_sha256', '?')}`"
         + ("" if fresh else "; **stale: that checkpoint has changed, re-run the command below**") + ").",
         "- Export: `quant.export` (every GRU unrolled into MatMul/Gemm + Sigmoid/Tanh/Mul/Add, no GRU/LSTM/RNN/"
-        "Loop/Scan/If; fixed feature sizes, dynamic batch and node axes; parity with PyTorch <= 1e-5), then "
-        "onnxruntime `quant_pre_process`.",
+        "Loop/Scan/If; fixed feature sizes, dynamic batch and node axes; parity with PyTorch <= 1e-5)"
+        + (f"; the decoder runs only the {meta['hit_edge.decode_modes']} most probable modes (TopK, output "
+           "`mode_index`)" if meta.get("hit_edge.decode_modes", "9") != "9" else "")
+        + ", then onnxruntime `quant_pre_process`.",
         f"- Quantization: {meta.get('hit_edge.quantization', '?')}; element-wise ops (GRU gate arithmetic, "
         "output head, masks, norms) stay fp32 (see `docs/quant-profile.md`).",
         f"- Calibration data: {meta.get('hit_edge.calibration', '?')}; train split only (never val/test), "
         "featurized by `featurizer.api`.",
         f"- Rebuild: `.venv/bin/python -m quant.int8 hit/weights/{meta.get('hit_edge.source_checkpoint', '?')} "
         f"hit/weights/{int8_path.name} --method {meta.get('hit_edge.quantization', ', ?').split(', ')[1]} "
-        "--card hit/weights/MODEL_CARD.md` (windows files from `scripts/train_all.sh`).",
+        + (f"--decode-modes {meta['hit_edge.decode_modes']} " if meta.get("hit_edge.decode_modes", "9") != "9" else "")
+        + "--card hit/weights/MODEL_CARD.md` (windows files from `scripts/train_all.sh`).",
     ]
     if profile_note:
         lines.append(f"- {profile_note}")
@@ -325,12 +338,14 @@ def card_section(int8_path, weights_dir, profile_note: str = "") -> str:
 
 
 def update_card(card_path, section: str) -> Path:
-    """Replace (or append) the ``CARD_HEADING`` section of the model card with ``section``."""
+    """Replace (or append) the section of the model card headed by ``section``'s first line
+    (``CARD_HEADING`` or the heading given to ``card_section``) with ``section``."""
     card_path = Path(card_path)
     text = card_path.read_text()
-    if CARD_HEADING in text:
-        start = text.index(CARD_HEADING)
-        nxt = text.find("\n## ", start + len(CARD_HEADING))
+    heading = section.split("\n", 1)[0]
+    if heading in text:
+        start = text.index(heading)
+        nxt = text.find("\n## ", start + len(heading))
         text = text[:start] + section + ("\n" + text[nxt + 1:] if nxt >= 0 else "")
     else:
         text = text.rstrip("\n") + "\n\n" + section
@@ -349,12 +364,15 @@ def main(argv: list[str] | None = None) -> int:
                         "runs/train/w-us101.npz)")
     p.add_argument("--samples", type=int, default=CalibConfig().samples, help="calibration windows (>= 300)")
     p.add_argument("--all-ops", action="store_true", help="quantize every supported op, not only MatMul/Gemm")
+    p.add_argument("--decode-modes", type=int, default=9,
+                   help="decode only the K most probable modes (quant.export; default all %(default)s)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary (sha256, config) here")
     p.add_argument("--card", type=Path, default=None, metavar="MODEL_CARD.md",
                    help="write/replace the int8 section of this model card (e.g. hit/weights/MODEL_CARD.md)")
     args = p.parse_args(argv)
     cfg = Int8Config(method=args.method, op_types=None if args.all_ops else ("MatMul", "Gemm"),
-                     calib=CalibConfig(paths=tuple(args.calib_windows), samples=args.samples))
+                     calib=CalibConfig(paths=tuple(args.calib_windows), samples=args.samples),
+                     decode_modes=args.decode_modes)
     try:
         info = quantize_checkpoint(args.checkpoint, args.out, cfg, progress=True)
     except ConfigError as exc:
@@ -366,9 +384,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps(info, indent=1) + "\n")
     if args.card is not None:
-        note = ("Chosen by `hit-edge profile` (docs/quant-profile.md): the most pruned int8 static variant within "
-                "+2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split.")
-        update_card(args.card, card_section(args.out, Path(args.out).parent, note))
+        from hit.model import load_checkpoint
+
+        scene = load_checkpoint(args.checkpoint)[0].cfg.scene_level
+        heading, note = (SCENE_CARD_HEADING, SCENE_PROFILE_NOTE) if scene else (CARD_HEADING, PROFILE_NOTE)
+        update_card(args.card, card_section(args.out, Path(args.out).parent, note, heading))
         print(f"updated {args.card}")
     return 0
 

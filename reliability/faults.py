@@ -464,6 +464,7 @@ class FlakyPredictor:
     def __init__(self, inner, raise_on=(), nan_on=()):
         self.inner, self.raise_on, self.nan_on = inner, set(raise_on), set(nan_on)
         self.n_modes, self.n_nodes = inner.n_modes, inner.n_nodes
+        self.is_scene = getattr(inner, "is_scene", False)
         self.calls = 0
         self.failed_batches: list[int] = []      # batch sizes of the failed calls
 
@@ -473,13 +474,14 @@ class FlakyPredictor:
     def predict(self, inputs):
         k = self.calls
         self.calls += 1
-        b = int(np.asarray(inputs["hist"]).shape[0])
+        b = int(np.asarray(inputs["node_mask"]).shape[0])
         if k in self.raise_on:
             self.failed_batches.append(b)
             raise RuntimeError(f"injected inference failure (call {k})")
         if k in self.nan_on:
             self.failed_batches.append(b)
-            inputs = {**inputs, "hist": np.full_like(np.asarray(inputs["hist"], np.float32), np.nan),
+            hist = "agent_hist" if "agent_hist" in inputs else "hist"     # scene-level or window inputs
+            inputs = {**inputs, hist: np.full_like(np.asarray(inputs[hist], np.float32), np.nan),
                       "polar": np.full_like(np.asarray(inputs["polar"], np.float32), np.nan)}
         return self.inner.predict(inputs)
 

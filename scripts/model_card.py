@@ -20,7 +20,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ARTIFACTS = {"hit": "hit-s.pt", "hit-ba": "hit-s-ba.pt", "vlstm": "vlstm.pt"}
+ARTIFACTS = {"hit": "hit-s.pt", "hit-ba": "hit-s-ba.pt", "vlstm": "vlstm.pt", "hit-scene": "hit-s-scene.pt"}
+SCENE_ONNX = "hit-s-scene.onnx"  # the scene-level variant's runtime graph (each agent encoded once per frame)
+SCENE_DECODE_MODES = 3  # its decoder runs the 3 most probable of the 9 modes (quant.export decode_modes)
 
 
 def sha256(path: Path) -> str:
@@ -47,31 +49,53 @@ def acceptance(sim: dict, us: dict) -> str:
     red_u = 1 - hu["rmse_5s"] / cu["rmse_5s"]
     lines.append(f"- US-101 test split, HiT (S) below CV at 2-5 s {_mark(below)}; at 5 s {hu['rmse_5s']:.2f} vs "
                  f"{cu['rmse_5s']:.2f} m ({100 * red_u:.1f} % below, need >= 5 %) {_mark(red_u >= 0.05)}.")
+    if "hit-scene" in sim and "hit-scene" in us:  # the extra variant, its own rows (issue 8 item 7)
+        s_, su = sim["hit-scene"], us["hit-scene"]
+        red_s = 1 - s_["rmse_5s"] / cv["rmse_5s"]
+        both = all(s_[f"rmse_{t}s"] < vl[f"rmse_{t}s"] and s_[f"rmse_{t}s"] < ba[f"rmse_{t}s"] for t in (3, 4, 5))
+        below_s = all(su[f"rmse_{t}s"] < cu[f"rmse_{t}s"] for t in (2, 3, 4, 5))
+        red_su = 1 - su["rmse_5s"] / cu["rmse_5s"]
+        lines.append(f"- Scene-level variant, the same checks: SUMO 5 s {s_['rmse_5s']:.2f} m ({100 * red_s:.1f} % below "
+                     f"CV) {_mark(red_s >= 0.40)}; below V-LSTM and -BA at 3, 4, 5 s {_mark(both)}; US-101 below CV "
+                     f"at 2-5 s {_mark(below_s)}, {100 * red_su:.1f} % below at 5 s {_mark(red_su >= 0.05)}.")
     return "\n".join(lines)
 
 
 def module_gains(sim: dict, us: dict) -> str:
     """Behavior module = HiT vs -BA; interaction module + multimodal decoder = -BA vs V-LSTM."""
-    rows = ["| test set | V-LSTM | -BA | HiT (S) | interaction + decoder (-BA vs V-LSTM) | behavior (HiT vs -BA) |",
-            "|---|---|---|---|---|---|"]
+    scene = "hit-scene" in sim and "hit-scene" in us
+    rows = ["| test set | V-LSTM | -BA | HiT (S) | interaction + decoder (-BA vs V-LSTM) | behavior (HiT vs -BA) |"
+            + (" scene-level | scene-level vs HiT (S) |" if scene else ""),
+            "|---|---|---|---|---|---|" + ("---|---|" if scene else "")]
     for name, r in (("SUMO seed 101", sim), ("US-101 test", us)):
         v, b, h = r["vlstm"]["rmse_5s"], r["hit-ba"]["rmse_5s"], r["hit"]["rmse_5s"]
-        rows.append(f"| {name} | {v:.2f} | {b:.2f} | {h:.2f} | {100 * (b / v - 1):+.1f} % | {100 * (h / b - 1):+.1f} % |")
+        row = f"| {name} | {v:.2f} | {b:.2f} | {h:.2f} | {100 * (b / v - 1):+.1f} % | {100 * (h / b - 1):+.1f} % |"
+        if scene:
+            sc = r["hit-scene"]["rmse_5s"]
+            row += f" {sc:.2f} | {100 * (sc / h - 1):+.1f} % |"
+        rows.append(row)
     return "\n".join(rows) + "\n\n(negative = the module lowers the error)"
 
 
 _DERIVED_ROW = re.compile(r"^\| `(?P<name>[^`]+)` \| derived by .*$", re.M)
 
 
+def derived_source(name: str) -> str:
+    """The shipped checkpoint a derived artifact is made from: ``hit-s-scene*`` from the
+    scene-level variant, every other one from ``hit-s.pt``."""
+    return ARTIFACTS["hit-scene"] if name.startswith("hit-s-scene") else ARTIFACTS["hit"]
+
+
 def refresh_derived(out: Path = ROOT / "hit" / "weights") -> int:
-    """Rewrite the card's derived-artifact rows: current size and sha256, made from which hit-s.pt."""
+    """Rewrite the card's derived-artifact rows: current size and sha256, made from which checkpoint."""
     card = out / "MODEL_CARD.md"
     text = card.read_text()
-    src = sha256(out / "hit-s.pt")
 
     def row(m: re.Match) -> str:
         p = out / m["name"]
-        return (f"| `{p.name}` | derived from `hit-s.pt` (sha256 `{src[:12]}`...) by `scripts/derive_weights.sh` | "
+        src_name = derived_source(p.name)
+        src = sha256(out / src_name)
+        return (f"| `{p.name}` | derived from `{src_name}` (sha256 `{src[:12]}`...) by `scripts/derive_weights.sh` | "
                 f"{p.stat().st_size / 1024:.0f} KiB | - | `{sha256(p)}` |")
 
     text, n = _DERIVED_ROW.subn(row, text)
@@ -86,6 +110,8 @@ def main(run_dir: Path) -> int:
     rows = []
     for name, fname in ARTIFACTS.items():
         src = run_dir / name / "best.pt"
+        if name == "hit-scene" and not src.exists():
+            continue  # a run without the scene-level variant
         dst = out / fname
         shutil.copyfile(src, dst)
         hist = json.loads((run_dir / name / "history.json").read_text())
@@ -96,8 +122,15 @@ def main(run_dir: Path) -> int:
     onnx_path = export_fp32(out / "hit-s.pt", out / "hit-s.onnx")
     rows.append(f"| `{onnx_path.name}` | hit (fp32 ONNX, opset 17, scaled parity <= 1e-5) | "
                 f"{onnx_path.stat().st_size / 1024:.0f} KiB | - | `{sha256(onnx_path)}` |")
-    # artifacts other tools put next to ours (int8 / pruned variants): listed, with their sha256, as derived
     ours = set(ARTIFACTS.values()) | {onnx_path.name}
+    if (out / ARTIFACTS["hit-scene"]).exists() and (run_dir / "hit-scene" / "best.pt").exists():
+        from quant.export import export_checkpoint  # noqa: PLC0415
+        scene = export_checkpoint(out / ARTIFACTS["hit-scene"], out / SCENE_ONNX, decode_modes=SCENE_DECODE_MODES)
+        rows.append(f"| `{scene.name}` | hit-scene (fp32 ONNX, unrolled, `forward_scene`, decoder on the "
+                    f"{SCENE_DECODE_MODES} most probable modes, scaled parity <= 1e-5) | "
+                    f"{scene.stat().st_size / 1024:.0f} KiB | - | `{sha256(scene)}` |")
+        ours.add(scene.name)
+    # artifacts other tools put next to ours (int8 / pruned variants): listed, with their sha256, as derived
     derived = sorted(p for p in out.iterdir() if p.suffix in (".pt", ".onnx") and p.name not in ours)
     derived_rows = "\n".join(f"| `{p.name}` | derived by `quant.*` from the hit-s weights present before this card: STALE, regenerate | "
                               f"{p.stat().st_size / 1024:.0f} KiB | - | `{sha256(p)}` |" for p in derived)
@@ -108,7 +141,9 @@ def main(run_dir: Path) -> int:
     tcfg = json.loads((run_dir / "hit" / "history.json").read_text())["train_config"]
     sim = json.loads((run_dir / "eval-sim" / "metrics.json").read_text())["results"]
     us = json.loads((run_dir / "eval-us101" / "metrics.json").read_text())["results"]
-    card = f"""# Model card: HiT (S), -BA and V-LSTM
+    note_file = run_dir / "hit-scene" / "NOTE.md"  # e.g. trained later than the others, by the same command
+    scene_note = (note_file.read_text().strip() + " ") if note_file.exists() else ""
+    card = f"""# Model card: HiT (S), -BA, V-LSTM and the scene-level variant
 
 Trained by `{budget + " " if budget else ""}bash scripts/train_all.sh` ({wall}; 2-core CPU, shared with other work while it ran),
 code at commit `{commit}` plus the working-tree changes of the commit that adds these weights.
@@ -154,6 +189,16 @@ maneuvers at test time; every RMSE below is of the most likely predicted mode.
 
 {(run_dir / "eval-sim" / "metrics.md").read_text().strip()}
 
+## The scene-level variant (`hit-s-scene.pt`, issue 8 item 7)
+
+`HiTConfig(scene_level=True)` (`hit.model`, choice 9): each agent's history is encoded once per
+frame in its own target-independent terms (own displacement, velocity, acceleration) and the
+target-relative geometry at t0 (Δx, Δy, Δvx, Δvy, ρ, θ) enters inside the attention; behavior
+module and decoder as in HiT (S). Trained and evaluated like the others (`--model hit-scene`),
+an extra variant with its own rows, not a replacement. {scene_note}Its runtime graph
+`{SCENE_ONNX}` encodes each agent once (`HiT.forward_scene`) and decodes only the
+{SCENE_DECODE_MODES} most probable of the 9 modes (the RMSE of the most likely mode is unchanged).
+
 ## Against the acceptance criteria of the model issue (#8)
 
 {acceptance(sim, us)}
@@ -171,11 +216,15 @@ maneuvers at test time; every RMSE below is of the most likely predicted mode.
   which carry little driver signal on SUMO (`docs/behavior-check.md`, AUC 0.54).
 """
     (out / "MODEL_CARD.md").write_text(card)
-    int8 = out / "hit-s-int8.onnx"  # issue 4's runtime default (python -m quant.int8 ... --card): keep its section
-    if int8.exists():
-        from quant.int8 import card_section, update_card  # noqa: PLC0415
+    from quant.int8 import (  # noqa: PLC0415
+        CARD_HEADING, PROFILE_NOTE, SCENE_CARD_HEADING, SCENE_PROFILE_NOTE, card_section, update_card,
+    )
 
-        update_card(out / "MODEL_CARD.md", card_section(int8, out))
+    # the int8 runtime graphs (python -m quant.int8 ... --card) keep their sections
+    for name, heading, note in (("hit-s-int8.onnx", CARD_HEADING, PROFILE_NOTE),
+                                ("hit-s-scene-int8.onnx", SCENE_CARD_HEADING, SCENE_PROFILE_NOTE)):
+        if (out / name).exists():
+            update_card(out / "MODEL_CARD.md", card_section(out / name, out, note, heading))
     print(f"wrote {out / 'MODEL_CARD.md'}")
     return 0
 

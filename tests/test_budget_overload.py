@@ -21,28 +21,52 @@ def test_calibrate_is_the_least_squares_line():
     assert c.predict(10) == pytest.approx(icpt + 10 * slope) and c.predict(0) == 0.0
 
 
+@pytest.mark.parametrize("q", [0.0, 25.0, 50.0, 75.0, 90.0, 100.0])
+def test_cost_quantile_equals_numpy_percentile(q):
+    """The per-frame quantile is computed in Python (cheap); numpy's linear percentile is the reference."""
+    rng = np.random.default_rng(int(q))
+    for n in (1, 2, 5, 16):
+        cm = CostModel(quantile=q)
+        vals = rng.exponential(2.0, size=n)
+        for v in vals:
+            cm.observe_output(float(v))
+        assert cm.output_ms == pytest.approx(float(np.percentile(vals, q)), rel=1e-12, abs=1e-12)
+
+
 def test_one_stall_does_not_shut_the_model_out_a_sustained_slowdown_is_believed():
     c = CostModel(fixed_ms=0.0, per_target_ms=1.0, window=16)
     for _ in range(10):
         c.observe(8, 8.0)                      # 1 ms per target
     c.observe(8, 560.0)                        # one call stalled 70 ms per target
-    assert c.per_target_ms == pytest.approx(1.0)
+    assert c.predict(8) == pytest.approx(8.0)
     for _ in range(8):
         c.observe(8, 16.0)                     # then 2 ms per target, sustained
-    assert c.per_target_ms == pytest.approx(2.0)
-    assert c.per_target_ms == pytest.approx(np.percentile([1.0] * 7 + [70.0] + [2.0] * 8, 75))
+    assert c.predict(8) == pytest.approx(16.0) and c.effective_per_target_ms() == pytest.approx(2.0)
+    assert c.scale == pytest.approx(np.percentile([1.0] * 7 + [70.0] + [2.0] * 8, 75))
+
+
+def test_a_slowdown_seen_on_small_calls_scales_the_whole_line():
+    """A CPU at half speed seen only through calls of 1 target predicts twice the time for 32
+    targets, not more: charging the slower call's fixed part to its one target (ms - fixed) / n
+    would predict 45.8 ms instead of 14.8 and the policy would afford ever smaller calls."""
+    c = CostModel()
+    c.calibrate([(1, 1.2), (4, 1.8), (16, 4.2), (32, 7.4)])   # fixed 1.0, 0.2 per target
+    assert c.fixed_ms == pytest.approx(1.0) and c.per_target_ms == pytest.approx(0.2)
+    for _ in range(16):
+        c.observe(1, 2.4)                      # every call twice as slow as calibrated
+    assert c.predict(32) == pytest.approx(2 * 7.4) and c.affordable(15.0) == 32
 
 
 def test_forgetting_returns_to_the_calibration_so_the_policy_cannot_lock_out():
     c = CostModel(fixed_ms=0.5, window=4)
     c.calibrate([(1, 1.5), (4, 4.5), (16, 16.5)])
-    assert c.prior_ms == pytest.approx(1.0) and c.fixed_ms == pytest.approx(0.5)
+    assert c.per_target_ms == pytest.approx(1.0) and c.fixed_ms == pytest.approx(0.5)
     for _ in range(4):
-        c.observe(4, 400.5)                    # everything stalled: 100 ms per target
+        c.observe(4, 400.5)                    # everything stalled: ~100 ms per target
     assert c.affordable(20.0) == 0
     for _ in range(4):                         # frames that could afford nothing
         c.forget()
-    assert c.per_target_ms == pytest.approx(1.0) and c.affordable(20.0) == 19
+    assert c.scale == 1.0 and c.affordable(20.0) == 19
 
 
 def _plan_reference(n_need, budget, margin, elapsed, c):
@@ -155,3 +179,42 @@ def test_stage_timings_are_recorded_per_frame():
     assert all(v >= 0 for v in st.values()) and st["buffering"] > 0 and st["output"] > 0
     # the stages are parts of processing_time_ms
     assert sum(st.values()) <= d.processing_time_ms + 1e-6
+
+
+class FrozenCost(CostModel):
+    """The linear cost model with fixed numbers (observations ignored): deterministic chunk sizes."""
+
+    def observe(self, n, ms):
+        pass
+
+    def observe_output(self, ms):
+        pass
+
+
+@pytest.mark.parametrize("per_target_ms, expect", [(0.001, "one call"), (1e6, "minimum chunks")])
+def test_chunks_are_as_large_as_half_the_time_left_allows(per_target_ms, expect):
+    """Plenty of time: one call for every target; almost none: calls of overload_chunk (4) targets."""
+    ld = make_load(LoadConfig(n_objects=24))
+    frames = [ld.frame(k) for k in range(41)]
+    rt = _runtime(1000.0)
+    rt.cost = FrozenCost(fixed_ms=0.0, per_target_ms=per_target_ms, output_ms=0.0)
+    for f in frames[:40]:
+        rt.process(f)
+    sizes = []
+    run = rt._run_model
+
+    def spy(keys):
+        sizes.append(len(keys))
+        return run(keys)
+
+    rt._run_model = spy
+    if expect == "minimum chunks":              # plan() lets every target through (predicted cost 0) ...
+        rt.cost.predict = lambda n: 0.0
+        rt.cost.affordable = lambda remaining_ms: 0  # ... but no call is predicted to fit in half the time left
+    p, d = rt.process(frames[40])               # a grid tick: every eligible target needs the model
+    n = int((~p.cv_fallback).sum())
+    assert n > 8 and sum(sizes) == n
+    if expect == "one call":
+        assert sizes == [n]
+    else:
+        assert sizes[:-1] == [4] * (len(sizes) - 1) and 1 <= sizes[-1] <= 4

@@ -201,14 +201,16 @@ def test_card_section_records_provenance_and_replaces_itself(models, tmp_path):
     assert "stale" in card_section(art, wdir)
 
 
-def test_shipped_int8_artifact_if_present():
-    """hit/weights/hit-s-int8.onnx (when shipped): all MatMul/Gemm int8, allow-listed ops, provenance
-    matching a shipped checkpoint, predictions close to that checkpoint in PyTorch."""
+@pytest.mark.parametrize("name", ["hit-s-int8.onnx", "hit-s-scene-int8.onnx"])
+def test_shipped_int8_artifact_if_present(name):
+    """hit/weights/hit-s-int8.onnx and hit-s-scene-int8.onnx (the runtime default; when shipped): all
+    MatMul/Gemm int8, allow-listed ops, provenance matching a shipped checkpoint, predictions close to
+    that checkpoint in PyTorch (on the modes the graph decoded)."""
     from hit.model import load_checkpoint
-    from quant.export import torch_outputs
+    from quant.export import torch_outputs, translate_windows
     from quant.int8 import metadata, sha256
 
-    art = WEIGHTS / "hit-s-int8.onnx"
+    art = WEIGHTS / name
     if not art.exists():
         pytest.skip("no int8 artifact shipped yet")
     require_int8_matmuls(art)
@@ -217,8 +219,12 @@ def test_shipped_int8_artifact_if_present():
     src = WEIGHTS / meta["hit_edge.source_checkpoint"]
     assert sha256(src) == meta["hit_edge.source_sha256"], "int8 artifact is stale: re-run python -m quant.int8"
     model, _ = load_checkpoint(src)
-    x = random_inputs(model.cfg, 16, np.random.default_rng(3))
-    t8, l8 = onnx_outputs(art, x)
+    x = translate_windows(random_inputs(model.cfg, 16, np.random.default_rng(3)))
+    res = onnx_outputs(art, x)
+    t8, l8 = res[0], res[1]
     t32, l32 = torch_outputs(model, x)
+    if len(res) > 2:  # the graph decoded only its most probable modes: compare those
+        assert int(meta["hit_edge.decode_modes"]) == t8.shape[1] < 9
+        t32 = np.take_along_axis(t32, res[2][:, :, None, None], axis=1)
     assert (l8.argmax(1) == l32.argmax(1)).mean() >= 0.75
     assert np.median(np.abs(t8[..., :2] - t32[..., :2])) < 0.5  # metres, on random (off-distribution) inputs

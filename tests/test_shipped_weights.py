@@ -49,3 +49,18 @@ def test_shipped_onnx_matches_shipped_checkpoint():
     for batch, seed, n_nodes in ((3, 5, None), (2, 6, 4)):
         err = parity_errors(model, WEIGHTS / "hit-s.onnx", batch=batch, seed=seed, n_nodes=n_nodes)
         assert err["scaled"] <= 1e-5 and err["abs"] <= 1e-4, err
+
+
+def test_shipped_scene_onnx_matches_shipped_scene_checkpoint():
+    """hit-s-scene.onnx (forward_scene, 3 decoded modes) reproduces hit-s-scene.pt on the modes it chose."""
+    pytest.importorskip("torch")
+    from hit.model import load_checkpoint
+    from quant.export import parity_errors
+
+    model, payload = load_checkpoint(WEIGHTS / "hit-s-scene.pt")
+    assert payload["kind"] == "hit" and model.cfg.scene_level
+    n = sum(p.numel() for p in model.parameters())
+    assert abs(n - 102_400) <= 0.15 * 102_400, n
+    for batch, seed, n_nodes in ((3, 5, None), (2, 6, 4)):
+        err = parity_errors(model, WEIGHTS / "hit-s-scene.onnx", batch=batch, seed=seed, n_nodes=n_nodes)
+        assert err["scaled"] <= 1e-5 and err["abs"] <= 1e-4, err
