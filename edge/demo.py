@@ -343,6 +343,13 @@ def run(args) -> int:
     return run_demo(cfg)
 
 
+def _model_name(model: Path | None) -> str:
+    """The plot title's model: the ONNX file's name (``hit-edge run``'s default when None)."""
+    from .cli import DEFAULT_ONNX
+
+    return f"HiT (S) `{Path(model or DEFAULT_ONNX).name}`"
+
+
 def run_demo(cfg: DemoConfig) -> int:
     """The whole demo (module docstring); returns the exit code."""
     # before numba is imported (it reads the variable once); the children inherit it
@@ -375,8 +382,8 @@ def run_demo(cfg: DemoConfig) -> int:
     picked = pick_samples(samples, cfg.n_plot)
     if picked:
         png = plot_samples(picked, out / "predictions.png", t_origin=t0,
-                           title=f"HiT (S) on the NGSIM US-101 extract, streamed over Zenoh ({data.name}); "
-                                 f"t = seconds into the recording")
+                           title=f"{_model_name(cfg.model)} on the NGSIM US-101 extract, streamed over Zenoh "
+                                 f"({data.name}); t = seconds into the recording")
         summary["plotted objects"] = [{"track_id": s.track_id, "t_s": s.t_obj - t0} for s in picked]
         print(f"plot        {png}")
     else:

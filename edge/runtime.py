@@ -319,8 +319,8 @@ class EdgeRuntime:
         left = b.overload_margin * b.frame_budget_ms - (time.perf_counter() - t_start) * 1e3 - self.cost.output_ms
         return max(b.overload_chunk, self.cost.affordable(0.5 * left))
 
-    def _node_keys(self, keys: np.ndarray, trim: bool | None) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Featurizer rows (B,), node instance keys (B,N') (-1 absent; N' = N, or trimmed after
+    def _node_keys(self, keys: np.ndarray, trim: bool | None) -> tuple[np.ndarray, dict]:
+        """Node instance keys (B,N') (-1 absent; N' = N, or trimmed after
         the last node present in any window of the batch) and the window features of targets
         ``keys`` at the newest tick. Trimming is exact: absent nodes contribute nothing to HiT
         and the ONNX exports have a dynamic node axis. Default: trim when the predictor takes
@@ -337,13 +337,13 @@ class EdgeRuntime:
         f = self._feat.features
         feats = {"polar": f.polar[rows, :, :n_keep], "bie": f.bie[rows, :, :n_keep],
                  "bfe": f.bfe[rows, :, :n_keep], "H": f.H[rows, :n_keep]}
-        return rows, node_keys, feats
+        return node_keys, feats
 
     def window_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of
         ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame).
         trim: see ``_node_keys``."""
-        _, node_keys, feats = self._node_keys(keys, trim)
+        node_keys, feats = self._node_keys(keys, trim)
         node_slots = np.array([[self.buffers.slot_of_key(k) if k >= 0 else -1 for k in row]
                                for row in node_keys.tolist()], np.int64)
         hist, mask = self.buffers.history(node_slots, self._feat_tick)
@@ -357,7 +357,7 @@ class EdgeRuntime:
         t0, source frame; the graph's μ are relative to it). ``agent_hist`` is translated by
         the first target's t0 position (float64 subtraction, then float32: source frames may
         have large coordinates; the model is translation-invariant). trim: see ``_node_keys``."""
-        _, node_keys, feats = self._node_keys(keys, trim)
+        node_keys, feats = self._node_keys(keys, trim)
         present = node_keys >= 0
         uniq, inv = np.unique(node_keys[present], return_inverse=True)
         node_agent = np.zeros(node_keys.shape, np.int64)
