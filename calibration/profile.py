@@ -421,9 +421,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CI size: 64 windows per test set, 300 calibration windows, MinMax only, short latency")
     parser.add_argument("--work", default=d.work, help="where the ONNX variants are built (default %(default)s)")
     parser.add_argument("--out", default=d.out, help="output directory: quant-profile.md and profile/ (default %(default)s)")
-    parser.add_argument("--decode-modes", type=int, default=d.decode_modes,
-                        help="modes the exported decoders run (e.g. 3 for the scene-level runtime graph; NLL and "
-                             "minADE over 9 modes are then not computed; default %(default)s)")
+    from quant.export import add_decode_modes_argument
+
+    add_decode_modes_argument(parser, d.decode_modes)  # e.g. 3 for the scene-level runtime graph
     parser.add_argument("--no-extras", action="store_true", help="skip the fp32 GRU-op and int8 all-ops rows")
     parser.add_argument("--no-progress", action="store_true")
 

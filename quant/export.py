@@ -497,6 +497,13 @@ def export_checkpoint(checkpoint, out, batch: int = 4, tol: float = 1e-5, unroll
     return path
 
 
+def add_decode_modes_argument(p: argparse.ArgumentParser, default: int = N_MODES) -> None:
+    """``--decode-modes K`` (``export_model``'s ``decode_modes``), shared by the export, int8 and profile CLIs."""
+    p.add_argument("--decode-modes", type=int, default=default, metavar="K",
+                   help="the exported decoder runs only the K most probable of the 9 modes (output mode_index; "
+                        "NLL and minADE over 9 modes are then not computable; default %(default)s)")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m quant.export", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -504,8 +511,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out", help="the .onnx file to write")
     p.add_argument("--batch", type=int, default=4, help="trace batch size (>= 2; default %(default)s)")
     p.add_argument("--keep-gru", action="store_true", help="export nn.GRU as the ONNX GRU op (legacy, not NPU-friendly)")
-    p.add_argument("--decode-modes", type=int, default=N_MODES,
-                   help="decode only the K most probable of the 9 modes (output mode_index; default all %(default)s)")
+    add_decode_modes_argument(p)
     args = p.parse_args(argv)
     path = export_checkpoint(args.checkpoint, args.out, args.batch, unroll=not args.keep_gru,
                              decode_modes=args.decode_modes)

@@ -364,8 +364,9 @@ def main(argv: list[str] | None = None) -> int:
                         "runs/train/w-us101.npz)")
     p.add_argument("--samples", type=int, default=CalibConfig().samples, help="calibration windows (>= 300)")
     p.add_argument("--all-ops", action="store_true", help="quantize every supported op, not only MatMul/Gemm")
-    p.add_argument("--decode-modes", type=int, default=9,
-                   help="decode only the K most probable modes (quant.export; default all %(default)s)")
+    from quant.export import add_decode_modes_argument
+
+    add_decode_modes_argument(p)
     p.add_argument("--json", type=Path, default=None, help="also write the summary (sha256, config) here")
     p.add_argument("--card", type=Path, default=None, metavar="MODEL_CARD.md",
                    help="write/replace the int8 section of this model card (e.g. hit/weights/MODEL_CARD.md)")
