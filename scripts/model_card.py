@@ -141,6 +141,9 @@ def main(run_dir: Path) -> int:
     tcfg = json.loads((run_dir / "hit" / "history.json").read_text())["train_config"]
     sim = json.loads((run_dir / "eval-sim" / "metrics.json").read_text())["results"]
     us = json.loads((run_dir / "eval-us101" / "metrics.json").read_text())["results"]
+    repro_file = run_dir / "REPRODUCTION.md"  # a second run compared by scripts/compare_runs.py
+    reproduction = (f"## Reproduction (within ±3 %)\n\n{repro_file.read_text().strip()}\n\n"
+                    if repro_file.exists() else "")
     note_file = run_dir / "hit-scene" / "NOTE.md"  # e.g. trained later than the others, by the same command
     scene_note = (note_file.read_text().strip() + " ") if note_file.exists() else ""
     card = f"""# Model card: HiT (S), -BA, V-LSTM and the scene-level variant
@@ -199,7 +202,7 @@ an extra variant with its own rows, not a replacement. {scene_note}Its runtime g
 `{SCENE_ONNX}` encodes each agent once (`HiT.forward_scene`) and decodes only the
 {SCENE_DECODE_MODES} most probable of the 9 modes (the RMSE of the most likely mode is unchanged).
 
-## Against the acceptance criteria of the model issue (#8)
+{reproduction}## Against the acceptance criteria of the model issue (#8)
 
 {acceptance(sim, us)}
 
