@@ -39,7 +39,7 @@ DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", required=True, metavar="zenoh|can|replay:PATH", help="where track frames come from")
     p.add_argument("--sink", required=True, metavar="zenoh|stdout|file:PATH", help="where predictions go")
-    p.add_argument("--config", metavar="FILE", help="JSON edge config (parts budget/grid/model/cv/loop)")
+    p.add_argument("--config", metavar="FILE", help="JSON edge config (parts budget/grid/model/cv/loop/sanitize)")
     p.add_argument("--model", metavar="FILE.onnx", help="ONNX model (overrides the config)")
     p.add_argument("--cv", action="store_true", help="constant velocity for every object (no model)")
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint tcp/127.0.0.1:PORT")
@@ -130,6 +130,8 @@ def main(cfg: EdgeConfig, source, sink, *, max_frames: int | None = None, send_d
     from .runtime import EdgeRuntime
 
     runtime = EdgeRuntime(cfg)
+    if cfg.loop.warmup:
+        runtime.warmup()     # before subscribing: a live source's first frames never wait behind the JIT
     with source, sink:
         loop = StreamingLoop(source, sink, runtime, max_frames=max_frames, send_diagnostics=send_diagnostics)
         try:

@@ -1,7 +1,7 @@
 """Configuration of the edge runtime: frozen dataclasses with working defaults.
 
 ``EdgeConfig`` composes the parts; ``load_config(path)`` reads a JSON file whose top-level
-keys are the part names (``budget``, ``grid``, ``model``, ``cv``, ``loop``) and whose values
+keys are the part names (``budget``, ``grid``, ``model``, ``cv``, ``loop``, ``sanitize``) and whose values
 override the defaults field by field (unknown keys raise ``ConfigError``)::
 
     {"budget": {"max_targets": 32}, "model": {"onnx_path": "hit-s.onnx", "intra_op_threads": 2}}
@@ -14,6 +14,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from hit.errors import ConfigError
+
+from .sanitize import SanitizeConfig
 
 
 def _bad(owner: str, name: str, value, why: str):
@@ -192,19 +194,22 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class EdgeConfig:
-    """The whole runtime configuration (one of each part)."""
+    """The whole runtime configuration (one of each part; ``sanitize``: the bounds of plausible
+    input, ``edge.sanitize.SanitizeConfig``)."""
 
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     cv: CVConfig = field(default_factory=CVConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    sanitize: SanitizeConfig = field(default_factory=SanitizeConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-_PARTS = {"budget": BudgetConfig, "grid": GridConfig, "model": ModelConfig, "cv": CVConfig, "loop": LoopConfig}
+_PARTS = {"budget": BudgetConfig, "grid": GridConfig, "model": ModelConfig, "cv": CVConfig, "loop": LoopConfig,
+          "sanitize": SanitizeConfig}
 
 
 def config_from_dict(d: dict, base: EdgeConfig | None = None) -> EdgeConfig:

@@ -59,7 +59,8 @@ class DemoConfig:
     the clip, seconds into the recording (duration 0: to its end); speed: replay pace
     factor; model: ONNX file for the runtime (None: ``hit-edge run``'s default model);
     out: output directory; n_plot: objects in the PNG; wire_format: Zenoh payloads;
-    settle_s: wait after the runtime subscribed before publishing (its warm-up);
+    settle_s: extra wait after the runtime subscribed before publishing (0: none needed -- ``hit-edge
+    run`` warms up before it subscribes, and the publisher waits for the subscription);
     idle_s: the runtime stops this long after the last frame; timeout_s: hard limit on the
     streaming phase (None: the clip's wall time + 120 s)."""
 
@@ -71,7 +72,7 @@ class DemoConfig:
     out: Path = Path("runs/demo")
     n_plot: int = 4
     wire_format: str = "binary"
-    settle_s: float = 1.5
+    settle_s: float = 0.0
     idle_s: float = 2.0
     timeout_s: float | None = None
 
@@ -225,7 +226,8 @@ def stream(cfg: DemoConfig, clip_path: Path, n_frames: int, deadline_ms: float, 
             print(f"[2/3] router {router.endpoint}; runtime pid {runtime.pid} (hit-edge run --source zenoh "
                   f"--sink zenoh); waiting for it to subscribe ...", flush=True)
             _wait_for_runtime(session, source_key, runtime, timeout=60.0)
-            time.sleep(cfg.settle_s)               # its warm-up (numba cache, ONNX session) runs after subscribing
+            if cfg.settle_s > 0:
+                time.sleep(cfg.settle_s)
             watcher = Watcher(session, truth.table, sample_every=SAMPLE_EVERY)
             publisher = subprocess.Popen(publisher_command(router.endpoint, clip_path, cfg), stdout=pub_log,
                                          stderr=subprocess.STDOUT, env=env, cwd=paths.REPO_ROOT)

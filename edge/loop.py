@@ -142,7 +142,7 @@ class StreamingLoop:
     # ---- the loop -----------------------------------------------------------------------------
     def run(self) -> Counter:
         """Process frames until a stop condition (module docstring); returns ``stats``."""
-        if self.cfg.warmup:
+        if self.cfg.warmup and not self.runtime.warmed:
             self.runtime.warmup()
         pub = _Publisher(self.sink, self.cfg.publish_queue, self.stats, wait=self.cfg.publish_full == "wait")
         pub.start()

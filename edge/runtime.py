@@ -97,11 +97,12 @@ class EdgeRuntime:
         self._feat_tick: int | None = None
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # key -> (probs (M,), points (M,F,5))
         self.stats: Counter = Counter()
-        self.sanitizer = FrameSanitizer()      # frame-time gate and object checks (edge.sanitize)
+        self.sanitizer = FrameSanitizer(cfg.sanitize)   # frame-time gate and object checks (edge.sanitize)
         self._last_start: float | None = None
         self.cost = CostModel()                  # the overload policy's cost model (edge.overload)
         self.last_stages: dict[str, float] = {}  # ms per stage of the last processed frame
         self.last_ingest_ms = 0.0
+        self.warmed = False                      # warmup() has run
 
     def warmup(self) -> None:
         """Compile the featurizer kernels (numba cache) and run the predictor once, on
@@ -116,6 +117,7 @@ class EdgeRuntime:
         self.predictor.warmup(self.cfg.budget.n_nodes, self.cfg.grid.hist_steps)
         if self.use_model and self.cfg.budget.frame_budget_ms is not None:
             self._calibrate_cost()
+        self.warmed = True
 
     def _calibrate_cost(self, sizes: tuple[int, ...] = (4, 16, 32, 64), reps: int = 3) -> None:
         """Time the model on zero batches of ``sizes`` targets x all nodes (one untimed call, then

@@ -182,3 +182,38 @@ def test_run_summary_reports_source_outages_by_the_sources_own_counter_names():
     code = "".join(p.read_text() for p in (Path(__file__).parent.parent / "transports").glob("*.py"))
     missing = [k for k in OUTAGE_COUNTS if f'"{k}"' not in code]
     assert not missing, missing
+
+
+def test_run_warms_up_once_and_before_subscribing(monkeypatch):
+    """``hit-edge run`` (edge.cli.main) warms the runtime up before it opens the source, so a live
+    source's first frames never queue behind the JIT (the demo's publisher starts once the
+    runtime has subscribed), and the loop does not warm up a second time."""
+    from edge import cli
+    from transports.base import Source
+
+    events = []
+
+    class _Src(Source):
+        def _open(self):
+            events.append("open source")
+
+        def _recv(self, timeout):
+            return None
+
+        @property
+        def exhausted(self):
+            return True
+
+    class _Sink(Sink):
+        def _send(self, frame):
+            pass
+
+    real = EdgeRuntime.warmup
+
+    def warmup(self):
+        events.append("warmup")
+        real(self)
+
+    monkeypatch.setattr(EdgeRuntime, "warmup", warmup)
+    cli.main(EdgeConfig(model=ModelConfig(kind="cv")), _Src("s"), _Sink("k"))
+    assert events == ["warmup", "open source"]

@@ -351,3 +351,22 @@ def test_bad_object_categories_detected_and_nothing_lost():
         no_twin = c.category.startswith(("impossible jump", "id reused"))
         if "crowd" not in c.category and not no_twin:
             assert c.changed == 0, c.to_dict()     # bit-identical to the defect-free twin
+
+
+def test_sanitizer_bounds_come_from_the_edge_config(tmp_path):
+    """A config file's ``sanitize`` part reaches the runtime's sanitizer: a speed the default
+    accepts (60 m/s) is rejected under a 50 m/s bound, counted by reason."""
+    import json
+
+    from edge.config import ModelConfig, load_config
+
+    path = tmp_path / "edge.json"
+    path.write_text(json.dumps({"sanitize": {"max_speed_mps": 50.0}, "model": {"kind": "cv"}}))
+    strict, default = EdgeRuntime(load_config(path)), EdgeRuntime(EdgeConfig(model=ModelConfig(kind="cv")))
+    assert strict.sanitizer.cfg.max_speed_mps == 50.0
+    frame = TrackFrame.from_rows("s", 10.0, 0, track_id=[1, 2], x=[0.0, 5.0], y=[0.0, 30.0], vx=[0.0, 0.0],
+                                 vy=[60.0, 20.0])
+    _, d_strict = strict.process(frame)
+    _, d_default = default.process(frame)
+    assert d_default.predicted == 2 and sum(d_default.invalid.values()) == 0
+    assert d_strict.predicted == 1 and sum(d_strict.invalid.values()) == 1
