@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from hit.inputs import INPUT_NAMES, model_inputs_np, scene_from_windows
+from hit.inputs import INPUT_NAMES, model_inputs_np, scene_from_windows, scene_of_targets
 from quant.calib_data import trimmed_batches
 
 OUTPUT_NAMES = ("traj", "mode_logp")
@@ -70,10 +70,8 @@ def latency_feed(x: dict[str, np.ndarray], names: set[str]) -> dict[str, np.ndar
     target history, node n of window i = agent (i + n) mod B."""
     if "agent_hist" not in names:
         return {k: x[k] for k in INPUT_NAMES if k in names}
-    b, _, n = x["hist_mask"].shape
-    scene = {"agent_hist": np.ascontiguousarray(x["hist"][:, :, 0]), "agent_mask": np.ones(x["hist_mask"].shape[:2], bool),
-             "node_agent": (np.arange(b)[:, None] + np.arange(n)[None, :]) % b}
-    return {k: (scene[k] if k in scene else x[k]) for k in names}
+    scene = scene_of_targets(x)
+    return {k: scene[k] for k in names}
 
 
 def prediction_metrics(traj: np.ndarray, mode_logp: np.ndarray, data, dt: float = 0.2) -> dict:

@@ -45,7 +45,7 @@ import numpy as np
 
 from hit.errors import ConfigError, HitEdgeError, ModelLoadError
 
-from hit.inputs import SCENE_INPUT_NAMES, scene_from_windows
+from hit.inputs import SCENE_INPUT_NAMES, scene_from_windows, scene_of_targets
 
 from .assemble import INPUT_NAMES
 from .config import CVConfig
@@ -165,11 +165,7 @@ class Predictor(ABC):
                "H": np.zeros((b, n, 3), np.float32)}
         win["hist_mask"][:, :, 0] = True
         win["node_mask"][:, 0] = True
-        if not self.is_scene:
-            return win
-        return {**{k: win[k] for k in ("node_mask", "polar", "bie", "bfe", "H")},
-                "agent_hist": np.zeros((b, t, 6), np.float32), "agent_mask": np.ones((b, t), bool),
-                "node_agent": (np.arange(b)[:, None] + np.arange(n)[None, :]) % b}
+        return scene_of_targets(win) if self.is_scene else win
 
     def warmup(self, n_nodes: int, hist_steps: int = 16) -> None:
         """Run once on a zero batch of 2 so first-frame costs (allocation, kernel selection)

@@ -70,3 +70,17 @@ def scene_from_windows(inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray
     for k in ("node_mask", "polar", "bie", "bfe", "H"):
         out[k] = np.ascontiguousarray(inputs[k])
     return {k: out[k] for k in SCENE_INPUT_NAMES}
+
+
+def scene_of_targets(inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Window inputs (``INPUT_NAMES`` -> (B, ...)) -> scene-level inputs with B agents, as at run
+    time when every object is a target and the windows share them: agent i = window i's target
+    (node 0) history, node n of window i = agent (i + n) mod B. For warm-up, cost calibration and
+    latency measurements (the window's own neighbour histories are not used)."""
+    hist, mask = np.asarray(inputs["hist"], np.float32), np.asarray(inputs["hist_mask"], bool)
+    b, _, n = mask.shape
+    out = {"agent_hist": np.ascontiguousarray(hist[:, :, 0]), "agent_mask": np.ascontiguousarray(mask[:, :, 0]),
+           "node_agent": (np.arange(b)[:, None] + np.arange(n)[None, :]) % b}
+    for k in ("node_mask", "polar", "bie", "bfe", "H"):
+        out[k] = np.ascontiguousarray(inputs[k])
+    return {k: out[k] for k in SCENE_INPUT_NAMES}

@@ -356,7 +356,6 @@ class InteractionModule(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.d, self.h = d, cfg.n_heads
-        self.scene_level = cfg.scene_level
         self.embed = nn.Linear(OWN_FEATURES if cfg.scene_level else NODE_FEATURES, cfg.d_embed)
         self.W_geo = nn.Linear(GEO_FEATURES, d) if cfg.scene_level else None  # choice 9
         self.act = nn.LeakyReLU(cfg.leaky_slope)
