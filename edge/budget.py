@@ -71,7 +71,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lock the measured process's memory (mlockall) after warm-up")
     g.add_argument("--no-mlock", dest="mlock", action="store_false", help="do not lock memory")
     g.add_argument("--background-load", type=float, metavar="SHARE",
-                   help="co-located busy process burning this share of each pinned core (duty-cycled, 10 ms)")
+                   help="co-located busy process burning this share of each pinned core (duty-cycled; 0 = none)")
+    g.add_argument("--background-period-us", type=int, default=None,
+                   help="the background load's duty cycle, us (default 10000)")
+    g.add_argument("--background-fifo", type=int, metavar="PRIO",
+                   help="run the background load under SCHED_FIFO at this priority (0 = normal); above "
+                        "--sched-fifo it preempts the runtime: cores at (1 - SHARE) speed, finer-grained "
+                        "than a cgroup quota")
     g = p.add_argument_group("load")
     g.add_argument("--load", choices=("synthetic", "us101"), default=None,
                    help="synthetic lanes (default) or the US-101 extract tiled to --objects")
@@ -103,11 +109,12 @@ def spec_from_args(args) -> BudgetSpec:
     over = {"cpus": parse_cpus(args.cpus) if args.cpus else None, "cpu_quota": args.cpu_quota,
             "cgroup_period_us": args.cgroup_period_us, "threads": args.threads,
             "featurizer_threads": args.featurizer_threads, "sched_fifo": args.sched_fifo, "mlock": args.mlock,
-            "background_load": args.background_load, "load": args.load, "overload_chunk": args.overload_chunk,
+            "background_load": args.background_load, "background_period_us": args.background_period_us,
+            "background_fifo": args.background_fifo, "load": args.load, "overload_chunk": args.overload_chunk,
             "objects": args.objects, "frames": args.frames, "rate_hz": args.rate, "sensor_hz": args.sensor_hz,
             "seed": args.seed, "deadline_ms": args.deadline_ms, "budget_ms": args.budget_ms,
             "overload_margin": args.overload_margin, "model": args.model, "config": args.config}
-    off = {k: None for k in ("cpu_quota", "sched_fifo") if over[k] == 0}
+    off = {k: None for k in ("cpu_quota", "sched_fifo", "background_fifo") if over[k] == 0}
     over.update({k: None for k in off})
     if args.no_overload:
         over["overload"] = False
@@ -186,7 +193,8 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
     proc = None
     try:
         if spec.background_load > 0:
-            bg = BackgroundLoad(cpus, spec.background_load).start()
+            bg = BackgroundLoad(cpus, spec.background_load, period_s=spec.background_period_us / 1e6,
+                                priority=spec.background_fifo or 0).start()
             limits["background_load_pids"] = [p.pid for p in bg.procs]
         t_spawn = time.monotonic()
         proc = subprocess.Popen([sys.executable, "-m", "edge.budget_child", str(spec_path), str(out_dir)],
@@ -194,6 +202,8 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
         lines = _Lines(proc.stdout)
         ready = _wait_json(lines, "ready", 600.0, proc)
         limits.update(_limits_readback(spec, proc.pid, ready, quota))
+        if bg is not None:
+            limits["background_load_readback"] = bg.readback()
         for key in ("cgroup_error", "fifo_error", "mlock_error"):
             if ready.get(key):
                 notes.append(ready[key])
@@ -267,7 +277,9 @@ def _limits_readback(spec: BudgetSpec, pid: int, ready: dict, quota: CpuQuota | 
            "requested": {"cpus": list(spec.cpus) if spec.cpus else None, "cpu_quota_per_core": spec.cpu_quota,
                          "cgroup_period_us": spec.cgroup_period_us, "threads": spec.threads,
                          "sched_fifo": spec.sched_fifo, "mlock": spec.mlock,
-                         "background_load": spec.background_load},
+                         "background_load": spec.background_load,
+                         "background_period_us": spec.background_period_us,
+                         "background_fifo": spec.background_fifo},
            "readback_ready": rb, "child_affinity_self": ready.get("affinity"),
            "onnxruntime_session": ready.get("ort"), "numba_threads": ready.get("numba_threads"),
            "numba_max_threads": ready.get("numba_max_threads"), "thread_env": ready.get("thread_env")}

@@ -16,7 +16,7 @@ from .config import read_config_file
 
 PRESETS_FILE = Path(__file__).resolve().parent / "budget_presets.toml"
 PRESET_KEYS = ("description", "cpus", "cpu_quota", "cgroup_period_us", "threads", "featurizer_threads", "sched_fifo", "mlock",
-               "background_load", "overload_margin", "overload_chunk")
+               "background_load", "background_period_us", "background_fifo", "overload_margin", "overload_chunk")
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,9 @@ class BudgetSpec:
     is 1); featurizer_threads: threads of the streaming featurizer (<= threads);
     sched_fifo: SCHED_FIFO priority 1..99 (None: normal scheduling); mlock: lock the measured
     process's memory (mlockall) after warm-up; background_load: share of each core a
-    co-located busy process burns (0: none).
+    co-located busy process burns (0: none), duty-cycled every ``background_period_us``, under
+    SCHED_FIFO ``background_fifo`` (None: normal scheduling; above ``sched_fifo`` it preempts
+    the measured process: a finer-grained slowdown than a cgroup budget, ``edge.cpulimits.BackgroundLoad``).
     Load -- load: "synthetic" or "us101" (``edge.budget_load``); objects per frame; frames;
     rate_hz: frames released per wall-clock second (paced); sensor_hz: the data's rate (its
     time step is 1 / sensor_hz; a rate_hz above it replays the data faster); seed.
@@ -50,6 +52,8 @@ class BudgetSpec:
     sched_fifo: int | None = None
     mlock: bool = False
     background_load: float = 0.0
+    background_period_us: int = 10_000
+    background_fifo: int | None = None
     overload_margin: float = 0.8
     overload_chunk: int = 8
     load: str = "synthetic"
@@ -78,6 +82,10 @@ class BudgetSpec:
             raise ConfigError(f"sched_fifo={self.sched_fifo}: a SCHED_FIFO priority in 1..99, or none")
         if not 0.0 <= self.background_load <= 1.0:
             raise ConfigError(f"background_load={self.background_load}: a share of each core in [0, 1]")
+        if not 100 <= int(self.background_period_us) <= 1_000_000:
+            raise ConfigError(f"background_period_us={self.background_period_us}: must be in 100..1000000 us")
+        if self.background_fifo is not None and not 1 <= int(self.background_fifo) <= 99:
+            raise ConfigError(f"background_fifo={self.background_fifo}: a SCHED_FIFO priority in 1..99, or none")
         for name in ("rate_hz", "deadline_ms", "budget_ms"):
             if not float(getattr(self, name)) > 0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be > 0")

@@ -320,36 +320,65 @@ class CpuQuota:
 
 _BURN = """
 import os, sys, time
-cpu, share, period = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+cpu, share, period, prio = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 os.sched_setaffinity(0, {cpu})
+if prio:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
 busy = share * period
+clock = time.perf_counter
+due = clock()
 while True:
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < busy:
+    t0 = clock()
+    while clock() - t0 < busy:
         pass
-    time.sleep(max(0.0, period - (time.perf_counter() - t0)))
+    due = max(due + period, clock())   # a fixed schedule; never catch up after a preemption
+    time.sleep(max(0.0, due - clock()))
 """
 
 
 @dataclass
 class BackgroundLoad:
     """One busy-loop process per CPU in ``cpus``, each burning ``share`` of every ``period_s``
-    (duty-cycled). ``start()`` / ``stop()``; a context manager."""
+    (duty-cycled on a fixed schedule), outside any cgroup of the harness. ``start()`` / ``stop()``;
+    a context manager.
+
+    ``priority`` 0: normal scheduling -- a co-located job the kernel shares the CPU with.
+    ``priority`` 1..99: SCHED_FIFO at that priority -- above a measured process of lower FIFO
+    priority it *preempts* it for ``share`` of every period (its sleep is an hrtimer, so the
+    wake-up is exact to ~0.05 ms, unlike the tick-granular enforcement of a cgroup budget):
+    with ``period_s`` 1 ms and share 0.5 the CPU left to the measured process alternates
+    0.5 ms on / 0.5 ms off, a core at half speed (``benchmarks/bench_budget_quota.py``).
+    A FIFO load may not burn a whole core: the kernel caps real-time tasks at
+    ``sched_rt_runtime_us`` per ``sched_rt_period_us`` (95 %) per CPU.
+    """
 
     cpus: tuple[int, ...]
     share: float
     period_s: float = 0.01
+    priority: int = 0
     procs: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.share <= 1.0:
             raise ConfigError(f"background load {self.share}: must be a share of each core in (0, 1]")
+        if not 0.0 < self.period_s <= 1.0:
+            raise ConfigError(f"background load period {self.period_s} s: must be in (0, 1] s")
+        if not 0 <= int(self.priority) <= 99:
+            raise ConfigError(f"background load priority {self.priority}: 0 (normal) or a SCHED_FIFO priority 1..99")
+        if self.priority and self.share > 0.9:
+            raise ConfigError(f"background load {self.share} under SCHED_FIFO: at most 0.9 of a core "
+                              "(the kernel throttles real-time tasks above 95 %)")
 
     def start(self) -> BackgroundLoad:
         for cpu in self.cpus:
             self.procs.append(subprocess.Popen([sys.executable, "-c", _BURN, str(cpu), str(self.share),
-                                                str(self.period_s)], stdin=subprocess.DEVNULL))
+                                                str(self.period_s), str(int(self.priority))],
+                                               stdin=subprocess.DEVNULL))
         return self
+
+    def readback(self) -> list[dict]:
+        """Per load process, what the OS says (``readback``: affinity, scheduling policy and priority)."""
+        return [readback(p.pid) for p in self.procs if p.poll() is None]
 
     def stop(self) -> None:
         for p in self.procs:

@@ -130,3 +130,59 @@ def test_background_load_is_pinned_and_stopped():
         assert cpus_allowed_list(pids[0]) == "0" and readback(pids[0])["sched_getaffinity"] == [0]
     assert all(not Path(f"/proc/{p}").exists() or "zombie" in Path(f"/proc/{p}/status").read_text()
                for p in pids)
+
+
+def test_background_load_config_is_checked():
+    with pytest.raises(ConfigError, match="priority"):
+        BackgroundLoad((0,), share=0.5, priority=100)
+    with pytest.raises(ConfigError, match="95 %"):
+        BackgroundLoad((0,), share=0.95, priority=60)
+    with pytest.raises(ConfigError, match="period"):
+        BackgroundLoad((0,), share=0.5, period_s=0.0)
+    with pytest.raises(ConfigError, match="background_fifo"):
+        BudgetSpec(background_fifo=0)
+    with pytest.raises(ConfigError, match="background_period_us"):
+        BudgetSpec(background_period_us=10)
+
+
+_FIFO_LOOP = """
+import json, os, resource, sys, time
+os.sched_setaffinity(0, {int(sys.argv[1])})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+clock = time.perf_counter
+t0 = last = clock()
+gaps = []
+while clock() - t0 < 1.0:
+    t = clock()
+    if t - last > 3e-4:
+        gaps.append(t - last)
+    last = t
+ru = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"share": (ru.ru_utime + ru.ru_stime) / (clock() - t0), "gaps": gaps}))
+"""
+
+
+def test_fifo_background_load_preempts_a_lower_priority_process_on_its_duty_cycle():
+    """A SCHED_FIFO load above a FIFO busy loop leaves it about (1 - share) of the CPU, in gaps of
+    about share x period (not tick-sized lumps). Read back: the load runs SCHED_FIFO at its
+    priority, pinned. Skips where SCHED_FIFO is refused."""
+    import json
+    import subprocess
+    import sys
+
+    cpu = max(os.sched_getaffinity(0))
+    with BackgroundLoad((cpu,), share=0.5, period_s=0.001, priority=20) as bg:
+        time.sleep(0.2)
+        rb = bg.readback()
+        assert len(rb) == 1 and rb[0]["sched_getaffinity"] == [cpu]
+        if rb[0]["sched_policy"] != "SCHED_FIFO":
+            pytest.skip("SCHED_FIFO refused here (no CAP_SYS_NICE)")
+        assert rb[0]["sched_priority"] == 20
+        out = subprocess.run([sys.executable, "-c", _FIFO_LOOP, str(cpu)], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    # without the load the loop would get ~1.0 of the CPU; with it about half (other jobs only lower it)
+    assert 0.2 < r["share"] < 0.7
+    gaps = sorted(r["gaps"])
+    assert len(gaps) > 200  # one gap per 1 ms period, not a few long stalls
+    assert gaps[len(gaps) // 2] < 0.002  # median gap ~0.5 ms (a 4 ms-tick budget would give ~4 ms)

@@ -115,9 +115,14 @@ def test_series_stats_of_nothing_and_nan():
 
 def test_presets_file():
     presets = load_presets()
-    assert {"2core-full", "2core-50pct", "1core-25pct"} <= set(presets)
+    assert {"2core-full", "2core-50pct", "2core-50pct-quota", "1core-25pct"} <= set(presets)
     s = spec_from("2core-50pct", objects=64)
-    assert s.cpus == (0, 1) and s.cpu_quota == 0.5 and s.objects == 64 and s.profile == "2core-50pct"
+    # half speed by a FIFO load above the runtime, on a 1 ms duty cycle; no cgroup budget
+    assert s.cpus == (0, 1) and s.cpu_quota is None and s.objects == 64 and s.profile == "2core-50pct"
+    assert (s.background_load, s.background_period_us, s.background_fifo) == (0.5, 1000, 60)
+    assert s.background_fifo > s.sched_fifo
+    q = spec_from("2core-50pct-quota")
+    assert q.cpu_quota == 0.5 and q.cgroup_period_us == 2000 and q.background_load == 0
     assert spec_from("2core-full").cpu_quota is None
     assert spec_from("1core-25pct", threads=1).cpus == (0,)
     with pytest.raises(ConfigError, match="unknown budget profile"):
