@@ -319,20 +319,18 @@ class CpuQuota:
 
 
 _BURN = """
-import os, sys, time
+import math, os, sys, time
 cpu, share, period, prio = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 os.sched_setaffinity(0, {cpu})
 if prio:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+clock = time.monotonic          # CLOCK_MONOTONIC: the same clock in every process
 busy = share * period
-clock = time.perf_counter
-due = clock()
 while True:
-    t0 = clock()
-    while clock() - t0 < busy:
+    start = math.floor(clock() / period) * period   # busy in [k P, k P + busy) of absolute time,
+    while clock() < start + busy:                   # so every load process burns in phase
         pass
-    due = max(due + period, clock())   # a fixed schedule; never catch up after a preemption
-    time.sleep(max(0.0, due - clock()))
+    time.sleep(max(0.0, start + period - clock()))
 """
 
 
@@ -341,6 +339,11 @@ class BackgroundLoad:
     """One busy-loop process per CPU in ``cpus``, each burning ``share`` of every ``period_s``
     (duty-cycled on a fixed schedule), outside any cgroup of the harness. ``start()`` / ``stop()``;
     a context manager.
+
+    The processes burn **in phase**: each is busy during [k P, k P + share P) of the system's
+    monotonic clock. Out of phase (each on its own schedule, drifting), a real-time thread of the
+    measured process would migrate to whichever CPU is free at the moment and get up to the whole
+    of a core (measured: 0.47-0.89 of a core per 50 ms, drifting), not ``1 - share``.
 
     ``priority`` 0: normal scheduling -- a co-located job the kernel shares the CPU with.
     ``priority`` 1..99: SCHED_FIFO at that priority -- above a measured process of lower FIFO

@@ -186,3 +186,41 @@ def test_fifo_background_load_preempts_a_lower_priority_process_on_its_duty_cycl
     gaps = sorted(r["gaps"])
     assert len(gaps) > 200  # one gap per 1 ms period, not a few long stalls
     assert gaps[len(gaps) // 2] < 0.002  # median gap ~0.5 ms (a 4 ms-tick budget would give ~4 ms)
+
+
+_TWO_CPU_LOOP = """
+import json, os, sys, time
+os.sched_setaffinity(0, {int(c) for c in sys.argv[1].split(",")})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+clock = time.perf_counter
+t0 = clock()
+shares = []
+while clock() - t0 < 1.0:
+    a, c = clock(), time.thread_time()
+    while clock() - a < 0.05:
+        pass
+    shares.append((time.thread_time() - c) / (clock() - a))
+print(json.dumps(shares))
+"""
+
+
+@pytest.mark.skipif(N_CPUS < 2, reason="needs 2 CPUs")
+def test_fifo_background_loads_burn_in_phase_so_a_thread_cannot_escape_to_the_other_cpu():
+    """Loads on two CPUs burn at the same moments: a FIFO thread allowed on both CPUs still gets
+    about (1 - share) of one core in every 50 ms slice. (Out of phase it migrated to whichever CPU
+    was free and got up to ~0.9.)"""
+    import json
+    import subprocess
+    import sys
+
+    cpus = sorted(os.sched_getaffinity(0))[:2]
+    with BackgroundLoad(tuple(cpus), share=0.5, period_s=0.001, priority=20) as bg:
+        time.sleep(0.2)
+        if any(r["sched_policy"] != "SCHED_FIFO" for r in bg.readback()):
+            pytest.skip("SCHED_FIFO refused here (no CAP_SYS_NICE)")
+        out = subprocess.run([sys.executable, "-c", _TWO_CPU_LOOP, ",".join(map(str, cpus))],
+                             capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    shares = json.loads(out.stdout)
+    assert len(shares) >= 10
+    assert max(shares) < 0.7  # never (nearly) a whole core: the free halves coincide
