@@ -43,8 +43,15 @@ from numba import njit
 
 from calibration.behavior_check import per_vehicle, read_drivers, separation
 from featurizer.api import featurize_windows
-from featurizer.config import Calibration, FeaturizerConfig, pack_params
+from featurizer.config import (
+    KINEMATIC_BFE_SCALE,
+    KINEMATIC_BIE_SCALE,
+    Calibration,
+    FeaturizerConfig,
+    pack_params,
+)
 from featurizer.kernels_fuzzy import window_scores
+from featurizer.kernels_kinematic import MIN_GAP, SAME_LANE_DX
 from hit.errors import DataFormatError
 
 STUDY_DIR = Path("runs/study")
@@ -344,8 +351,9 @@ def part_visibility(scenes, out=sys.stdout):
 
 
 # --------------------------------------------------------------------------- variants
-SAME_LANE_DX = 1.5      # m, |lateral offset| below which a node counts as in the same lane
-MIN_GAP = 2.0           # m, floor of the centre-to-centre gap in the inverse time headway
+# SAME_LANE_DX [m] (|lateral offset| below which a node counts as in the same lane) and MIN_GAP [m]
+# (floor of the centre-to-centre gap in the inverse time headway) live in featurizer.kernels_kinematic,
+# the numba version of kinematic_series (FeaturizerConfig.criteria = "kinematic").
 KINEMATIC_NAMES = ("inverse time headway [1/s]", "speed above neighbours [m/s]", "|lateral speed| [m/s]")
 
 
@@ -420,10 +428,9 @@ def fit_kinematic_scales(scenes, quantile=0.95):
             tuple(float(max(np.quantile(rt[:, k], quantile), 1e-3)) for k in range(3)))
 
 
-# Fitted by fit_kinematic_scales(train scenes, 0.95) (``--part variants`` prints them); frozen
-# here so the held-out check does not refit on the held-out scenes.
-KINEMATIC_BIE_SCALE = (0.4971, 7.48, 0.9702)
-KINEMATIC_BFE_SCALE = (0.0352, 0.8643, 0.0195)
+# KINEMATIC_BIE_SCALE / KINEMATIC_BFE_SCALE: fitted by fit_kinematic_scales(train scenes, 0.95)
+# (``--part variants`` prints them); frozen in featurizer.config (imported above) so the held-out
+# check does not refit on the held-out scenes and the featurizer's kinematic criteria use them.
 
 
 def kinematic_calibration() -> Calibration:

@@ -29,6 +29,9 @@ class Features:
     cent (W, T, N, 3) float32: J(D) dynamic degree, J(C) dynamic closeness, J(E) eigenvector.
     bie (W, T, N, 3) float32: |∂J/∂t| [1/s · J]; zero where undefined (step 0, absence).
     bfe (W, T, N, 3) float32: |∂²J/∂t²| [1/s² · J]; zero where undefined (steps 0-1, absence).
+        With ``FeaturizerConfig.criteria = "kinematic"``: bie = the level of inverse time
+        headway [1/s], speed above the neighbours [m/s], |lateral speed| [m/s] (zero where
+        absent) and bfe = its rate |x_t - x_{t-1}|/dt (zero where absent at t or t-1).
     bie_n, bfe_n (W, T, N, 3) float32: normalised to [0, 1] with the calibration scales.
     step_score (W, T, N) float32: per-step aggressiveness z_t from the rules (0 where no pair).
     score (W, N) float32: aggressiveness s ∈ [0, 1] (q-ROFWEBM); 0 for absent nodes.
@@ -113,9 +116,14 @@ def featurize_windows(hist, hist_mask, cfg: FeaturizerConfig | None = None,
 
     hist (W, T=16, N<=K+1, 6) float32: x, y [m], vx, vy [m/s], ax, ay [m/s²], road frame, node 0
     = target; hist_mask (W, T, N) bool. Returns :class:`Features` (float32 outputs).
+
+    ``cfg.criteria`` picks the score's criteria ("centrality": bie/bfe = |∂J/∂t|, |∂²J/∂t²|;
+    "kinematic": bie = level, bfe = rate of inverse time headway [1/s], speed above the
+    neighbours [m/s], |lateral speed| [m/s], ``featurizer.kernels_kinematic``). Without
+    ``calib`` the default for the criteria is used (``Calibration.for_criteria``).
     """
     cfg = cfg or FeaturizerConfig()
-    calib = calib or Calibration.default()
+    calib = calib or Calibration.for_criteria(cfg.criteria)
     hist, hist_mask = check_windows(hist, hist_mask, cfg)
     w, t, n, _ = hist.shape
     out = alloc_features(w, t, n)

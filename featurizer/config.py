@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 
@@ -60,7 +60,19 @@ P_NORM_BFE = 35     # 3 values: BFE scale per criterion
 P_BP_BIE = 38       # 5 values: L_end, M_start, M_peak, M_end, H_start of the BIE sets
 P_BP_BFE = 43       # 5 values: same for BFE
 P_EIG_WMIN = 48     # ā below this is no edge for the eigenvector centrality
-N_PARAMS = 49
+P_CRITERIA = 49     # criteria of the score: 0.0 = centrality derivatives (paper), 1.0 = kinematic
+N_PARAMS = 50
+
+#: FeaturizerConfig.criteria values -> the P_CRITERIA code the kernels read
+CRITERIA = {"centrality": 0.0, "kinematic": 1.0}
+
+# Normalisation scales of the kinematic criteria (criteria="kinematic"; featurizer.kernels_kinematic):
+# the 95th percentile of the targets' level (BIE role) and rate (BFE role) on the behavior-study
+# train scenes (calibration.behavior_study.fit_kinematic_scales, docs/behavior-check.md), frozen.
+# Order: inverse time headway [1/s], speed above neighbours [m/s], |lateral speed| [m/s]; the BFE
+# role in the same units per second.
+KINEMATIC_BIE_SCALE = (0.4971, 7.48, 0.9702)
+KINEMATIC_BFE_SCALE = (0.0352, 0.8643, 0.0195)
 
 
 @dataclass(frozen=True)
@@ -70,6 +82,12 @@ class FeaturizerConfig:
     Budget: ``max_neighbors`` (K) neighbours + the target = ``n_nodes`` nodes, ``hist_steps``
     steps. Past the budget the nearest K (Euclidean distance at the newest step) are kept and
     the others counted (``n_shed``); the offline windows already arrive trimmed.
+
+    ``criteria`` picks what the aggressiveness score fuzzifies: ``"centrality"`` (default, the
+    paper: BIE/BFE = |∂J/∂t|, |∂²J/∂t²| of J(D), J(C), J(E)) or ``"kinematic"`` (BIE = the level,
+    BFE = the rate of inverse time headway, speed above the neighbours and |lateral speed|;
+    ``featurizer.kernels_kinematic``; offline windows only, see that module). Centralities and
+    polar features are the same in both.
     """
 
     hist_steps: int = 16                 # T
@@ -104,6 +122,7 @@ class FeaturizerConfig:
     # streaming neighbour region, as hit.data.windows (lanes unknown): |dx| <= lateral, |dy| <= along
     stream_region_lateral: float = 6.0   # m
     stream_region_along: float = 27.432  # m (90 ft, CS-LSTM grid)
+    criteria: str = "centrality"         # "centrality" | "kinematic" (score criteria, see above)
 
     @property
     def n_nodes(self) -> int:
@@ -139,6 +158,8 @@ class FeaturizerConfig:
             bad("eig_max_iter", "need >= 1")
         if self.stream_capacity < 2:
             bad("stream_capacity", "need >= 2")
+        if self.criteria not in CRITERIA:
+            bad("criteria", f"unknown criteria; choose one of {', '.join(repr(c) for c in CRITERIA)}")
 
 
 def _default_scales():
@@ -220,6 +241,20 @@ class Calibration:
         return cls.from_dict(d, str(path))
 
     @classmethod
+    def for_criteria(cls, criteria: str) -> Calibration:
+        """The shipped default for ``FeaturizerConfig.criteria``: :meth:`default` for
+        "centrality"; for "kinematic" the same breakpoints with ``KINEMATIC_BIE_SCALE`` /
+        ``KINEMATIC_BFE_SCALE`` (version "kinematic-train-fit")."""
+        if criteria not in CRITERIA:
+            raise ConfigError(f"criteria={criteria!r}: unknown criteria; choose one of "
+                              f"{', '.join(repr(c) for c in CRITERIA)}")
+        base = cls.default()
+        if criteria == "centrality":
+            return base
+        return replace(base, version="kinematic-train-fit", bie_scale=KINEMATIC_BIE_SCALE,
+                       bfe_scale=KINEMATIC_BFE_SCALE)
+
+    @classmethod
     def default(cls) -> Calibration:
         """The shipped default (featurizer/data/calib-v1.json; Appendix-D breakpoints)."""
         ref = resources.files("featurizer") / "data" / DEFAULT_CALIB_RESOURCE
@@ -271,4 +306,5 @@ def pack_params(cfg: FeaturizerConfig, calib: Calibration) -> np.ndarray:
     p[P_NORM_BFE:P_NORM_BFE + 3] = calib.bfe_scale
     p[P_BP_BIE:P_BP_BIE + 5] = calib.bie_breaks
     p[P_BP_BFE:P_BP_BFE + 5] = calib.bfe_breaks
+    p[P_CRITERIA] = CRITERIA[cfg.criteria]
     return p

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from featurizer.config import FASTMATH, P_S_HIGH, P_S_LOW
+from featurizer.config import FASTMATH, P_CRITERIA, P_S_HIGH, P_S_LOW
 from featurizer.kernels_fuzzy import (
     gamma_by_age,
     step_criteria,
@@ -18,6 +18,7 @@ from featurizer.kernels_fuzzy import (
     window_scores,
 )
 from featurizer.kernels_graph import graph_step
+from featurizer.kernels_kinematic import kinematic_levels, kinematic_window_scores
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -42,7 +43,12 @@ def _scratch(n_t, n_nodes):
 def featurize_one(hist, mask, p, sc, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep,
                   score, valid, hinc):
     """One window. hist (T, N, 6) float32, mask (T, N) bool. Outputs float32 except valid.
-    Returns the number of eigenvector solves that hit the iteration budget."""
+    Returns the number of eigenvector solves that hit the iteration budget.
+
+    The score's criteria follow p[P_CRITERIA]: 0 = the centralities' derivatives
+    (``kernels_fuzzy.window_scores``), 1 = the kinematic levels and rates
+    (``kernels_kinematic``; the levels are written into the ``cent`` scratch once the
+    centralities have been copied out). Polar features and centralities are the same in both."""
     idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, cent, pres, work = sc
     n_t = hist.shape[0]
     n_nodes = hist.shape[1]
@@ -66,7 +72,11 @@ def featurize_one(hist, mask, p, sc, polar_out, cent_out, bie, bfe, bie_n, bfe_n
                 cent[t, i, k] = cent_t[i, k]
                 cent_out[t, i, k] = cent_t[i, k]
             warm[i] = cent_t[i, 2] if pres[t, i] else 0.0
-    window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work)
+    if p[P_CRITERIA] > 0.5:
+        kinematic_levels(hist, mask, cent)
+        kinematic_window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work)
+    else:
+        window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work)
     return n_fail
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from featurizer.api import Features, alloc_features
 from featurizer.config import Calibration, FeaturizerConfig, pack_params
 from featurizer.kernels_window import stream_frame, stream_frame_serial
-from hit.errors import BudgetExceeded, DataFormatError
+from hit.errors import BudgetExceeded, ConfigError, DataFormatError
 
 
 @dataclass
@@ -60,6 +60,10 @@ class StreamingFeaturizer:
         Memory: the per-(target, object, step) cache is C² T (5 float64 + 16 float32 + 1 byte)
         = 43 MB at stream_capacity C = 160, T = 16 (allocated zeroed, pages touched on use)."""
         self.cfg = cfg or FeaturizerConfig()
+        if self.cfg.criteria != "centrality":
+            raise ConfigError(f"StreamingFeaturizer: criteria={self.cfg.criteria!r} is implemented for offline "
+                              "windows only (featurizer.kernels_kinematic); the streaming path computes the "
+                              "paper's centrality criteria")
         self.calib = calib or Calibration.default()
         self._p = pack_params(self.cfg, self.calib)
         c, t, n = self.cfg.stream_capacity, self.cfg.hist_steps, self.cfg.n_nodes

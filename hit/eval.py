@@ -23,6 +23,10 @@ weighted mean of the modes, and of the most likely mode split into windows whose
 predicted right / wrong with the wrong ones' share of the squared error at 5 s. They say whether
 a gap is in the modes or in the mode choice.
 
+Featurizer criteria: each HiT checkpoint is evaluated on features computed with the criteria it
+was trained with (``hit-edge train --criteria``, stored as ``extra.train_config.criteria``;
+checkpoints without the key: "centrality"); the windows are featurized once per criteria used.
+
 Constant velocity and constant acceleration (``hit.baselines_kinematic``) are always
 added unless ``--no-baselines``. Output: ``DIR/metrics.json`` and ``DIR/metrics.md``
 (a Markdown table), and the table on stdout.
@@ -33,6 +37,7 @@ import argparse
 import json
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +49,14 @@ from hit.errors import ConfigError
 from hit.losses import bivariate_nll
 from hit.metrics import HORIZONS_S, ade, fde, min_ade, rmse_at
 from hit.model import HiT, load_checkpoint
-from hit.train import SPLIT_NAMES, WindowData, load_window_data, predict
+from hit.train import (
+    SPLIT_NAMES,
+    WindowData,
+    checkpoint_criteria,
+    featurize,
+    load_window_data,
+    predict,
+)
 
 
 def mixture_nll(traj: np.ndarray, mode_logp: np.ndarray, fut: np.ndarray) -> float:
@@ -121,21 +133,36 @@ def evaluate(paths, split: str, checkpoints: dict[str, Path], baselines: bool = 
         raise ConfigError(f"--split {split!r}: choose from {(*SPLIT_NAMES, 'all')}")
     torch.set_num_threads(threads)
     models = {name: load_checkpoint(p) for name, p in checkpoints.items()}
-    needs_features = any(isinstance(m, HiT) for m, _ in models.values())  # polar: featurizer
-    data = load_window_data(paths, SPLIT_NAMES.get(split), max_windows, seed, needs_features, threads, progress)
+    criteria = eval_criteria(models)
+    used = list(dict.fromkeys(criteria.values()))  # first-seen order
+    needs_features = bool(used)  # polar: featurizer
+    data = load_window_data(paths, SPLIT_NAMES.get(split), max_windows, seed, needs_features, threads, progress,
+                            used[0] if used else "centrality")
+    feats = {c: (data.features if i == 0 else featurize(data.hist, data.hist_mask, threads, progress=progress,
+                                                          criteria=c)) for i, c in enumerate(used)}
     rows: dict[str, dict] = {}
     if baselines:
         kcfg = KinematicConfig(fut_steps=data.fut.shape[1])
         for name, fn in KINEMATIC_BASELINES.items():
             rows[name.upper()] = trajectory_metrics(fn(data.hist, kcfg), data.fut, kcfg.dt)
     for name, (model, payload) in models.items():
-        rows[name] = model_metrics(model, data, progress=progress, name=name, diagnostics=diagnostics)
+        d = replace(data, features=feats[criteria[name]]) if name in criteria else data
+        rows[name] = model_metrics(model, d, progress=progress, name=name, diagnostics=diagnostics)
         rows[name]["checkpoint"] = str(checkpoints[name])
+        if name in criteria:
+            rows[name]["criteria"] = criteria[name]
         rows[name]["parameters"] = sum(p.numel() for p in model.parameters())
     counts = np.bincount(3 * data.lat + data.lon, minlength=9)
     return {"windows": len(data), "split": split, "paths": [str(p) for p in paths],
             "maneuver_counts": counts.tolist(), "torch": torch.__version__, "python": platform.python_version(),
             "results": rows}
+
+
+def eval_criteria(models: dict) -> dict[str, str]:
+    """Featurizer criteria per featurized model: {name: "centrality" | "kinematic"} for every
+    HiT in ``models`` ({name: (model, checkpoint payload)}), read from the checkpoint
+    (:func:`hit.train.checkpoint_criteria`); models without features (V-LSTM) are left out."""
+    return {name: checkpoint_criteria(payload) for name, (model, payload) in models.items() if isinstance(model, HiT)}
 
 
 def markdown(report: dict) -> str:

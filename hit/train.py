@@ -5,7 +5,10 @@
 WINDOWS.npz are files written by ``hit-edge data windows`` (``hit.data.windows``).
 From every file the windows of split 0 train and split 1 validate; split 2 (test) is
 never read here. The behavior features are computed by the numba featurizer
-(``featurizer.api.featurize_windows``) in this process (nothing is cached on disk).
+(``featurizer.api.featurize_windows``) in this process (nothing is cached on disk), with the
+score criteria of ``--criteria`` (``FeaturizerConfig.criteria``: "centrality", the paper's
+centrality derivatives, or "kinematic", ``featurizer.kernels_kinematic``); the choice is stored in
+every checkpoint (``extra.train_config.criteria``) and ``hit-edge eval`` featurizes with it.
 
 Recipe (paper §5.1 "Training and Implementation Details", App. F): Adam, learning rate
 1e-3 annealed to 1e-5 by CosineAnnealingWarmRestarts (stepped per batch, restart every
@@ -50,10 +53,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from featurizer.config import (
+    CRITERIA as FEATURIZER_CRITERIA,  # numpy only (the kernels import numba)
+)
 from hit.errors import ConfigError, DataFormatError, ModelLoadError
 from hit.losses import HiTLoss, LossTerms, loss_config_for
 from hit.model import (
-    HiT, behavior_stats, build_model, load_checkpoint, model_inputs, most_likely, save_checkpoint,
+    HiT,
+    behavior_stats,
+    build_model,
+    load_checkpoint,
+    model_inputs,
+    most_likely,
+    save_checkpoint,
 )
 
 MODEL_CHOICES = {
@@ -63,6 +75,7 @@ MODEL_CHOICES = {
     "vlstm": ("vlstm", {}),
 }
 SPLIT_NAMES = {"train": 0, "val": 1, "test": 2}
+CRITERIA_CHOICES = tuple(FEATURIZER_CRITERIA)  # FeaturizerConfig.criteria values
 
 
 @dataclass(frozen=True)
@@ -84,6 +97,7 @@ class TrainConfig:
     threads: int = 2  # torch and numba threads
     time_limit_min: float = 0.0  # 0 = none
     selected_weight: float = 1.0  # hit.losses.LossConfig.selected_weight (0 = CS-LSTM's ground-truth mode only)
+    criteria: str = "centrality"  # featurizer score criteria (FeaturizerConfig.criteria): "centrality" | "kinematic"
 
     def __post_init__(self):
         if self.model not in MODEL_CHOICES:
@@ -96,6 +110,17 @@ class TrainConfig:
         if (self.grad_clip <= 0 or self.patience < 1 or self.max_train_windows < 0 or self.max_val_windows < 0
                 or self.epoch_windows < 0                or self.selected_weight < 0):
             raise ConfigError(f"TrainConfig: bad grad_clip/patience/max_*_windows in {self}")
+        if self.criteria not in CRITERIA_CHOICES:
+            raise ConfigError(f"TrainConfig.criteria={self.criteria!r}: choose from {list(CRITERIA_CHOICES)}")
+
+
+def checkpoint_criteria(payload: dict) -> str:
+    """The featurizer criteria a checkpoint was trained with (``extra.train_config.criteria``);
+    checkpoints written before the option existed mean "centrality"."""
+    crit = payload.get("extra", {}).get("train_config", {}).get("criteria", "centrality")
+    if crit not in CRITERIA_CHOICES:
+        raise ModelLoadError(f"checkpoint train_config.criteria={crit!r}: choose from {list(CRITERIA_CHOICES)}")
+    return crit
 
 
 # ------------------------------------------------------------------------------ data
@@ -139,14 +164,18 @@ FEATURE_KEYS = ("polar", "bie", "bfe", "H")
 
 
 def featurize(hist: np.ndarray, hist_mask: np.ndarray, threads: int, chunk: int = 8192,
-              progress: bool = True) -> dict[str, np.ndarray]:
-    """Featurizer outputs the model reads (``FEATURE_KEYS``), computed in chunks to bound memory."""
-    from featurizer.api import featurize_windows  # numba; imported only when needed
+              progress: bool = True, criteria: str = "centrality") -> dict[str, np.ndarray]:
+    """Featurizer outputs the model reads (``FEATURE_KEYS``), computed in chunks to bound memory.
 
+    ``criteria``: ``FeaturizerConfig.criteria`` (with that criteria's default calibration)."""
+    from featurizer.api import featurize_windows  # numba; imported only when needed
+    from featurizer.config import FeaturizerConfig
+
+    fcfg = FeaturizerConfig(criteria=criteria)
     W = hist.shape[0]
     out: dict[str, np.ndarray] = {}
     for s in tqdm(range(0, W, chunk), desc="featurize", unit="chunk", disable=not progress or W <= chunk):
-        f = featurize_windows(hist[s:s + chunk], hist_mask[s:s + chunk], n_threads=threads)
+        f = featurize_windows(hist[s:s + chunk], hist_mask[s:s + chunk], fcfg, n_threads=threads)
         for k in FEATURE_KEYS:
             v = getattr(f, k)
             if k not in out:
@@ -156,8 +185,9 @@ def featurize(hist: np.ndarray, hist_mask: np.ndarray, threads: int, chunk: int 
 
 
 def load_window_data(paths, split: int | None, max_windows: int = 0, seed: int = 0, with_features: bool = True,
-                     threads: int = 2, progress: bool = True) -> WindowData:
-    """Windows of ``split`` (None = all) from every file, optionally a seeded subset, with features."""
+                     threads: int = 2, progress: bool = True, criteria: str = "centrality") -> WindowData:
+    """Windows of ``split`` (None = all) from every file, optionally a seeded subset, with features
+    (featurizer ``criteria``, see :func:`featurize`)."""
     from hit.data.windows import load_windows  # numpy only
 
     parts = []
@@ -175,7 +205,7 @@ def load_window_data(paths, split: int | None, max_windows: int = 0, seed: int =
         keep = np.sort(np.random.default_rng(seed).choice(len(cols[0]), max_windows, replace=False))
         cols = [c[keep] for c in cols]
     hist, mask, fut, lat, lon, source = cols
-    feats = featurize(hist, mask, threads, progress=progress) if with_features else None
+    feats = featurize(hist, mask, threads, progress=progress, criteria=criteria) if with_features else None
     return WindowData(hist, mask, fut, lat.astype(np.int64), lon.astype(np.int64), feats, source)
 
 
@@ -247,11 +277,11 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
     model = _make_model(cfg)
     needs_features = isinstance(model, HiT)  # polar comes from the featurizer too
     train = load_window_data(paths, SPLIT_NAMES["train"], cfg.max_train_windows, cfg.seed, needs_features,
-                             cfg.threads, progress)
+                             cfg.threads, progress, cfg.criteria)
     val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, needs_features,
-                           cfg.threads, progress)
+                           cfg.threads, progress, cfg.criteria)
     log(f"train: {len(train):,} windows ({cfg.epoch_windows or len(train):,} per epoch), val: {len(val):,} windows, "
-        f"model {cfg.model}, {sum(p.numel() for p in model.parameters()):,} parameters")
+        f"model {cfg.model}, {sum(p.numel() for p in model.parameters()):,} parameters, criteria {cfg.criteria}")
     if needs_features:
         model.set_behavior_stats(*behavior_stats(train.features["bie"], train.features["bfe"], train.hist_mask))
     loss_fn = HiTLoss(replace(loss_config_for(model.cfg), selected_weight=cfg.selected_weight))
@@ -348,7 +378,7 @@ def _should_stop(epochs_done: int, bad_epochs: int, cfg: TrainConfig) -> bool:
 def _restore(path, cfg: TrainConfig, model, loss_fn, opt, sched):
     loaded, payload = load_checkpoint(path)
     extra = payload["extra"]
-    old = extra.get("train_config", {})
+    old = {"criteria": "centrality", **extra.get("train_config", {})}  # older checkpoints: centrality
     same = {k: v for k, v in old.items() if k not in ("epochs", "time_limit_min", "patience", "threads")}
     now = {k: v for k, v in asdict(cfg).items() if k in same}
     if same != now:
@@ -390,6 +420,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(a fixed step budget that still sees all data); 0 = all (default)")
     parser.add_argument("--max-val-windows", type=int, default=d.max_val_windows)
     parser.add_argument("--threads", type=int, default=d.threads, help="torch + numba threads")
+    parser.add_argument("--criteria", choices=CRITERIA_CHOICES, default=d.criteria,
+                        help="criteria of the featurizer's aggressiveness score (BIE/BFE inputs): centrality = the "
+                             "paper's centrality derivatives; kinematic = level and rate of inverse time headway, "
+                             "speed above the neighbours and |lateral speed| (featurizer.kernels_kinematic). Stored "
+                             "in the checkpoint; hit-edge eval featurizes with it (default %(default)s)")
     parser.add_argument("--time-limit-min", type=float, default=d.time_limit_min, help="wall-time budget, 0 = none")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -400,7 +435,8 @@ def run(args: argparse.Namespace) -> int:
                       lr_min=args.lr_min, restart_epochs=args.restart_epochs, grad_clip=args.clip, seed=args.seed,
                       patience=args.patience, max_train_windows=args.max_train_windows,
                       selected_weight=args.selected_weight, epoch_windows=args.epoch_windows,
-                      max_val_windows=args.max_val_windows, threads=args.threads, time_limit_min=args.time_limit_min)
+                      max_val_windows=args.max_val_windows, threads=args.threads, time_limit_min=args.time_limit_min,
+                      criteria=args.criteria)
     train_main(cfg, args.paths, args.out, resume=args.resume, progress=not args.no_progress)
     return 0
 

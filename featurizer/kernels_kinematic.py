@@ -1,0 +1,168 @@
+"""njit kernels of the kinematic score criteria (``FeaturizerConfig.criteria = "kinematic"``).
+
+The aggressiveness score's criteria are, instead of the centralities' derivatives, three
+quantities of the vehicle's own motion relative to its neighbours, computed per node and step
+from the window's own node set (docs/behavior-check.md, "The restored variant"; the numpy
+original is ``calibration.behavior_study.kinematic_series``):
+
+* 0: **inverse time headway** v_i / max(gap_i, MIN_GAP) [1/s] to the nearest node ahead in the
+  same lane: j != i present at that step with |x_j - x_i| < SAME_LANE_DX and y_j - y_i > 0,
+  gap = y_j - y_i [m] (centre to centre); 0 without such a leader in the node set;
+* 1: **speed above the neighbours** max(0, v_i - mean_j v_j) [m/s] over the other present nodes
+  j (0 if there is none); v = |(vx, vy)|;
+* 2: **|lateral speed|** |vx_i| [m/s].
+
+"Present" for these levels is the window's ``mask`` (as in ``kinematic_series``); a node absent
+at a step gets 0 there.
+
+Criteria (choices; the centrality branch's conventions where they carry over):
+
+* BIE role = the level |x_t| (the levels are >= 0), defined at every step where the node and the
+  target are present (``pres``); BFE role = the rate |x_t - x_{t-1}| / dt [unit/s], defined where
+  ``pres`` holds at t and t-1; 0 at step 0, at the first step of a node's presence (after a
+  gap too) and wherever undefined. Unlike the centrality branch, BIE is non-zero already at a
+  node's first present step, because a level needs no previous step.
+* A fuzzy pair (one z_t) per step where both roles are defined (pres at t and t-1): m <= T - 1
+  pairs, one more per presence run than the centrality branch (which needs t-2 for its second
+  difference). The behavior study fed the levels through ``window_scores`` via a running
+  integral, which also made BIE undefined at the first present step and required t-2 for a
+  pair; the rates and levels are otherwise the same, so its AUC figures carry over up to that
+  one extra pair per run.
+* Normalisation min(x / scale, 1) with the calibration's ``bie_scale`` / ``bfe_scale`` (the
+  kinematic default is ``featurizer.config.KINEMATIC_BIE_SCALE`` / ``KINEMATIC_BFE_SCALE``, from
+  ``Calibration.for_criteria("kinematic")``), the reduction of ``criterion_reduce``, the Appendix-D
+  sets, the Table-3 rules and the q-ROFWEBM: the unchanged ``kernels_fuzzy`` step and window
+  kernels (``step_z``, ``webm_core``, ``hyperedge``, ``gamma_by_age``).
+
+Only the offline window path (``featurizer.api.featurize_windows``) implements this branch; the
+streaming path (``featurizer.streaming``) computes the centrality criteria whatever the config.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from featurizer.config import FASTMATH, P_DT, P_NORM_BFE, P_NORM_BIE, P_Q, P_REDUCE
+from featurizer.kernels_fuzzy import _pow, gamma_by_age, hyperedge, step_z, webm_core
+
+SAME_LANE_DX = 1.5      # m, |lateral offset| below which a node ahead counts as in the same lane
+MIN_GAP = 2.0           # m, floor of the centre-to-centre gap in the inverse time headway
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def kinematic_levels(hist, mask, out):
+    """The three kinematic levels of every node and step (see the module docstring).
+
+    hist (T, N, 6) float32 road frame (x, y [m], vx, vy [m/s], ax, ay); mask (T, N) bool.
+    Writes out (T, N, 3) float64: inverse time headway [1/s], speed above the other present
+    nodes' mean [m/s], |lateral speed| [m/s]; 0 for absent nodes."""
+    n_t = hist.shape[0]
+    n_nodes = hist.shape[1]
+    for t in range(n_t):
+        for i in range(n_nodes):
+            if not mask[t, i]:
+                out[t, i, 0] = 0.0
+                out[t, i, 1] = 0.0
+                out[t, i, 2] = 0.0
+                continue
+            xi = np.float64(hist[t, i, 0])
+            yi = np.float64(hist[t, i, 1])
+            vxi = np.float64(hist[t, i, 2])
+            vyi = np.float64(hist[t, i, 3])
+            vi = math.sqrt(vxi * vxi + vyi * vyi)
+            gap = 0.0
+            found = False
+            cnt = 0
+            vsum = 0.0
+            for j in range(n_nodes):
+                if j == i or not mask[t, j]:
+                    continue
+                vxj = np.float64(hist[t, j, 2])
+                vyj = np.float64(hist[t, j, 3])
+                vsum += math.sqrt(vxj * vxj + vyj * vyj)
+                cnt += 1
+                dx = np.float64(hist[t, j, 0]) - xi
+                dy = np.float64(hist[t, j, 1]) - yi
+                if abs(dx) < SAME_LANE_DX and dy > 0.0 and (not found or dy < gap):
+                    gap = dy
+                    found = True
+            out[t, i, 0] = vi / max(gap, MIN_GAP) if found else 0.0
+            out[t, i, 1] = max(vi - vsum / cnt, 0.0) if cnt > 0 else 0.0
+            out[t, i, 2] = abs(vxi)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def kinematic_window_scores(lev, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work):
+    """Kinematic criteria, fuzzy inference and score for one target's window.
+
+    lev (T, N, 3) float64 levels (:func:`kinematic_levels`); pres (T, N) bool (node present AND
+    target present). Writes, as ``kernels_fuzzy.window_scores``: bie = |x_t| (level), bfe =
+    |x_t - x_{t-1}| / dt (rate), bie_n, bfe_n (T, N, 3) float32; zstep (T, N); score (N,);
+    valid (N,) bool; hinc (N, 3). work (8 * T + 12,) float64 scratch."""
+    n_t = lev.shape[0]
+    n_nodes = lev.shape[1]
+    zb = work[0:n_t]
+    azb = work[n_t:2 * n_t]
+    gb = work[2 * n_t:3 * n_t]
+    gam = work[3 * n_t:4 * n_t]
+    xb = work[4 * n_t:5 * n_t]
+    xf = work[5 * n_t:6 * n_t]
+    yb = work[6 * n_t:7 * n_t]
+    yf = work[7 * n_t:8 * n_t]
+    gamma_by_age(n_t, p, gam)
+    inv_dt = 1.0 / p[P_DT]
+    use_max = p[P_REDUCE] > 0.5
+    for i in range(n_nodes):
+        m = 0
+        for t in range(n_t):
+            zstep[t, i] = 0.0
+            if not pres[t, i]:
+                for k in range(3):
+                    bie[t, i, k] = 0.0
+                    bfe[t, i, k] = 0.0
+                    bie_n[t, i, k] = 0.0
+                    bfe_n[t, i, k] = 0.0
+                continue
+            d1 = t >= 1 and pres[t - 1, i]
+            ri = 0.0
+            rf = 0.0
+            for k in range(3):
+                vi = abs(lev[t, i, k])
+                vf = abs(lev[t, i, k] - lev[t - 1, i, k]) * inv_dt if d1 else 0.0
+                ni = min(vi / p[P_NORM_BIE + k], 1.0)
+                nf = min(vf / p[P_NORM_BFE + k], 1.0)
+                bie[t, i, k] = vi
+                bfe[t, i, k] = vf
+                bie_n[t, i, k] = ni
+                bfe_n[t, i, k] = nf
+                if use_max:
+                    ri = max(ri, ni)
+                    rf = max(rf, nf)
+                else:
+                    ri += ni / 3.0
+                    rf += nf / 3.0
+            if d1:
+                z = step_z(ri, rf, p)
+                zstep[t, i] = z
+                zb[m] = z
+                azb[m] = math.atanh(min(_pow(z, p[P_Q]), 1.0))
+                gb[m] = gam[n_t - 1 - t]
+                m += 1
+        ever = False
+        for t in range(n_t):
+            if pres[t, i]:
+                ever = True
+                break
+        if not ever:                      # absent at every step: no score, incidence row zero
+            score[i] = 0.0
+            valid[i] = False
+            hinc[i, 0] = 0.0
+            hinc[i, 1] = 0.0
+            hinc[i, 2] = 0.0
+            continue
+        mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf, False)   # m == 0: s = 0 (low)
+        score[i] = mu
+        valid[i] = m >= 1
+        hyperedge(mu, p, hinc, i)
