@@ -204,6 +204,11 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
         limits.update(_limits_readback(spec, proc.pid, ready, quota))
         if bg is not None:
             limits["background_load_readback"] = bg.readback()
+            if spec.background_fifo and any(r["sched_policy"] != "SCHED_FIFO"
+                                            for r in limits["background_load_readback"]):
+                notes.append(f"background load NOT under SCHED_FIFO {spec.background_fifo} (refused: no "
+                             "CAP_SYS_NICE?); it runs at normal priority and does not preempt the runtime")
+                log(f"hit-edge budget: {notes[-1]}")
         for key in ("cgroup_error", "fifo_error", "mlock_error"):
             if ready.get(key):
                 notes.append(ready[key])

@@ -323,7 +323,10 @@ import math, os, sys, time
 cpu, share, period, prio = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 os.sched_setaffinity(0, {cpu})
 if prio:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except PermissionError:     # no CAP_SYS_NICE: burn at normal priority (the harness notes it)
+        pass
 clock = time.monotonic          # CLOCK_MONOTONIC: the same clock in every process
 busy = share * period
 while True:
