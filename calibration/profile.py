@@ -197,7 +197,8 @@ def choose_default(rows: list[dict], tol: float = RMSE_TOL) -> tuple[dict | None
 
 def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
     """Build, evaluate and time every variant; returns {"rows", "notes", "meta", "default", ...}."""
-    from hit.train import load_window_data
+    from hit.model import load_checkpoint
+    from hit.train import checkpoint_criteria, load_window_data
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
@@ -205,9 +206,10 @@ def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
     work = Path(cfg.work)
     work.mkdir(parents=True, exist_ok=True)
     vs, notes = variants(cfg)
-    calib_inputs = calibration_inputs(cfg.calib, progress=progress)
-    tests = {"us101": load_window_data([cfg.us101], 2, cfg.max_windows, 0, True, cfg.eval_threads, progress),
-             "sim": load_window_data([cfg.sim], None, cfg.max_windows, 0, True, cfg.eval_threads, progress)}
+    crit = checkpoint_criteria(load_checkpoint(cfg.checkpoint)[1])  # the variants share the source's features
+    calib_inputs = calibration_inputs(replace(cfg.calib, criteria=crit), progress=progress)
+    tests = {"us101": load_window_data([cfg.us101], 2, cfg.max_windows, 0, True, cfg.eval_threads, progress, crit),
+             "sim": load_window_data([cfg.sim], None, cfg.max_windows, 0, True, cfg.eval_threads, progress, crit)}
     rows, cache, paths = [], {}, {}
     params: dict[str, int] = {}
     for v in tqdm(vs, desc="profile", unit="variant", disable=not progress):

@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from featurizer.config import CRITERIA, CRITERIA_METADATA_KEY
 from hit.errors import ConfigError, HitEdgeError, ModelLoadError
 
 from hit.inputs import SCENE_INPUT_NAMES, scene_from_windows, scene_of_targets
@@ -149,6 +150,8 @@ class Predictor(ABC):
     n_nodes: int | None = None
     #: True for a scene-level graph (inputs ``SCENE_INPUT_NAMES``)
     is_scene: bool = False
+    #: featurizer criteria its behavior inputs must be computed with (``FeaturizerConfig.criteria``)
+    criteria: str = "centrality"
 
     @abstractmethod
     def predict(self, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -218,6 +221,10 @@ class OnnxPredictor(Predictor):
             if need not in outs:
                 raise ModelLoadError(f"{self.path}: model has no output {need!r} (outputs {outs})")
         self._outputs = ["traj", "mode_logp"] + (["mode_index"] if "mode_index" in outs else [])
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.criteria = meta.get(CRITERIA_METADATA_KEY, "centrality")   # graphs from before the key: centrality
+        if self.criteria not in CRITERIA:
+            raise ModelLoadError(f"{self.path}: metadata {CRITERIA_METADATA_KEY}={self.criteria!r}; known: {sorted(CRITERIA)}")
         shapes = {i.name: i.shape for i in self.session.get_inputs()}
         self.n_nodes = shapes["node_mask"][1] if isinstance(shapes["node_mask"][1], int) else None
         self.hist_steps = shapes["polar"][1] if isinstance(shapes["polar"][1], int) else None

@@ -80,11 +80,16 @@ class EdgeRuntime:
         self.cfg = cfg = cfg or EdgeConfig()
         if abs(cfg.grid.dt - DT_S) > 1e-12:
             raise ConfigError(f"grid.dt={cfg.grid.dt} s: the prediction frame format fixes {DT_S} s")
-        fcfg = featurizer_cfg or FeaturizerConfig()
+        self.predictor = predictor if predictor is not None else make_predictor(cfg.model, cfg.cv, cfg.grid.dt)
+        # the behavior inputs are computed with the criteria the model was trained on (its graph says)
+        crit = getattr(self.predictor, "criteria", "centrality")
+        if featurizer_cfg is not None and featurizer_cfg.criteria != crit:
+            raise ConfigError(f"featurizer criteria={featurizer_cfg.criteria!r}, but the model was trained on "
+                              f"{crit!r} criteria (its ONNX metadata)")
+        fcfg = featurizer_cfg or FeaturizerConfig(criteria=crit)
         self.featurizer_cfg = FeaturizerConfig(**{**vars(fcfg), "hist_steps": cfg.grid.hist_steps,
                                                   "max_neighbors": cfg.budget.max_neighbors,
                                                   "dt": cfg.grid.dt, "stream_capacity": cfg.budget.max_objects})
-        self.predictor = predictor if predictor is not None else make_predictor(cfg.model, cfg.cv, cfg.grid.dt)
         if self.predictor.n_nodes is not None and self.predictor.n_nodes != cfg.budget.n_nodes:
             raise ConfigError(f"the model takes {self.predictor.n_nodes} nodes per window but budget.max_neighbors="
                               f"{cfg.budget.max_neighbors} gives {cfg.budget.n_nodes}; set max_neighbors = "

@@ -65,6 +65,9 @@ N_PARAMS = 50
 
 #: FeaturizerConfig.criteria values -> the P_CRITERIA code the kernels read
 CRITERIA = {"centrality": 0.0, "kinematic": 1.0}
+#: ONNX metadata key naming the criteria a graph's behavior inputs need (written by
+#: ``quant.export``, read by ``edge.predictor``; absent = "centrality")
+CRITERIA_METADATA_KEY = "hit_edge.featurizer_criteria"
 
 # Normalisation scales of the kinematic criteria (criteria="kinematic"; featurizer.kernels_kinematic):
 # the 95th percentile of the targets' level (BIE role) and rate (BFE role) on the behavior-study
@@ -86,7 +89,7 @@ class FeaturizerConfig:
     ``criteria`` picks what the aggressiveness score fuzzifies: ``"centrality"`` (default, the
     paper: BIE/BFE = |∂J/∂t|, |∂²J/∂t²| of J(D), J(C), J(E)) or ``"kinematic"`` (BIE = the level,
     BFE = the rate of inverse time headway, speed above the neighbours and |lateral speed|;
-    ``featurizer.kernels_kinematic``; offline windows only, see that module). Centralities and
+    ``featurizer.kernels_kinematic``; offline windows and the streaming featurizer). Centralities and
     polar features are the same in both.
     """
 

@@ -34,8 +34,12 @@ Criteria (choices; the centrality branch's conventions where they carry over):
   sets, the Table-3 rules and the q-ROFWEBM: the unchanged ``kernels_fuzzy`` step and window
   kernels (``step_z``, ``webm_core``, ``hyperedge``, ``gamma_by_age``).
 
-Only the offline window path (``featurizer.api.featurize_windows``) implements this branch; the
-streaming path (``featurizer.streaming``) computes the centrality criteria whatever the config.
+Both paths implement this branch with the same step kernels (:func:`step_levels`,
+:func:`kinematic_step_criteria`): the offline windows (``featurizer.api.featurize_windows``, via
+:func:`kinematic_levels` / :func:`kinematic_window_scores`) and the streaming path
+(``featurizer.streaming``, ``kernels_window.stream_frame_kinematic``: each newest step's levels on
+that step's node set, cached with its criteria; equal to the offline windows under the same
+condition as the centrality branch, a node set that does not change within the window).
 """
 from __future__ import annotations
 
@@ -52,45 +56,95 @@ MIN_GAP = 2.0           # m, floor of the centre-to-centre gap in the inverse ti
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def step_levels(x, present, out):
+    """The three kinematic levels of every node at one step (see the module docstring).
+
+    x (N, >= 4) float32 or float64 road frame (x, y [m], vx, vy [m/s], ...); present (N,) bool.
+    Writes out (N, 3) float64: inverse time headway [1/s], speed above the other present nodes'
+    mean [m/s], |lateral speed| [m/s]; 0 for absent nodes. Shared by the offline windows
+    (:func:`kinematic_levels`) and the streaming path (``kernels_window``)."""
+    n_nodes = x.shape[0]
+    for i in range(n_nodes):
+        if not present[i]:
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+            continue
+        xi = np.float64(x[i, 0])
+        yi = np.float64(x[i, 1])
+        vxi = np.float64(x[i, 2])
+        vyi = np.float64(x[i, 3])
+        vi = math.sqrt(vxi * vxi + vyi * vyi)
+        gap = 0.0
+        found = False
+        cnt = 0
+        vsum = 0.0
+        for j in range(n_nodes):
+            if j == i or not present[j]:
+                continue
+            vxj = np.float64(x[j, 2])
+            vyj = np.float64(x[j, 3])
+            vsum += math.sqrt(vxj * vxj + vyj * vyj)
+            cnt += 1
+            dx = np.float64(x[j, 0]) - xi
+            dy = np.float64(x[j, 1]) - yi
+            if abs(dx) < SAME_LANE_DX and dy > 0.0 and (not found or dy < gap):
+                gap = dy
+                found = True
+        out[i, 0] = vi / max(gap, MIN_GAP) if found else 0.0
+        out[i, 1] = max(vi - vsum / cnt, 0.0) if cnt > 0 else 0.0
+        out[i, 2] = abs(vxi)
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def kinematic_levels(hist, mask, out):
     """The three kinematic levels of every node and step (see the module docstring).
 
     hist (T, N, 6) float32 road frame (x, y [m], vx, vy [m/s], ax, ay); mask (T, N) bool.
     Writes out (T, N, 3) float64: inverse time headway [1/s], speed above the other present
     nodes' mean [m/s], |lateral speed| [m/s]; 0 for absent nodes."""
-    n_t = hist.shape[0]
-    n_nodes = hist.shape[1]
-    for t in range(n_t):
-        for i in range(n_nodes):
-            if not mask[t, i]:
-                out[t, i, 0] = 0.0
-                out[t, i, 1] = 0.0
-                out[t, i, 2] = 0.0
-                continue
-            xi = np.float64(hist[t, i, 0])
-            yi = np.float64(hist[t, i, 1])
-            vxi = np.float64(hist[t, i, 2])
-            vyi = np.float64(hist[t, i, 3])
-            vi = math.sqrt(vxi * vxi + vyi * vyi)
-            gap = 0.0
-            found = False
-            cnt = 0
-            vsum = 0.0
-            for j in range(n_nodes):
-                if j == i or not mask[t, j]:
-                    continue
-                vxj = np.float64(hist[t, j, 2])
-                vyj = np.float64(hist[t, j, 3])
-                vsum += math.sqrt(vxj * vxj + vyj * vyj)
-                cnt += 1
-                dx = np.float64(hist[t, j, 0]) - xi
-                dy = np.float64(hist[t, j, 1]) - yi
-                if abs(dx) < SAME_LANE_DX and dy > 0.0 and (not found or dy < gap):
-                    gap = dy
-                    found = True
-            out[t, i, 0] = vi / max(gap, MIN_GAP) if found else 0.0
-            out[t, i, 1] = max(vi - vsum / cnt, 0.0) if cnt > 0 else 0.0
-            out[t, i, 2] = abs(vxi)
+    for t in range(hist.shape[0]):
+        step_levels(hist[t], mask[t], out[t])
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def kinematic_step_criteria(l0, l1, l2, q0, q1, q2, d1, p, out):
+    """Kinematic BIE/BFE, normalisation, fuzzification, rules and z of one node at one step where
+    it is present (node and target). l0..l2: the three levels at t; q0..q2: at t-1 (read only if
+    d1: node and target present at t-1 too). Writes, as ``kernels_fuzzy.step_criteria``: out[0:3]
+    BIE = |l| (level), out[3:6] BFE = |l - q| / dt (rate, 0 if not d1), out[6:9], out[9:12]
+    normalised, out[12] z and out[13] atanh(min(z^q, 1)) (both 0 if not d1); out (>= 14,) float64."""
+    inv_dt = 1.0 / p[P_DT]
+    use_max = p[P_REDUCE] > 0.5
+    ri = 0.0
+    rf = 0.0
+    for k in range(3):
+        if k == 0:
+            a0, a1 = l0, q0
+        elif k == 1:
+            a0, a1 = l1, q1
+        else:
+            a0, a1 = l2, q2
+        vi = abs(a0)
+        vf = abs(a0 - a1) * inv_dt if d1 else 0.0
+        ni = min(vi / p[P_NORM_BIE + k], 1.0)
+        nf = min(vf / p[P_NORM_BFE + k], 1.0)
+        out[k] = vi
+        out[3 + k] = vf
+        out[6 + k] = ni
+        out[9 + k] = nf
+        if use_max:
+            ri = max(ri, ni)
+            rf = max(rf, nf)
+        else:
+            ri += ni / 3.0
+            rf += nf / 3.0
+    out[12] = 0.0
+    out[13] = 0.0
+    if d1:
+        z = step_z(ri, rf, p)
+        out[12] = z
+        out[13] = math.atanh(min(_pow(z, p[P_Q]), 1.0))
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -111,9 +165,8 @@ def kinematic_window_scores(lev, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, 
     xf = work[5 * n_t:6 * n_t]
     yb = work[6 * n_t:7 * n_t]
     yf = work[7 * n_t:8 * n_t]
+    sc = work[4 * n_t:4 * n_t + 14]     # kinematic_step_criteria scratch; overlaps xb.. (free outside webm_core)
     gamma_by_age(n_t, p, gam)
-    inv_dt = 1.0 / p[P_DT]
-    use_max = p[P_REDUCE] > 0.5
     for i in range(n_nodes):
         m = 0
         for t in range(n_t):
@@ -126,28 +179,19 @@ def kinematic_window_scores(lev, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, 
                     bfe_n[t, i, k] = 0.0
                 continue
             d1 = t >= 1 and pres[t - 1, i]
-            ri = 0.0
-            rf = 0.0
+            tp = t - 1 if d1 else t
+            kinematic_step_criteria(lev[t, i, 0], lev[t, i, 1], lev[t, i, 2], lev[tp, i, 0],
+                                    lev[tp, i, 1], lev[tp, i, 2], d1, p, sc)
             for k in range(3):
-                vi = abs(lev[t, i, k])
-                vf = abs(lev[t, i, k] - lev[t - 1, i, k]) * inv_dt if d1 else 0.0
-                ni = min(vi / p[P_NORM_BIE + k], 1.0)
-                nf = min(vf / p[P_NORM_BFE + k], 1.0)
-                bie[t, i, k] = vi
-                bfe[t, i, k] = vf
-                bie_n[t, i, k] = ni
-                bfe_n[t, i, k] = nf
-                if use_max:
-                    ri = max(ri, ni)
-                    rf = max(rf, nf)
-                else:
-                    ri += ni / 3.0
-                    rf += nf / 3.0
+                bie[t, i, k] = sc[k]
+                bfe[t, i, k] = sc[3 + k]
+                bie_n[t, i, k] = sc[6 + k]
+                bfe_n[t, i, k] = sc[9 + k]
             if d1:
-                z = step_z(ri, rf, p)
+                z = sc[12]
                 zstep[t, i] = z
                 zb[m] = z
-                azb[m] = math.atanh(min(_pow(z, p[P_Q]), 1.0))
+                azb[m] = sc[13]
                 gb[m] = gam[n_t - 1 - t]
                 m += 1
         ever = False

@@ -18,7 +18,12 @@ from featurizer.kernels_fuzzy import (
     window_scores,
 )
 from featurizer.kernels_graph import graph_step
-from featurizer.kernels_kinematic import kinematic_levels, kinematic_window_scores
+from featurizer.kernels_kinematic import (
+    kinematic_levels,
+    kinematic_step_criteria,
+    kinematic_window_scores,
+    step_levels,
+)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -305,18 +310,26 @@ def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, c
             for a in range(n_cols, ncols[k]):
                 _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
         # ---- q-ROFWEBM per node (its weights depend on each step's age: every frame) ----------
-        for a in range(n_cols):
-            m = ms[a]
-            mu, _nu = webm_core(zs[a], azs[a], gs[a], m, p, xb, xf, yb, yf, False)
-            score[k, a] = mu
-            valid[k, a] = m >= 1
-            _set_h(hinc, k, a, mu, p)
-        for a in range(n_cols, ncols[k]):
-            score[k, a] = 0.0
-            valid[k, a] = False
-            for f in range(3):
-                hinc[k, a, f] = 0.0
-        ncols[k] = n_cols
+        _node_scores(k, n_cols, ncols, ms, zs, azs, gs, p, xb, xf, yb, yf, score, valid, hinc)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _node_scores(k, n_cols, ncols, ms, zs, azs, gs, p, xb, xf, yb, yf, score, valid, hinc):
+    """Output row k's score, valid and incidence for its ``n_cols`` nodes from their ``ms[a]``
+    step scores (q-ROFWEBM, ``kernels_fuzzy.webm_core``); columns an earlier frame used beyond
+    ``n_cols`` are zeroed; ``ncols[k]`` becomes ``n_cols``."""
+    for a in range(n_cols):
+        m = ms[a]
+        mu, _nu = webm_core(zs[a], azs[a], gs[a], m, p, xb, xf, yb, yf, False)
+        score[k, a] = mu
+        valid[k, a] = m >= 1
+        _set_h(hinc, k, a, mu, p)
+    for a in range(n_cols, ncols[k]):
+        score[k, a] = 0.0
+        valid[k, a] = False
+        for f in range(3):
+            hinc[k, a, f] = 0.0
+    ncols[k] = n_cols
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -371,3 +384,157 @@ def stream_frame(pos, frame_no, slots, states, obj_state, obj_pres, cring, oring
                             dring, p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed,
                             polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc,
                             eig_fail)
+
+
+# ---- streaming, kinematic criteria (FeaturizerConfig.criteria = "kinematic") ----------------------
+# The same rings and flags as above, with two differences (featurizer.kernels_kinematic):
+#   cring (C, C, T, 8) float64: J(D), J(C), J(E), z, atanh(min(z^q, 1)), then the three kinematic
+#         levels (inverse time headway [1/s], speed above the neighbours [m/s], |vx| [m/s]) of the
+#         step, computed on the node set chosen at that step (the rate of the next step needs them);
+#   dring: F_D1 = BFE (the rate) and z defined (node and target present at the step before too);
+#         F_D2 is not used (BIE, the level, is defined wherever F_PRESENT is).
+# The graph (polar, centralities, warm start) is computed exactly as in the centrality branch.
+KIN_CRING_FIELDS = 8
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _stream_targets_kinematic(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, cring,
+                              oring, dring, p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed,
+                              polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc,
+                              eig_fail):
+    """Targets lo..hi-1 of one frame, kinematic criteria (see :func:`stream_frame_kinematic`)."""
+    m_obj = slots.shape[0]
+    n_t = obj_state.shape[1]
+    n_nodes = node_slots.shape[1]
+    cap = obj_state.shape[0]
+    idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, _cent, _pres, work = _scratch(n_t, n_nodes)
+    nb_d = np.zeros(k_max, np.float64)
+    nb_slot = np.zeros(k_max, np.int64)
+    nb_k = np.zeros(k_max, np.int64)
+    present = np.zeros(n_nodes, np.bool_)
+    lev = np.zeros((n_nodes, 3), np.float64)
+    sc = np.zeros(14, np.float64)
+    gam = np.zeros(n_t, np.float64)
+    gamma_by_age(n_t, p, gam)
+    zs = np.zeros((n_nodes, n_t), np.float64)      # per node: the fuzzy-pair series
+    azs = np.zeros((n_nodes, n_t), np.float64)
+    gs = np.zeros((n_nodes, n_t), np.float64)
+    ms = np.zeros(n_nodes, np.int64)
+    xb = work[4 * n_t:5 * n_t]
+    xf = work[5 * n_t:6 * n_t]
+    yb = work[6 * n_t:7 * n_t]
+    yf = work[7 * n_t:8 * n_t]
+    prev = (pos - 1) % n_t
+    for k in range(lo, hi):
+        tgt = slots[k]
+        n_nb, shed = _select_neighbors(k, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d,
+                                       nb_slot, nb_k)
+        n_shed[k] = shed
+        n_cols = n_nb + 1
+        for a in range(n_nodes):
+            node_slots[k, a] = -1
+        node_slots[k, 0] = tgt
+        for a in range(n_nb):
+            node_slots[k, a + 1] = nb_slot[a]
+        tgt_prev = frame_no >= 1 and obj_pres[tgt, prev]
+        # ---- newest step: graph and kinematic levels on the current node set (cached) ---------
+        for a in range(n_cols):
+            s = node_slots[k, a]
+            present[a] = True
+            for f in range(6):
+                state[a, f] = obj_state[s, pos, f]
+            warm[a] = cring[tgt, s, prev, 2] if (tgt_prev and (dring[tgt, s, prev] & F_PRESENT)) else 0.0
+        _it, conv = graph_step(state[:n_cols], present[:n_cols], p, warm[:n_cols], polar[:n_cols],
+                               cent_t[:n_cols], idx, ab, mc, vec, comp, stack)
+        eig_fail[k] = 0 if conv else 1
+        step_levels(state[:n_cols], present[:n_cols], lev[:n_cols])
+        for c in range(cap):
+            dring[tgt, c, pos] = 0
+        for a in range(n_cols):
+            s = node_slots[k, a]
+            d1 = tgt_prev and obj_pres[s, prev] and (dring[tgt, s, prev] & F_PRESENT) != 0
+            for f in range(3):
+                cring[tgt, s, pos, f] = cent_t[a, f]
+                cring[tgt, s, pos, 5 + f] = lev[a, f]
+            for f in range(4):
+                oring[tgt, s, pos, f] = polar[a, f]
+            rp = prev if d1 else pos
+            kinematic_step_criteria(lev[a, 0], lev[a, 1], lev[a, 2], cring[tgt, s, rp, 5],
+                                    cring[tgt, s, rp, 6], cring[tgt, s, rp, 7], d1, p, sc)
+            for f in range(12):
+                oring[tgt, s, pos, 4 + f] = sc[f]
+            cring[tgt, s, pos, 3] = sc[12]
+            cring[tgt, s, pos, 4] = sc[13]
+            dring[tgt, s, pos] = F_PRESENT | (F_D1 if d1 else 0)
+        # ---- the window from the cache: outputs, fuzzy-pair series --------------------------------
+        for a in range(n_cols):
+            ms[a] = 0
+        for t in range(n_t):
+            age = n_t - 1 - t
+            r = (pos - age) % n_t
+            row_ok = age <= frame_no and obj_pres[tgt, r]
+            for a in range(n_cols):
+                s = node_slots[k, a]
+                fl = dring[tgt, s, r] if (row_ok and obj_pres[s, r]) else 0
+                if fl & F_PRESENT:
+                    for f in range(3):
+                        cent_out[k, t, a, f] = cring[tgt, s, r, f]
+                        bie[k, t, a, f] = oring[tgt, s, r, 4 + f]
+                        bie_n[k, t, a, f] = oring[tgt, s, r, 10 + f]
+                    for f in range(4):
+                        polar_out[k, t, a, f] = oring[tgt, s, r, f]
+                    if t >= 1 and (fl & F_D1):
+                        for f in range(3):
+                            bfe[k, t, a, f] = oring[tgt, s, r, 7 + f]
+                            bfe_n[k, t, a, f] = oring[tgt, s, r, 13 + f]
+                        z = cring[tgt, s, r, 3]
+                        zstep[k, t, a] = z
+                        mm = ms[a]
+                        zs[a, mm] = z
+                        azs[a, mm] = cring[tgt, s, r, 4]
+                        gs[a, mm] = gam[age]
+                        ms[a] = mm + 1
+                    else:
+                        for f in range(3):
+                            bfe[k, t, a, f] = 0.0
+                            bfe_n[k, t, a, f] = 0.0
+                        zstep[k, t, a] = 0.0
+                else:
+                    _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
+            for a in range(n_cols, ncols[k]):
+                _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
+        # ---- q-ROFWEBM per node (its weights depend on each step's age: every frame) ----------
+        _node_scores(k, n_cols, ncols, ms, zs, azs, gs, p, xb, xf, yb, yf, score, valid, hinc)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def stream_frame_kinematic_serial(pos, frame_no, slots, states, obj_state, obj_pres, cring, oring,
+                                  dring, p, k_max, reg_lat, reg_along, n_chunks, ncols, node_slots,
+                                  n_shed, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score,
+                                  valid, hinc, eig_fail):
+    """:func:`stream_frame_kinematic` in the calling thread (no parallel region; n_chunks ignored)."""
+    _stream_begin(pos, slots, states, obj_state, obj_pres)
+    _stream_targets_kinematic(0, slots.shape[0], pos, frame_no, slots, states, obj_state, obj_pres,
+                              cring, oring, dring, p, k_max, reg_lat, reg_along, ncols, node_slots,
+                              n_shed, polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score,
+                              valid, hinc, eig_fail)
+
+
+@njit(cache=True, parallel=True, fastmath=FASTMATH)
+def stream_frame_kinematic(pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring, p,
+                           k_max, reg_lat, reg_along, n_chunks, ncols, node_slots, n_shed, polar_out,
+                           cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
+    """:func:`stream_frame` with the kinematic score criteria: the same arguments, except cring
+    (C, C, T, 8) float64 (layout at the top of this section). bie = the newest level, bfe = its
+    rate against the step before, both cached per step like the centrality criteria."""
+    _stream_begin(pos, slots, states, obj_state, obj_pres)
+    m_obj = slots.shape[0]
+    per = (m_obj + n_chunks - 1) // n_chunks
+    for ch in prange(n_chunks):
+        lo = ch * per
+        hi = min(m_obj, lo + per)
+        if lo < hi:
+            _stream_targets_kinematic(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres,
+                                      cring, oring, dring, p, k_max, reg_lat, reg_along, ncols,
+                                      node_slots, n_shed, polar_out, cent_out, bie, bfe, bie_n,
+                                      bfe_n, zstep, score, valid, hinc, eig_fail)

@@ -16,6 +16,12 @@ exactly (≤ 1e-6, tested) whenever a target's node set is the same at every ste
 streaming values of older steps are those computed with the node set of their own time (the
 only causal choice); documented in docs/featurizer.md.
 
+Criteria: ``cfg.criteria`` "centrality" (default, the paper) or "kinematic"
+(``featurizer.kernels_kinematic``: the newest step's three kinematic levels are computed on that
+step's node set and cached with the centralities, the rate against the cached level of the step
+before; ``kernels_window.stream_frame_kinematic``). The same equivalence with the offline windows
+holds (tested in tests/test_featurizer_kinematic.py, also with nodes entering mid-window).
+
 Budget: ``stream_capacity`` objects at once (more raises BudgetExceeded: the frame is not
 silently truncated). An object's slot is kept for T frames after it was last seen so windows
 that still contain it stay valid, then recycled (its rings cleared).
@@ -33,7 +39,13 @@ import numpy as np
 
 from featurizer.api import Features, alloc_features
 from featurizer.config import Calibration, FeaturizerConfig, pack_params
-from featurizer.kernels_window import stream_frame, stream_frame_serial
+from featurizer.kernels_window import (
+    KIN_CRING_FIELDS,
+    stream_frame,
+    stream_frame_kinematic,
+    stream_frame_kinematic_serial,
+    stream_frame_serial,
+)
 from hit.errors import BudgetExceeded, ConfigError, DataFormatError
 
 
@@ -58,18 +70,21 @@ class StreamingFeaturizer:
         shared 2-core target 1 thread was faster or equal (docs/featurizer.md, Speed).
 
         Memory: the per-(target, object, step) cache is C² T (5 float64 + 16 float32 + 1 byte)
-        = 43 MB at stream_capacity C = 160, T = 16 (allocated zeroed, pages touched on use)."""
+        = 43 MB at stream_capacity C = 160, T = 16 (allocated zeroed, pages touched on use);
+        with criteria="kinematic" 8 float64 (the step's three levels too): 53 MB.
+
+        calib: default ``Calibration.for_criteria(cfg.criteria)`` (as ``featurize_windows``)."""
         self.cfg = cfg or FeaturizerConfig()
-        if self.cfg.criteria != "centrality":
-            raise ConfigError(f"StreamingFeaturizer: criteria={self.cfg.criteria!r} is implemented for offline "
-                              "windows only (featurizer.kernels_kinematic); the streaming path computes the "
-                              "paper's centrality criteria")
-        self.calib = calib or Calibration.default()
+        kinematic = self.cfg.criteria == "kinematic"
+        if self.cfg.criteria not in ("centrality", "kinematic"):   # FeaturizerConfig refuses others
+            raise ConfigError(f"StreamingFeaturizer: criteria={self.cfg.criteria!r}: no streaming kernel; "
+                              "choose 'centrality' or 'kinematic'")
+        self.calib = calib or Calibration.for_criteria(self.cfg.criteria)
         self._p = pack_params(self.cfg, self.calib)
         c, t, n = self.cfg.stream_capacity, self.cfg.hist_steps, self.cfg.n_nodes
         self._obj_state = np.zeros((c, t, 6), np.float64)
         self._obj_pres = np.zeros((c, t), np.bool_)
-        self._cring = np.zeros((c, c, t, 5), np.float64)
+        self._cring = np.zeros((c, c, t, KIN_CRING_FIELDS if kinematic else 5), np.float64)
         self._oring = np.zeros((c, c, t, 16), np.float32)
         self._dring = np.zeros((c, c, t), np.uint8)
         self._ncols = np.zeros(c, np.int64)
@@ -84,7 +99,10 @@ class StreamingFeaturizer:
         self.frame_no = 0
         self._threads = max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS))
         self._n_chunks = self._threads
-        self._kernel = stream_frame_serial if self._threads == 1 else stream_frame
+        if kinematic:
+            self._kernel = stream_frame_kinematic_serial if self._threads == 1 else stream_frame_kinematic
+        else:
+            self._kernel = stream_frame_serial if self._threads == 1 else stream_frame
 
     # ---- slots ---------------------------------------------------------------------------------
     def _recycle(self):

@@ -43,7 +43,8 @@ class CalibConfig:
 
     paths: windows files (``hit-edge data windows``); only their TRAIN split (0) is read.
     samples: windows in total (>= 300), split evenly over ``paths``; seeded random subset.
-    batch: windows per calibration batch; threads: featurizer threads.
+    batch: windows per calibration batch; threads: featurizer threads; criteria: featurizer
+    criteria (``FeaturizerConfig.criteria``; the checkpoint's, set by ``quant.int8``).
     """
 
     paths: tuple[str, ...] = tuple(str(p) for p in DEFAULT_CALIB_WINDOWS)
@@ -51,6 +52,7 @@ class CalibConfig:
     batch: int = 32
     seed: int = 0
     threads: int = 1
+    criteria: str = "centrality"
 
     def __post_init__(self):
         if self.samples < MIN_SAMPLES:
@@ -81,7 +83,7 @@ def calibration_inputs(cfg: CalibConfig = CalibConfig(), progress: bool = False)
     parts = []
     for i, (p, k) in enumerate(zip(paths, per_file)):
         data = load_window_data([p], TRAIN, max_windows=k, seed=cfg.seed + i, with_features=True,
-                                threads=cfg.threads, progress=progress)
+                                threads=cfg.threads, progress=progress, criteria=cfg.criteria)
         if len(data) < k:
             raise ConfigError(f"{p}: only {len(data)} windows in the train split, {k} wanted for calibration")
         parts.append(model_inputs_np({"hist": data.hist, "hist_mask": data.hist_mask}, data.features))

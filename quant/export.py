@@ -479,23 +479,34 @@ def check_ops(onnx_path) -> dict[str, int]:
     return counts
 
 
+
+def stamp_criteria(onnx_path, criteria: str) -> None:
+    """Write ``featurizer.config.CRITERIA_METADATA_KEY = criteria`` into the ONNX file's metadata (other keys kept)."""
+    import onnx
+
+    m = onnx.load(str(onnx_path))
+    props = {p.key: p.value for p in m.metadata_props}
+    from featurizer.config import CRITERIA_METADATA_KEY
+
+    props[CRITERIA_METADATA_KEY] = criteria
+    onnx.helper.set_model_props(m, props)
+    onnx.save(m, str(onnx_path))
+
+
 def export_checkpoint(checkpoint, out, batch: int = 4, tol: float = 1e-5, unroll: bool = True,
                       decode_modes: int = N_MODES) -> Path:
     """Load a HiT checkpoint, export it, check parity at batch 1, 24, 64 and at N = 7 nodes
     (``parity_errors`` "scaled"; ``ModelLoadError`` if > ``tol``) and, if unrolled, the operator allow-list.
-    A checkpoint trained on kinematic featurizer criteria (``hit-edge train --criteria kinematic``)
-    is refused: an export is a runtime graph, and the runtime's streaming featurizer computes
-    only the paper's centrality criteria."""
+    The featurizer criteria the checkpoint was trained on (``hit-edge train --criteria``) go into
+    the graph's metadata (``stamp_criteria``): the runtime featurizes with them."""
     from hit.train import checkpoint_criteria
 
     model, payload = load_checkpoint(checkpoint)
     if not isinstance(model, HiT):
         raise ModelLoadError(f"{checkpoint}: only HiT checkpoints are exported, got {type(model).__name__}")
     crit = checkpoint_criteria(payload)
-    if crit != "centrality":
-        raise ModelLoadError(f"{checkpoint}: trained on {crit!r} featurizer criteria, which the runtime's "
-                             "streaming featurizer does not compute yet; only centrality checkpoints are exported")
     path = export_model(model, out, batch, unroll=unroll, decode_modes=decode_modes)
+    stamp_criteria(path, crit)
     err = max(parity_errors(model, path, batch=b, seed=s, n_nodes=n)["scaled"]
               for b, s, n in ((1, 1, None), (24, 2, None), (64, 3, None), (5, 4, 7)))
     if err > tol:

@@ -41,7 +41,7 @@ import hashlib
 import json
 import sys
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -269,13 +269,19 @@ def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs:
 
     Returns {"path", "sha256", "size_bytes", "matmul": int8_matmul_report, "config"}.
     """
+    from featurizer.config import CRITERIA_METADATA_KEY
+    from hit.model import load_checkpoint
+    from hit.train import checkpoint_criteria
+
     out = Path(out)
+    criteria = checkpoint_criteria(load_checkpoint(checkpoint)[1])   # calibrate on the model's own features
     if inputs is None:
-        inputs = calibration_inputs(cfg.calib, progress=progress)
+        inputs = calibration_inputs(replace(cfg.calib, criteria=criteria), progress=progress)
     with tempfile.TemporaryDirectory() as d:
         fp32 = export_fp32_npu(checkpoint, Path(d) / "fp32.onnx", cfg.decode_modes)
         quantize_static_model(fp32, out, inputs, cfg)
-    stamp(out, {"hit_edge.source_checkpoint": Path(checkpoint).name,
+    stamp(out, {CRITERIA_METADATA_KEY: criteria,
+                "hit_edge.source_checkpoint": Path(checkpoint).name,
                 "hit_edge.source_sha256": sha256(checkpoint),
                 "hit_edge.quantization": f"int8 static QDQ, {cfg.method}, per-channel symmetric int8 weights, "
                                          f"int8 activations, op types {list(cfg.op_types or ['all'])}",

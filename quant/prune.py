@@ -393,7 +393,7 @@ def prune_main(checkpoint, out, cfg: PruneConfig = PruneConfig(), train_paths=DE
 
     ``save_unfinetuned``: optional path for the pruned model before fine-tuning (for ``hit-edge eval``).
     """
-    from hit.train import SPLIT_NAMES, load_window_data
+    from hit.train import SPLIT_NAMES, checkpoint_criteria, load_window_data
 
     torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
@@ -407,9 +407,11 @@ def prune_main(checkpoint, out, cfg: PruneConfig = PruneConfig(), train_paths=DE
         if not p.is_file():
             raise ConfigError(f"quant.prune: windows file {p} not found (build it with `hit-edge data windows`)")
     need_train = cfg.criterion == "ablation" or cfg.steps > 0
+    crit = checkpoint_criteria(payload)  # fine-tune and score on the features the model was trained on
     train = (load_window_data(paths, SPLIT_NAMES["train"], cfg.max_train_windows, cfg.seed, True, cfg.threads,
-                              progress) if need_train else None)
-    val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, True, cfg.threads, progress)
+                              progress, crit) if need_train else None)
+    val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, True, cfg.threads, progress,
+                           crit)
     if cfg.criterion == "ablation":
         idx = np.random.default_rng([cfg.seed, 2]).permutation(len(train))[:cfg.score_windows]
         batches = [train.batch(np.sort(idx[s:s + cfg.batch_size])) for s in range(0, len(idx), cfg.batch_size)]
@@ -429,9 +431,11 @@ def prune_main(checkpoint, out, cfg: PruneConfig = PruneConfig(), train_paths=DE
             "parameters_before": n_parameters(model), "parameters": n_parameters(pruned),
             "val_source": _jsonable(val_source),
             "train_paths": [str(p) for p in paths]}
+    # the source's training config travels along (its featurizer criteria: hit.train.checkpoint_criteria)
+    inherited = {k: payload["extra"][k] for k in ("train_config",) if k in payload["extra"]}
     if save_unfinetuned is not None:
         save_checkpoint(save_unfinetuned, pruned, extra={"prune": {**info, "finetuned": False},
-                                                         "loss_state": loss_fn.state_dict()})
+                                                         "loss_state": loss_fn.state_dict(), **inherited})
     if cfg.steps > 0:
         tuned, history = finetune(pruned, loss_fn, train, val, cfg, progress, log)
     else:
@@ -440,7 +444,7 @@ def prune_main(checkpoint, out, cfg: PruneConfig = PruneConfig(), train_paths=DE
                 best_step=min(history, key=lambda r: r["val_rmse_mean"])["step"],
                 train_windows=len(train) if train is not None else 0, val_windows=len(val),
                 wall_s=time.perf_counter() - t_start)
-    save_checkpoint(out, tuned, extra={"prune": info, "loss_state": loss_fn.state_dict()})
+    save_checkpoint(out, tuned, extra={"prune": info, "loss_state": loss_fn.state_dict(), **inherited})
     log(f"wrote {out} ({Path(out).stat().st_size / 1024:.0f} KiB, best step {info['best_step']}, "
         f"{info['wall_s'] / 60:.1f} min)")
     return info

@@ -317,13 +317,18 @@ def test_prune_main_writes_loadable_pruned_checkpoints(windows_file, tmp_path, c
     from quant.prune import prune_main
 
     small = {"d_model": 16, "d_embed": 8, "n_heads": 2, "group_norm_groups": 4}  # fast; d_k = 8
-    src = save_checkpoint(tmp_path / "src.pt", _model(17, **small), extra={"loss_state": HiTLoss().state_dict()})
+    # trained on the kinematic featurizer criteria: pruning featurizes with them and keeps the record
+    src = save_checkpoint(tmp_path / "src.pt", _model(17, **small),
+                          extra={"loss_state": HiTLoss().state_dict(), "train_config": {"criteria": "kinematic"}})
     cfg = PruneConfig(ratio=0.5, criterion=criterion, score_windows=16, steps=4, batch_size=8, val_every=2,
                       time_limit_min=0)
     info = prune_main(src, tmp_path / "p.pt", cfg, [windows_file], save_unfinetuned=tmp_path / "raw.pt",
                       progress=False, log=lambda *_: None)
     tuned, payload = load_checkpoint(tmp_path / "p.pt")
-    raw, _ = load_checkpoint(tmp_path / "raw.pt")
+    raw, raw_payload = load_checkpoint(tmp_path / "raw.pt")
+    from hit.train import checkpoint_criteria
+
+    assert checkpoint_criteria(payload) == checkpoint_criteria(raw_payload) == "kinematic"
     assert (tuned.cfg.enc_hidden, tuned.cfg.dec_hidden, tuned.cfg.n_heads, tuned.cfg.d_k) == (8, 8, 1, 8)
     assert info["parameters"] == sum(p.numel() for p in tuned.parameters()) == _params_by_hand(8, 8, 1, 8, 16, 8)
     assert info["parameters_before"] == _params_by_hand(16, 16, 2, 8, 16, 8)
