@@ -190,14 +190,43 @@ def _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep):
     zstep[k, t, a] = 0.0
 
 @njit(cache=True, fastmath=FASTMATH)
+def _target_graph_step(k, tgt, tgt_prev, pos, prev, states, obj_state, slots, cring, dring, p, k_max,
+                       reg_lat, reg_along, node_slots, n_shed, eig_fail, nb_d, nb_slot, nb_k, present,
+                       state, warm, polar, cent_t, idx, ab, mc, vec, comp, stack):
+    """Target k's node set at the newest step (itself + the nearest ``k_max`` neighbours in the
+    region; ``node_slots[k]``, ``n_shed[k]``) and its graph step (``polar``, ``cent_t`` of the
+    first n_cols rows; the eigenvector centrality warm-started from the cached previous step;
+    ``eig_fail[k]``); clears the target's newest ``dring`` column. Returns n_cols (nodes)."""
+    n_nb, shed = _select_neighbors(k, states, slots.shape[0], slots, reg_lat, reg_along, k_max, nb_d,
+                                   nb_slot, nb_k)
+    n_shed[k] = shed
+    n_cols = n_nb + 1
+    for a in range(node_slots.shape[1]):
+        node_slots[k, a] = -1
+    node_slots[k, 0] = tgt
+    for a in range(n_nb):
+        node_slots[k, a + 1] = nb_slot[a]
+    for a in range(n_cols):
+        s = node_slots[k, a]
+        present[a] = True
+        for f in range(6):
+            state[a, f] = obj_state[s, pos, f]
+        warm[a] = cring[tgt, s, prev, 2] if (tgt_prev and (dring[tgt, s, prev] & F_PRESENT)) else 0.0
+    _it, conv = graph_step(state[:n_cols], present[:n_cols], p, warm[:n_cols], polar[:n_cols],
+                           cent_t[:n_cols], idx, ab, mc, vec, comp, stack)
+    eig_fail[k] = 0 if conv else 1
+    for c in range(obj_state.shape[0]):
+        dring[tgt, c, pos] = 0
+    return n_cols
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring,
                     p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed, polar_out, cent_out,
                     bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
     """Targets lo..hi-1 of one frame (see :func:`stream_frame`)."""
-    m_obj = slots.shape[0]
     n_t = obj_state.shape[1]
     n_nodes = node_slots.shape[1]
-    cap = obj_state.shape[0]
     idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, _cent, _pres, work = _scratch(n_t, n_nodes)
     nb_d = np.zeros(k_max, np.float64)
     nb_slot = np.zeros(k_max, np.int64)
@@ -218,30 +247,13 @@ def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, c
     prev2 = (pos - 2) % n_t
     for k in range(lo, hi):
         tgt = slots[k]
-        n_nb, shed = _select_neighbors(k, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d,
-                                       nb_slot, nb_k)
-        n_shed[k] = shed
-        n_cols = n_nb + 1
-        for a in range(n_nodes):
-            node_slots[k, a] = -1
-        node_slots[k, 0] = tgt
-        for a in range(n_nb):
-            node_slots[k, a + 1] = nb_slot[a]
         # the target's rows at the two previous steps are valid only if it was in those frames
         tgt_prev = frame_no >= 1 and obj_pres[tgt, prev]
         tgt_prev2 = frame_no >= 2 and obj_pres[tgt, prev2]
         # ---- newest step: graph on the current node set, then its criteria (cached) ----------
-        for a in range(n_cols):
-            s = node_slots[k, a]
-            present[a] = True
-            for f in range(6):
-                state[a, f] = obj_state[s, pos, f]
-            warm[a] = cring[tgt, s, prev, 2] if (tgt_prev and (dring[tgt, s, prev] & F_PRESENT)) else 0.0
-        _it, conv = graph_step(state[:n_cols], present[:n_cols], p, warm[:n_cols], polar[:n_cols],
-                               cent_t[:n_cols], idx, ab, mc, vec, comp, stack)
-        eig_fail[k] = 0 if conv else 1
-        for c in range(cap):
-            dring[tgt, c, pos] = 0
+        n_cols = _target_graph_step(k, tgt, tgt_prev, pos, prev, states, obj_state, slots, cring, dring, p,
+                                    k_max, reg_lat, reg_along, node_slots, n_shed, eig_fail, nb_d, nb_slot,
+                                    nb_k, present, state, warm, polar, cent_t, idx, ab, mc, vec, comp, stack)
         for a in range(n_cols):
             s = node_slots[k, a]
             d1 = tgt_prev and obj_pres[s, prev] and (dring[tgt, s, prev] & F_PRESENT) != 0
@@ -403,10 +415,8 @@ def _stream_targets_kinematic(lo, hi, pos, frame_no, slots, states, obj_state, o
                               polar_out, cent_out, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc,
                               eig_fail):
     """Targets lo..hi-1 of one frame, kinematic criteria (see :func:`stream_frame_kinematic`)."""
-    m_obj = slots.shape[0]
     n_t = obj_state.shape[1]
     n_nodes = node_slots.shape[1]
-    cap = obj_state.shape[0]
     idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, _cent, _pres, work = _scratch(n_t, n_nodes)
     nb_d = np.zeros(k_max, np.float64)
     nb_slot = np.zeros(k_max, np.int64)
@@ -427,29 +437,12 @@ def _stream_targets_kinematic(lo, hi, pos, frame_no, slots, states, obj_state, o
     prev = (pos - 1) % n_t
     for k in range(lo, hi):
         tgt = slots[k]
-        n_nb, shed = _select_neighbors(k, states, m_obj, slots, reg_lat, reg_along, k_max, nb_d,
-                                       nb_slot, nb_k)
-        n_shed[k] = shed
-        n_cols = n_nb + 1
-        for a in range(n_nodes):
-            node_slots[k, a] = -1
-        node_slots[k, 0] = tgt
-        for a in range(n_nb):
-            node_slots[k, a + 1] = nb_slot[a]
         tgt_prev = frame_no >= 1 and obj_pres[tgt, prev]
         # ---- newest step: graph and kinematic levels on the current node set (cached) ---------
-        for a in range(n_cols):
-            s = node_slots[k, a]
-            present[a] = True
-            for f in range(6):
-                state[a, f] = obj_state[s, pos, f]
-            warm[a] = cring[tgt, s, prev, 2] if (tgt_prev and (dring[tgt, s, prev] & F_PRESENT)) else 0.0
-        _it, conv = graph_step(state[:n_cols], present[:n_cols], p, warm[:n_cols], polar[:n_cols],
-                               cent_t[:n_cols], idx, ab, mc, vec, comp, stack)
-        eig_fail[k] = 0 if conv else 1
+        n_cols = _target_graph_step(k, tgt, tgt_prev, pos, prev, states, obj_state, slots, cring, dring, p,
+                                    k_max, reg_lat, reg_along, node_slots, n_shed, eig_fail, nb_d, nb_slot,
+                                    nb_k, present, state, warm, polar, cent_t, idx, ab, mc, vec, comp, stack)
         step_levels(state[:n_cols], present[:n_cols], lev[:n_cols])
-        for c in range(cap):
-            dring[tgt, c, pos] = 0
         for a in range(n_cols):
             s = node_slots[k, a]
             d1 = tgt_prev and obj_pres[s, prev] and (dring[tgt, s, prev] & F_PRESENT) != 0
