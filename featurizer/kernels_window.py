@@ -278,51 +278,72 @@ def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, c
                 cring[tgt, s, pos, 4] = 0.0
             dring[tgt, s, pos] = F_PRESENT | (F_D1 if d1 else 0) | (F_D2 if d2 else 0)
         # ---- the window from the cache: outputs (step-major: contiguous writes), series --------
-        for a in range(n_cols):
-            ms[a] = 0
-        for t in range(n_t):
-            age = n_t - 1 - t
-            r = (pos - age) % n_t
-            row_ok = age <= frame_no and obj_pres[tgt, r]
-            for a in range(n_cols):
-                s = node_slots[k, a]
-                fl = dring[tgt, s, r] if (row_ok and obj_pres[s, r]) else 0
-                if fl & F_PRESENT:
-                    for f in range(3):
-                        cent_out[k, t, a, f] = cring[tgt, s, r, f]
-                    for f in range(4):
-                        polar_out[k, t, a, f] = oring[tgt, s, r, f]
-                    if t >= 1 and (fl & F_D1):
-                        for f in range(3):
-                            bie[k, t, a, f] = oring[tgt, s, r, 4 + f]
-                            bie_n[k, t, a, f] = oring[tgt, s, r, 10 + f]
-                    else:
-                        for f in range(3):
-                            bie[k, t, a, f] = 0.0
-                            bie_n[k, t, a, f] = 0.0
-                    if t >= 2 and (fl & F_D2):
-                        for f in range(3):
-                            bfe[k, t, a, f] = oring[tgt, s, r, 7 + f]
-                            bfe_n[k, t, a, f] = oring[tgt, s, r, 13 + f]
-                        z = cring[tgt, s, r, 3]
-                        zstep[k, t, a] = z
-                        mm = ms[a]
-                        zs[a, mm] = z
-                        azs[a, mm] = cring[tgt, s, r, 4]
-                        gs[a, mm] = gam[age]
-                        ms[a] = mm + 1
-                    else:
-                        for f in range(3):
-                            bfe[k, t, a, f] = 0.0
-                            bfe_n[k, t, a, f] = 0.0
-                        zstep[k, t, a] = 0.0
-                else:
-                    _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
-            # columns used by this output row in an earlier frame and not now: zero them
-            for a in range(n_cols, ncols[k]):
-                _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
+        _gather_window(k, tgt, n_cols, pos, frame_no, obj_pres, node_slots, cring, oring, dring, gam, ncols,
+                       ms, zs, azs, gs, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep, False)
         # ---- q-ROFWEBM per node (its weights depend on each step's age: every frame) ----------
         _node_scores(k, n_cols, ncols, ms, zs, azs, gs, p, xb, xf, yb, yf, score, valid, hinc)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _gather_window(k, tgt, n_cols, pos, frame_no, obj_pres, node_slots, cring, oring, dring, gam, ncols,
+                   ms, zs, azs, gs, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep, kinematic):
+    """Output row k (target slot ``tgt``, ``n_cols`` nodes) from the cache: centralities, polar,
+    BIE/BFE and their normalised values, step scores, and per node the fuzzy-pair series
+    (``zs``, ``azs``, ``gs``; ``ms[a]`` pairs) for the q-ROFWEBM. Which steps carry a criterion:
+    centrality criteria -- BIE (a first derivative) from the second step a node is present in a
+    row, BFE and the step score from the third; ``kinematic`` -- BIE (a level) at every present
+    step, BFE and the step score from the second. Absent entries and columns an earlier frame
+    used beyond ``n_cols`` are zeroed."""
+    n_t = obj_pres.shape[1]
+    for a in range(n_cols):
+        ms[a] = 0
+    for t in range(n_t):
+        age = n_t - 1 - t
+        r = (pos - age) % n_t
+        row_ok = age <= frame_no and obj_pres[tgt, r]
+        for a in range(n_cols):
+            s = node_slots[k, a]
+            fl = dring[tgt, s, r] if (row_ok and obj_pres[s, r]) else 0
+            if fl & F_PRESENT:
+                for f in range(3):
+                    cent_out[k, t, a, f] = cring[tgt, s, r, f]
+                for f in range(4):
+                    polar_out[k, t, a, f] = oring[tgt, s, r, f]
+                if kinematic:
+                    bie_ok = True
+                    bfe_ok = t >= 1 and (fl & F_D1) != 0
+                else:
+                    bie_ok = t >= 1 and (fl & F_D1) != 0
+                    bfe_ok = t >= 2 and (fl & F_D2) != 0
+                if bie_ok:
+                    for f in range(3):
+                        bie[k, t, a, f] = oring[tgt, s, r, 4 + f]
+                        bie_n[k, t, a, f] = oring[tgt, s, r, 10 + f]
+                else:
+                    for f in range(3):
+                        bie[k, t, a, f] = 0.0
+                        bie_n[k, t, a, f] = 0.0
+                if bfe_ok:
+                    for f in range(3):
+                        bfe[k, t, a, f] = oring[tgt, s, r, 7 + f]
+                        bfe_n[k, t, a, f] = oring[tgt, s, r, 13 + f]
+                    z = cring[tgt, s, r, 3]
+                    zstep[k, t, a] = z
+                    mm = ms[a]
+                    zs[a, mm] = z
+                    azs[a, mm] = cring[tgt, s, r, 4]
+                    gs[a, mm] = gam[age]
+                    ms[a] = mm + 1
+                else:
+                    for f in range(3):
+                        bfe[k, t, a, f] = 0.0
+                        bfe_n[k, t, a, f] = 0.0
+                    zstep[k, t, a] = 0.0
+            else:
+                _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
+        # columns used by this output row in an earlier frame and not now: zero them
+        for a in range(n_cols, ncols[k]):
+            _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -459,43 +480,9 @@ def _stream_targets_kinematic(lo, hi, pos, frame_no, slots, states, obj_state, o
             cring[tgt, s, pos, 3] = sc[12]
             cring[tgt, s, pos, 4] = sc[13]
             dring[tgt, s, pos] = F_PRESENT | (F_D1 if d1 else 0)
-        # ---- the window from the cache: outputs, fuzzy-pair series --------------------------------
-        for a in range(n_cols):
-            ms[a] = 0
-        for t in range(n_t):
-            age = n_t - 1 - t
-            r = (pos - age) % n_t
-            row_ok = age <= frame_no and obj_pres[tgt, r]
-            for a in range(n_cols):
-                s = node_slots[k, a]
-                fl = dring[tgt, s, r] if (row_ok and obj_pres[s, r]) else 0
-                if fl & F_PRESENT:
-                    for f in range(3):
-                        cent_out[k, t, a, f] = cring[tgt, s, r, f]
-                        bie[k, t, a, f] = oring[tgt, s, r, 4 + f]
-                        bie_n[k, t, a, f] = oring[tgt, s, r, 10 + f]
-                    for f in range(4):
-                        polar_out[k, t, a, f] = oring[tgt, s, r, f]
-                    if t >= 1 and (fl & F_D1):
-                        for f in range(3):
-                            bfe[k, t, a, f] = oring[tgt, s, r, 7 + f]
-                            bfe_n[k, t, a, f] = oring[tgt, s, r, 13 + f]
-                        z = cring[tgt, s, r, 3]
-                        zstep[k, t, a] = z
-                        mm = ms[a]
-                        zs[a, mm] = z
-                        azs[a, mm] = cring[tgt, s, r, 4]
-                        gs[a, mm] = gam[age]
-                        ms[a] = mm + 1
-                    else:
-                        for f in range(3):
-                            bfe[k, t, a, f] = 0.0
-                            bfe_n[k, t, a, f] = 0.0
-                        zstep[k, t, a] = 0.0
-                else:
-                    _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
-            for a in range(n_cols, ncols[k]):
-                _zero_entry(k, t, a, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep)
+        # ---- the window from the cache: outputs (step-major: contiguous writes), series --------
+        _gather_window(k, tgt, n_cols, pos, frame_no, obj_pres, node_slots, cring, oring, dring, gam, ncols,
+                       ms, zs, azs, gs, cent_out, polar_out, bie, bie_n, bfe, bfe_n, zstep, True)
         # ---- q-ROFWEBM per node (its weights depend on each step's age: every frame) ----------
         _node_scores(k, n_cols, ncols, ms, zs, azs, gs, p, xb, xf, yb, yf, score, valid, hinc)
 
