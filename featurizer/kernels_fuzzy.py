@@ -430,9 +430,6 @@ def step_criteria(j00, j01, j02, j10, j11, j12, j20, j21, j22, d2, p, out):
     and out[13] atanh(min(z^q, 1)) (both 0 if not d2); out (>= 14,) float64."""
     inv_dt = 1.0 / p[P_DT]
     inv_dt2 = inv_dt * inv_dt
-    use_max = p[P_REDUCE] > 0.5
-    ri = 0.0
-    rf = 0.0
     for k in range(3):
         if k == 0:
             a0, a1, a2 = j00, j10, j20
@@ -440,12 +437,23 @@ def step_criteria(j00, j01, j02, j10, j11, j12, j20, j21, j22, d2, p, out):
             a0, a1, a2 = j01, j11, j21
         else:
             a0, a1, a2 = j02, j12, j22
-        vi = abs(a0 - a1) * inv_dt
-        vf = abs(a0 - 2.0 * a1 + a2) * inv_dt2 if d2 else 0.0
-        ni = min(vi / p[P_NORM_BIE + k], 1.0)
-        nf = min(vf / p[P_NORM_BFE + k], 1.0)
-        out[k] = vi
-        out[3 + k] = vf
+        out[k] = abs(a0 - a1) * inv_dt
+        out[3 + k] = abs(a0 - 2.0 * a1 + a2) * inv_dt2 if d2 else 0.0
+    fuzzy_step(out, d2, p)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def fuzzy_step(out, pair, p):
+    """The fuzzy part of one node's step, whatever the criteria: from the raw criteria out[0:3]
+    (BIE role) and out[3:6] (BFE role) writes out[6:9], out[9:12] normalised (by the
+    calibration's scales, capped at 1), and, if ``pair`` (both roles defined), out[12] z of the
+    reduced pair (mean or max, ``P_REDUCE``) and out[13] atanh(min(z^q, 1)); else both 0."""
+    use_max = p[P_REDUCE] > 0.5
+    ri = 0.0
+    rf = 0.0
+    for k in range(3):
+        ni = min(out[k] / p[P_NORM_BIE + k], 1.0)
+        nf = min(out[3 + k] / p[P_NORM_BFE + k], 1.0)
         out[6 + k] = ni
         out[9 + k] = nf
         if use_max:
@@ -456,7 +464,7 @@ def step_criteria(j00, j01, j02, j10, j11, j12, j20, j21, j22, d2, p, out):
             rf += nf / 3.0
     out[12] = 0.0
     out[13] = 0.0
-    if d2:
+    if pair:
         z = step_z(ri, rf, p)
         out[12] = z
         out[13] = math.atanh(min(_pow(z, p[P_Q]), 1.0))

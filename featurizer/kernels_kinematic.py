@@ -48,8 +48,8 @@ import math
 import numpy as np
 from numba import njit
 
-from featurizer.config import FASTMATH, P_DT, P_NORM_BFE, P_NORM_BIE, P_Q, P_REDUCE
-from featurizer.kernels_fuzzy import _pow, gamma_by_age, hyperedge, step_z, webm_core
+from featurizer.config import FASTMATH, P_DT
+from featurizer.kernels_fuzzy import fuzzy_step, gamma_by_age, hyperedge, webm_core
 
 SAME_LANE_DX = 1.5      # m, |lateral offset| below which a node ahead counts as in the same lane
 MIN_GAP = 2.0           # m, floor of the centre-to-centre gap in the inverse time headway
@@ -115,9 +115,6 @@ def kinematic_step_criteria(l0, l1, l2, q0, q1, q2, d1, p, out):
     BIE = |l| (level), out[3:6] BFE = |l - q| / dt (rate, 0 if not d1), out[6:9], out[9:12]
     normalised, out[12] z and out[13] atanh(min(z^q, 1)) (both 0 if not d1); out (>= 14,) float64."""
     inv_dt = 1.0 / p[P_DT]
-    use_max = p[P_REDUCE] > 0.5
-    ri = 0.0
-    rf = 0.0
     for k in range(3):
         if k == 0:
             a0, a1 = l0, q0
@@ -125,26 +122,9 @@ def kinematic_step_criteria(l0, l1, l2, q0, q1, q2, d1, p, out):
             a0, a1 = l1, q1
         else:
             a0, a1 = l2, q2
-        vi = abs(a0)
-        vf = abs(a0 - a1) * inv_dt if d1 else 0.0
-        ni = min(vi / p[P_NORM_BIE + k], 1.0)
-        nf = min(vf / p[P_NORM_BFE + k], 1.0)
-        out[k] = vi
-        out[3 + k] = vf
-        out[6 + k] = ni
-        out[9 + k] = nf
-        if use_max:
-            ri = max(ri, ni)
-            rf = max(rf, nf)
-        else:
-            ri += ni / 3.0
-            rf += nf / 3.0
-    out[12] = 0.0
-    out[13] = 0.0
-    if d1:
-        z = step_z(ri, rf, p)
-        out[12] = z
-        out[13] = math.atanh(min(_pow(z, p[P_Q]), 1.0))
+        out[k] = abs(a0)
+        out[3 + k] = abs(a0 - a1) * inv_dt if d1 else 0.0
+    fuzzy_step(out, d1, p)
 
 
 @njit(cache=True, fastmath=FASTMATH)

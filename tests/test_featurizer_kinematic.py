@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_featurizer_pipeline import replay_against_offline
 
 from featurizer import reference as ref
 from featurizer.api import featurize_windows
@@ -256,56 +257,6 @@ def test_train_eval_round_trip_uses_the_checkpoints_criteria(tmp_path):
         runtime(kin_onnx, featurizer_cfg=FeaturizerConfig())
 
 
-STREAM_OUT = ("polar", "cent", "bie", "bfe", "bie_n", "bfe_n", "step_score", "score", "H")
-
-
-def _replay_against_offline(sc, cfg, n_threads=1, stable_only=False):
-    """Feed the scene frame by frame to the StreamingFeaturizer and compare, for every paper-protocol
-    window (``scene_windows``, regions as cfg's), the target's streamed features at t0 with the
-    offline window featurizer's (rtol = atol = 1e-6, as the centrality replay test). stable_only:
-    only windows whose node set is the same at every step (no object in the region during the
-    window that is not one of the window's nodes; the documented condition for equality), nodes
-    may still enter mid-window. Returns (windows checked, windows in the scene)."""
-    from featurizer.streaming import StreamingFeaturizer
-    from featurizer.synthetic import scene_windows
-
-    hist, mask, node_ids, t0_frame, n_shed = scene_windows(
-        sc, k_max=cfg.max_neighbors, region_lateral=cfg.stream_region_lateral,
-        region_along=cfg.stream_region_along)
-    off = featurize_windows(hist, mask, cfg, n_threads=1)
-    stream = StreamingFeaturizer(cfg, n_threads=n_threads)
-    frames = {}
-    for f in range(sc.states.shape[0]):
-        pr = sc.present[f]
-        out = stream.step(sc.ids[pr], sc.states[f, pr])
-        frames[f] = (out.ids.copy(), out.node_ids.copy(),
-                     {name: getattr(out.features, name).copy() for name in STREAM_OUT},
-                     out.features.n_shed.copy())
-    checked = 0
-    t_n = cfg.hist_steps
-    for w in range(len(hist)):
-        f0 = int(t0_frame[w])
-        if stable_only:
-            seen = set(sc.ids[sc.present[f0 - t_n + 1:f0 + 1].any(axis=0)].tolist())
-            if not seen <= set(node_ids[w][node_ids[w] >= 0].tolist()):
-                continue
-        ids, nodes, feats, shed = frames[f0]
-        k = int(np.flatnonzero(ids == node_ids[w, 0])[0])
-        assert shed[k] == n_shed[w]
-        col = np.array([int(np.flatnonzero(nodes[k] == i)[0]) for i in node_ids[w] if i >= 0])
-        n_real = len(col)
-        for name in STREAM_OUT:
-            x = getattr(off, name)[w]
-            y = feats[name][k]
-            if name in ("score", "H"):
-                xs, ys = x[:n_real], y[col]
-            else:
-                xs, ys = x[:, :n_real], y[:, col]
-            np.testing.assert_allclose(ys, xs, rtol=1e-6, atol=1e-6, err_msg=f"{name} window {w}")
-        checked += 1
-    return checked, len(hist), (hist, mask)
-
-
 def test_streaming_kinematic_replay_matches_offline():
     """criteria="kinematic" in the runtime's streaming path: the same bie / bfe / score / H (and
     polar, centralities) as the offline window featurizer, whose kinematic branch is itself checked
@@ -314,7 +265,7 @@ def test_streaming_kinematic_replay_matches_offline():
 
     cfg = FeaturizerConfig(criteria="kinematic", stream_region_lateral=1000.0, stream_region_along=1000.0)
     sc = make_scene(SceneConfig(n_vehicles=10, n_frames=34, seed=2))
-    checked, n_w, (hist, mask) = _replay_against_offline(sc, cfg)
+    checked, n_w, (hist, mask) = replay_against_offline(sc, cfg)
     assert checked == n_w > 100
     check_against_reference(hist[::25], mask[::25])
     # the comparison is not vacuous: kinematic criteria differ from the centrality ones
@@ -337,7 +288,7 @@ def test_streaming_kinematic_entering_nodes_and_threads():
     entering = (~sc.present[:-1] & sc.present[1:]).any()
     assert entering
     for n_threads in sorted({1, min(2, numba.config.NUMBA_NUM_THREADS)}):
-        checked, n_w, _ = _replay_against_offline(sc, cfg, n_threads=n_threads, stable_only=True)
+        checked, n_w, _ = replay_against_offline(sc, cfg, n_threads=n_threads, stable_only=True)
         assert 20 < checked < n_w
     StreamingFeaturizer(FeaturizerConfig(stream_capacity=4))  # the default still builds
     with pytest.raises(ConfigError):

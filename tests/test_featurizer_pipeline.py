@@ -118,12 +118,20 @@ def test_absent_nodes_are_zero_and_deterministic():
     assert not a.H[never].any() and not a.score[never].any()
 
 
-def test_streaming_replay_matches_offline():
-    cfg = FeaturizerConfig(stream_region_lateral=1000.0, stream_region_along=1000.0)
-    sc = make_scene(SceneConfig(n_vehicles=10, n_frames=34, seed=2))
-    hist, mask, node_ids, t0_frame, n_shed = scene_windows(sc, region_lateral=1000.0, region_along=1000.0)
-    off = featurize_windows(hist, mask, cfg)
-    stream = StreamingFeaturizer(cfg)
+
+
+def replay_against_offline(sc, cfg, n_threads=1, stable_only=False):
+    """Feed the scene frame by frame to the StreamingFeaturizer and compare, for every paper-protocol
+    window (``scene_windows``, regions as cfg's), the target's streamed features at t0 with the
+    offline window featurizer's (rtol = atol = 1e-6, as the centrality replay test). stable_only:
+    only windows whose node set is the same at every step (no object in the region during the
+    window that is not one of the window's nodes; the documented condition for equality), nodes
+    may still enter mid-window. Returns (windows checked, windows in the scene, (hist, mask))."""
+    hist, mask, node_ids, t0_frame, n_shed = scene_windows(
+        sc, k_max=cfg.max_neighbors, region_lateral=cfg.stream_region_lateral,
+        region_along=cfg.stream_region_along)
+    off = featurize_windows(hist, mask, cfg, n_threads=1)
+    stream = StreamingFeaturizer(cfg, n_threads=n_threads)
     frames = {}
     for f in range(sc.states.shape[0]):
         pr = sc.present[f]
@@ -132,11 +140,16 @@ def test_streaming_replay_matches_offline():
                      {name: getattr(out.features, name).copy() for name in OUT},
                      out.features.n_shed.copy())
     checked = 0
+    t_n = cfg.hist_steps
     for w in range(len(hist)):
-        ids, nodes, feats, shed = frames[int(t0_frame[w])]
+        f0 = int(t0_frame[w])
+        if stable_only:
+            seen = set(sc.ids[sc.present[f0 - t_n + 1:f0 + 1].any(axis=0)].tolist())
+            if not seen <= set(node_ids[w][node_ids[w] >= 0].tolist()):
+                continue
+        ids, nodes, feats, shed = frames[f0]
         k = int(np.flatnonzero(ids == node_ids[w, 0])[0])
         assert shed[k] == n_shed[w]
-        # window node a <-> stream node col[a] (same track id)
         col = np.array([int(np.flatnonzero(nodes[k] == i)[0]) for i in node_ids[w] if i >= 0])
         n_real = len(col)
         for name in OUT:
@@ -148,7 +161,14 @@ def test_streaming_replay_matches_offline():
                 xs, ys = x[:, :n_real], y[:, col]
             np.testing.assert_allclose(ys, xs, rtol=1e-6, atol=1e-6, err_msg=f"{name} window {w}")
         checked += 1
-    assert checked == len(hist) > 100
+    return checked, len(hist), (hist, mask)
+
+
+def test_streaming_replay_matches_offline():
+    cfg = FeaturizerConfig(stream_region_lateral=1000.0, stream_region_along=1000.0)
+    sc = make_scene(SceneConfig(n_vehicles=10, n_frames=34, seed=2))
+    checked, n_windows, _ = replay_against_offline(sc, cfg)
+    assert checked == n_windows > 100
 
 
 def test_streaming_budget_and_shedding():
