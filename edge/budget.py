@@ -18,7 +18,9 @@ the newest frame (stale ones are ingested, not answered) and runs its overload p
 ``--budget-ms`` as the frame budget (farthest targets to constant velocity).
 
 Verdict: every frame's answer published within ``--deadline-ms`` of its release, and within
-``--budget-ms`` of being picked up. Exit 0 only then; 1 otherwise (or on an error). Writes
+``--budget-ms`` of being picked up. Exit 0 only then; 1 otherwise (or on an error). Hypervisor
+steal is measured per frame and thread (``edge.steal``): a frame over budget only by the CPU time
+the host stole from it is reported apart, not counted (``--count-host-steal`` counts it). Writes
 report.json, report.md, latency_hist.png, latency_timeline.png to ``--out`` (default
 runs/budget/<profile>-<objects>obj-<time>). Presets: ``edge/budget_presets.toml``
 (``--list-profiles``); docs/budget.md explains every figure.
@@ -95,7 +97,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="share of --budget-ms the overload policy plans to use (default 0.8)")
     g.add_argument("--overload-chunk", type=int, default=None,
                    help="targets per model call under the overload policy (default 8)")
+    g.add_argument("--abort-margin", type=float, default=None,
+                   help="abort a model call still running at this share of --budget-ms after the frame was "
+                        "received; its targets get constant velocity (0 = never; default: the preset's, else never)")
     g.add_argument("--no-overload", action="store_true", help="switch the runtime's overload policy off")
+    g.add_argument("--count-host-steal", action="store_true",
+                   help="count a frame that is over budget only because the hypervisor stole CPU from it "
+                        "(measured per frame and thread) as a budget miss; by default such frames are "
+                        "reported apart and do not fail the run (docs/budget.md)")
     g.add_argument("--model", metavar="FILE.onnx", help="ONNX model (default the shipped runtime default hit/weights/hit-s-scene-int8.onnx; "
                    "e.g. hit/weights/hit-s.onnx for fp32)")
     g.add_argument("--cv", action="store_true", help="constant velocity only (no model)")
@@ -113,13 +122,16 @@ def spec_from_args(args) -> BudgetSpec:
             "background_fifo": args.background_fifo, "load": args.load, "overload_chunk": args.overload_chunk,
             "objects": args.objects, "frames": args.frames, "rate_hz": args.rate, "sensor_hz": args.sensor_hz,
             "seed": args.seed, "deadline_ms": args.deadline_ms, "budget_ms": args.budget_ms,
-            "overload_margin": args.overload_margin, "model": args.model, "config": args.config}
-    off = {k: None for k in ("cpu_quota", "sched_fifo", "background_fifo") if over[k] == 0}
+            "overload_margin": args.overload_margin, "abort_margin": args.abort_margin, "model": args.model,
+            "config": args.config}
+    off = {k: None for k in ("cpu_quota", "sched_fifo", "background_fifo", "abort_margin") if over[k] == 0}
     over.update({k: None for k in off})
     if args.no_overload:
         over["overload"] = False
     if args.cv:
         over["cv"] = True
+    if args.count_host_steal:
+        over["count_host_steal"] = True
     spec = replace(spec_from(args.profile, **over), **off)
     if spec.cpus is not None:
         parse_cpus(list(spec.cpus))          # the preset's CPUs must exist here
@@ -194,7 +206,7 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
     try:
         if spec.background_load > 0:
             bg = BackgroundLoad(cpus, spec.background_load, period_s=spec.background_period_us / 1e6,
-                                priority=spec.background_fifo or 0).start()
+                                priority=spec.background_fifo or 0, late_dir=out_dir).start()
             limits["background_load_pids"] = [p.pid for p in bg.procs]
         t_spawn = time.monotonic()
         proc = subprocess.Popen([sys.executable, "-m", "edge.budget_child", str(spec_path), str(out_dir)],
@@ -266,7 +278,8 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
     child = json.loads((out_dir / "child.json").read_text())
     with np.load(out_dir / "frames.npz") as z:
         arrays = {k: z[k] for k in z.files}
-    parent = {"t_spawn": t_spawn, "rss": rss, "host": host, "limits": limits, "notes": notes,
+    load_late = bg.lateness() if bg is not None else {}
+    parent = {"t_spawn": t_spawn, "rss": rss, "host": host, "limits": limits, "notes": notes, "load_late": load_late,
               "numba_cache_dir": str(cache), "numba_cache_files_before": cache_files}
     rep = budget_report.build_report(spec.to_dict(), arrays, child, parent)
     rep["outputs"] = {k: str(v) for k, v in budget_report.write(rep, arrays, rss, out_dir, host).items()}
@@ -318,5 +331,11 @@ def run(args) -> int:
           f"{rep['overload']['objects_to_cv_by_overload']} objects to CV")
     for r in v["reasons"]:
         print(f"hit-edge budget: {r}")
+    if v.get("host_steal_note"):
+        print(f"hit-edge budget: {v['host_steal_note']}")
+    if not rep["host"].get("per_frame_steal", {}).get("measured"):
+        print(f"hit-edge budget: per-frame host steal not measured "
+              f"({rep['host'].get('per_frame_steal', {}).get('why_not') or 'unavailable'}): every frame over "
+              "budget counts")
     print(f"hit-edge budget: report {out / 'report.md'}")
     return 0 if v["passed"] else 1

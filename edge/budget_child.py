@@ -15,7 +15,10 @@ thread-cap environment. In order, before anything else starts a thread:
    at ``t0 + k / rate_hz`` (wire-encoded before the run, into an in-process channel), the
    ``edge.loop.StreamingLoop`` (answer the newest, drop the oldest answer if the sink is
    slow) receives and decodes it, ``EdgeRuntime.process`` answers it, the publisher thread
-   wire-encodes the prediction frame and diagnostics into a timing sink;
+   wire-encodes the prediction frame and diagnostics into a timing sink; the hypervisor
+   steal of each frame is measured with ``edge.steal`` on the loop thread (its decode and its
+   ``EdgeRuntime.process``; not the poll for newer frames or the hand-over to the publisher,
+   where the thread often blocks on a lock) and on the publisher thread (its send);
 5. write ``frames.npz`` (one row per released frame) and ``child.json``, print ``{"done": ...}``.
 
 All times are ``time.perf_counter()`` (CLOCK_MONOTONIC, comparable with the parent's
@@ -82,7 +85,7 @@ def main(spec_path: str, out_dir: str) -> int:
              "thread_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                              "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")},
              "ort": _ort_options(runtime), "model": cfg.model.onnx_path if cfg.model.kind == "onnx" else "cv",
-             "edge_config": cfg.to_dict(), "cost_model": _cost(runtime)}
+             "edge_config": cfg.to_dict(), "cost_model": _cost(runtime), "steal_clock_error": _steal_clock_error()}
     print(json.dumps({"ready": ready}), flush=True)
     if sys.stdin.readline().strip() != "go":
         _log("no 'go' from the parent; stopping")
@@ -114,10 +117,19 @@ def _edge_config(spec, EdgeConfig, LoopConfig, ModelConfig, load_config):
         model = replace(cfg.model, kind="onnx", onnx_path=str(path), intra_op_threads=spec.threads,
                         inter_op_threads=1)
     budget = replace(cfg.budget, frame_budget_ms=spec.budget_ms if spec.overload else None,
-                     overload_margin=spec.overload_margin, overload_chunk=spec.overload_chunk)
+                     overload_margin=spec.overload_margin, overload_chunk=spec.overload_chunk,
+                     abort_margin=spec.abort_margin if spec.overload else None)
     loop = replace(cfg.loop, answer="newest", publish_full="drop_oldest", deadline_ms=spec.deadline_ms,
-                   warmup=False, featurizer_threads=spec.featurizer_threads, recv_timeout_s=0.05, idle_timeout_s=None)
+                   warmup=False, featurizer_threads=spec.featurizer_threads, recv_timeout_s=0.05, idle_timeout_s=None,
+                   gil_switch_interval_ms=spec.gil_switch_interval_ms)
     return replace(cfg, model=model, budget=budget, loop=loop)
+
+
+def _steal_clock_error() -> str | None:
+    """Why per-frame host steal cannot be measured here (None: it can; ``edge.steal``)."""
+    from edge.steal import ThreadClock
+
+    return ThreadClock().error
 
 
 def _ort_options(runtime) -> dict | None:
@@ -154,22 +166,27 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
     from tqdm import tqdm
 
     from edge.loop import StreamingLoop
-    from edge.overload import OVERLOAD_REASON
+    from edge.overload import ABORT_REASON, OVERLOAD_REASON
+    from edge.steal import stolen_ms, thread_clock
     from transports import wire
     from transports.base import Sink, Source
-    from transports.frames import Diagnostics
+    from transports.frames import Diagnostics, PredictionFrame
     from transports.inproc import InprocChannel
 
     n = int(spec.frames)
     f64 = lambda: np.full(n, np.nan)
     rec = {k: f64() for k in ("t_due", "t_put", "t_pick", "decode_ms", "t_queued", "t_published", "processing_ms",
-                              "buffering_ms", "featurize_ms", "infer_ms", "output_ms", "cyclic_ms")}
-    for k in ("received", "predicted", "model", "cv", "overload_cv", "target_shed", "capacity_shed", "invalid"):
+                              "buffering_ms", "featurize_ms", "infer_ms", "output_ms", "cyclic_ms",
+                              "steal_decode_ms", "steal_loop_ms", "steal_publish_ms", "t_proc0", "t_proc1",
+                              "loop_wait_ms")}
+    for k in ("received", "predicted", "model", "cv", "overload_cv", "aborted_cv", "target_shed", "capacity_shed",
+              "invalid"):
         rec[k] = np.zeros(n, np.int64)
     rec["answered"] = np.zeros(n, bool)
     rec["in_time"] = np.zeros(n, bool)
     channel = InprocChannel(maxsize=4 * n + 16)
     done = threading.Event()
+    pub_t0: dict = {}         # frame -> the publisher thread's clocks when its answer is taken up
 
     class FeedSource(Source):
         """The channel's receiving end; times the decode of each frame."""
@@ -178,11 +195,13 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
             item = channel.get(timeout)
             if item is None:
                 return None
+            c0 = thread_clock().read()
             t0 = time.perf_counter()
             frame = self._accept(item)
             t1 = time.perf_counter()
             if frame is not None and frame.seq < n:
                 rec["t_pick"][frame.seq] = t0
+                rec["steal_decode_ms"][frame.seq] = stolen_ms(c0, thread_clock().read())
                 rec["decode_ms"][frame.seq] = (t1 - t0) * 1e3
             return frame
 
@@ -198,9 +217,14 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
             self.bytes = 0
 
         def _send(self, frame):
+            if isinstance(frame, PredictionFrame) and frame.seq < n:
+                pub_t0[frame.seq] = thread_clock().read()
             self.bytes += len(wire.encode(frame, "binary"))
             if isinstance(frame, Diagnostics) and frame.seq < n:      # sent after its prediction frame
                 rec["t_published"][frame.seq] = time.perf_counter()
+                c0 = pub_t0.pop(frame.seq, None)
+                if c0 is not None:
+                    rec["steal_publish_ms"][frame.seq] = stolen_ms(c0, thread_clock().read())
 
     def on_answer(pred, diag):
         k = diag.seq
@@ -217,6 +241,7 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
         cvn = int(pred.cv_fallback.sum())
         rec["cv"][k], rec["model"][k] = cvn, len(pred) - cvn
         rec["overload_cv"][k] = diag.shed.get(OVERLOAD_REASON, 0)
+        rec["aborted_cv"][k] = diag.shed.get(ABORT_REASON, 0)
         rec["target_shed"][k] = diag.shed.get("target budget", 0)
         rec["capacity_shed"][k] = diag.shed.get("object capacity", 0)
         rec["invalid"][k] = diag.invalid_total
@@ -240,6 +265,20 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
         bar.close()
         done.set()
 
+    process = runtime.process
+
+    def timed_process(frame, t_start=None):     # the loop thread's steal and wait while processing
+        c0 = thread_clock().read()
+        try:
+            return process(frame, t_start)
+        finally:
+            if frame.seq < n:
+                c1, k = thread_clock().read(), frame.seq
+                rec["steal_loop_ms"][k] = stolen_ms(c0, c1)
+                rec["t_proc0"][k], rec["t_proc1"][k] = c0.wall_ns / 1e9, c1.wall_ns / 1e9
+                rec["loop_wait_ms"][k] = (c1.wait_ns - c0.wait_ns) / 1e6 if c0.wait_ns >= 0 else np.nan
+
+    runtime.process = timed_process
     src, sink = FeedSource("budget-feed"), TimingSink()
     feed = threading.Thread(target=feeder, name="hit-edge-budget-feeder", daemon=True)
     with src, sink:

@@ -15,6 +15,19 @@ Per released frame k (``frames.npz`` from ``edge.budget_child``, perf-counter se
 - also ``queue`` (put -> pickup: waiting in the input channel) and ``feeder_late`` (due ->
   put: the paced feeder's own lateness, which counts against e2e).
 
+- ``steal``: hypervisor steal measured during the frame on the loop thread (its decode, and
+  processing -> queued) plus the publisher thread (its send), ms (``edge.steal``; a part the thread blocked in is
+  unknown and counts 0, so the figure never overstates). A frame over budget whose
+  ``service - steal`` is within budget was over *only* because the host took the CPU away:
+  reported apart (``budget_over_by_host_steal``) and, unless ``count_host_steal``, not a miss.
+  The emulated NPU-class target has no hypervisor; the raw figures stay in the report.
+  Under a SCHED_FIFO background load (the preemptive presets) the host can also steal the
+  *load's* vCPU across the end of its busy slice; the measured thread then waits longer than
+  the load's schedule says, and that time is its wait, not its steal. ``indirect_steal`` adds
+  it back, conservatively: per frame, the smaller of (a) the thread's wait beyond the load's
+  schedule and (b) the lateness that *every* loaded CPU showed at the same slice ends within
+  the frame (a thread can run wherever one load has let go).
+
 A frame over budget is attributed to the stage during which its cumulative time crossed
 ``budget_ms`` (``blown_by``). Statistics per series: p50, p90, p99, p99.9, max, mean and
 jitter (standard deviation), ms. The verdict passes only if every frame was answered within
@@ -43,16 +56,61 @@ def series_stats(x: np.ndarray) -> dict:
             "max": float(x.max()), "mean": float(x.mean()), "jitter": float(x.std())}
 
 
-def derive(a: dict) -> dict[str, np.ndarray]:
-    """Per-frame derived series, ms (module docstring); NaN where a frame was not answered."""
+def derive(a: dict, load_late: dict | None = None, load_period_s: float = 0.0, load_busy_s: float = 0.0
+           ) -> dict[str, np.ndarray]:
+    """Per-frame derived series, ms (module docstring); NaN where a frame was not answered.
+    ``load_late``: ``BackgroundLoad.lateness()`` of a SCHED_FIFO load with that period and
+    busy time (for ``indirect_steal``)."""
     ms = 1e3
     out = {"e2e": (a["t_published"] - a["t_due"]) * ms, "service": (a["t_published"] - a["t_pick"]) * ms,
            "queue": (a["t_pick"] - a["t_put"]) * ms, "feeder_late": (a["t_put"] - a["t_due"]) * ms,
            "decode": a["decode_ms"], "buffering": a["buffering_ms"], "featurize": a["featurize_ms"],
            "infer": a["infer_ms"], "output": a["output_ms"], "publish": (a["t_published"] - a["t_queued"]) * ms,
            "processing": a["processing_ms"]}
+    parts = [a[k] for k in ("steal_decode_ms", "steal_loop_ms", "steal_publish_ms") if k in a]
+    n = a["t_due"].shape[0]
+    out["steal_direct"] = sum((np.nan_to_num(x, nan=0.0) for x in parts), np.zeros(n))
+    out["steal_indirect"] = indirect_steal(a, load_late or {}, load_period_s, load_busy_s)
+    out["steal"] = out["steal_direct"] + out["steal_indirect"]
+    out["steal_unknown"] = np.any([np.isnan(x) for x in parts], axis=0) if parts else np.ones(n, bool)
     runtime = out["buffering"] + out["featurize"] + out["infer"] + out["output"]
     out["other"] = np.maximum((a["t_queued"] - a["t_pick"]) * ms - out["decode"] - runtime, 0.0)
+    return out
+
+
+def schedule_wait_ms(t0: np.ndarray, t1: np.ndarray, period_s: float, busy_s: float) -> np.ndarray:
+    """Per interval [t0, t1] (CLOCK_MONOTONIC s), the time inside the load's busy slices
+    [k P, k P + busy) -- what a thread below the load waits by schedule -- ms."""
+    def covered(t):                      # busy time in [0, t)
+        k = np.floor(t / period_s)
+        return k * busy_s + np.minimum(t - k * period_s, busy_s)
+    return (covered(t1) - covered(t0)) * 1e3
+
+
+def indirect_steal(a: dict, load_late: dict, period_s: float, busy_s: float) -> np.ndarray:
+    """Per frame, ms: host steal that reached the loop thread through the preemptive load
+    (module docstring): min(wait beyond the load's schedule, sum over the slice ends inside the
+    processing interval of the lateness every loaded CPU showed there). 0 where not measured."""
+    n = a["t_due"].shape[0]
+    if not load_late or "t_proc0" not in a or "loop_wait_ms" not in a:
+        return np.zeros(n)
+    t0, t1, wait = a["t_proc0"], a["t_proc1"], a["loop_wait_ms"]
+    ok = np.isfinite(t0) & np.isfinite(t1) & np.isfinite(wait)
+    excess = np.zeros(n)
+    excess[ok] = np.maximum(wait[ok] - schedule_wait_ms(t0[ok], t1[ok], period_s, busy_s), 0.0)
+    per_cpu = []                                        # slice index -> lateness, s, per CPU
+    for rows in load_late.values():
+        per_cpu.append({int(round((t - busy_s) / period_s)): d for t, d in rows})
+    if not per_cpu:
+        return np.zeros(n)
+    common = set.intersection(*(set(c) for c in per_cpu))
+    idx = np.array(sorted(common), np.int64)
+    both = np.array([min(c[i] for c in per_cpu) for i in idx], np.float64)
+    ends = idx * period_s + busy_s
+    cum = np.concatenate([[0.0], np.cumsum(both)])
+    out = np.zeros(n)
+    lo, hi = np.searchsorted(ends, t0[ok]), np.searchsorted(ends, t1[ok])
+    out[ok] = np.minimum(excess[ok], (cum[hi] - cum[lo]) * 1e3)
     return out
 
 
@@ -75,22 +133,27 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
     """The report dict (JSON-ready): spec, limits applied and read back, cold start, per-stage
     and end-to-end statistics, misses, overload, RSS, verdict."""
     deadline, budget = float(spec["deadline_ms"]), float(spec["budget_ms"])
-    d = derive(arrays)
+    fifo_load = bool(spec.get("background_fifo")) and float(spec.get("background_load") or 0) > 0
+    period = float(spec.get("background_period_us") or 0) / 1e6
+    d = derive(arrays, parent.get("load_late") if fifo_load else None, period,
+               period * float(spec.get("background_load") or 0))
     n = int(arrays["t_due"].shape[0])
     published = np.isfinite(arrays["t_published"])
     answered = arrays["answered"].astype(bool)
     e2e, service = d["e2e"], d["service"]
     deadline_miss = ~published | (np.nan_to_num(e2e, nan=np.inf) > deadline)
-    budget_miss = published & (np.nan_to_num(service, nan=0.0) > budget)
+    over = published & (np.nan_to_num(service, nan=0.0) > budget)
+    by_steal = over & (np.nan_to_num(service, nan=0.0) - d["steal"] <= budget)
+    budget_miss = over & ~by_steal if not spec.get("count_host_steal") else over
     blame = blown_by(d, budget)
     blame_counts: dict[str, int] = {}
-    for s in blame:
-        if s is not None:
-            blame_counts[s] = blame_counts.get(s, 0) + 1
+    for k in np.nonzero(budget_miss)[0]:
+        blame_counts[blame[k]] = blame_counts.get(blame[k], 0) + 1
     worst = None
     if published.any():
         k = int(np.nanargmax(np.where(published, service, -np.inf)))
         worst = {"frame": k, "service_ms": float(service[k]), "e2e_ms": float(e2e[k]), "blown_by": blame[k],
+                 "host_steal_ms": float(d["steal"][k]), "host_steal_through_load_ms": float(d["steal_indirect"][k]),
                  "stages_ms": {s: float(np.nan_to_num(d[s][k])) for s in STAGES}}
     r = child.get("ready", {})
     t_spawn = parent["t_spawn"]
@@ -107,9 +170,12 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
     model = int(arrays["model"][answered].sum())
     cv = int(arrays["cv"][answered].sum())
     ov = int(arrays["overload_cv"][answered].sum())
+    ab = int(arrays["aborted_cv"][answered].sum()) if "aborted_cv" in arrays else 0
     overload = {"frame_budget_ms": budget if spec.get("overload", True) else None,
                 "margin": spec.get("overload_margin"),
-                "objects_to_cv_by_overload": ov,
+                "objects_to_cv_by_overload": ov, "abort_margin": spec.get("abort_margin"),
+                "objects_to_cv_by_aborted_calls": ab,
+                "frames_with_aborted_calls": int((arrays["aborted_cv"][answered] > 0).sum()) if ab else 0,
                 "frames_with_overload": int((arrays["overload_cv"][answered] > 0).sum()),
                 "model_predictions": model, "cv_predictions": cv,
                 "model_share": model / max(model + cv, 1),
@@ -125,12 +191,26 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
     loop = child.get("loop_stats", {})
     n_pub = int(published.sum())
     host_rep = host_summary(parent.get("host", []), arrays, service, budget, published)
+    stolen = published & (d["steal"] > 0.0)
+    host_rep["per_frame_steal"] = {
+        "measured": r.get("steal_clock_error") is None and "steal_loop_ms" in arrays,
+        "why_not": r.get("steal_clock_error"),
+        "frames_stolen_from": int(stolen.sum()), "frames_partly_unknown": int((published & d["steal_unknown"]).sum()),
+        "ms_total": float(d["steal"][published].sum()), "ms_per_stolen_frame": series_stats(d["steal"][stolen]),
+        "ms_direct": float(d["steal_direct"][published].sum()), "ms_through_load": float(d["steal_indirect"][published].sum()),
+        "load_late_slices": {str(c): len(v) for c, v in (parent.get("load_late") or {}).items()}}
     verdict = {"passed": bool(n_pub == n and not deadline_miss.any() and not budget_miss.any()),
                "frames_released": n, "frames_answered": int(answered.sum()), "frames_published": n_pub,
                "stale_frames_skipped": int(loop.get("stale frames dropped", 0)),
                "answers_dropped_sink_slow": int(loop.get("answers dropped: sink slow", 0)),
                "deadline_ms": deadline, "deadline_misses": int(deadline_miss.sum()),
                "budget_ms": budget, "budget_misses": int(budget_miss.sum()), "budget_blown_by": blame_counts,
+               "frames_over_budget": int(over.sum()), "budget_over_by_host_steal": int(by_steal.sum()),
+               "host_steal_counted": bool(spec.get("count_host_steal")),
+               "over_by_host_steal_frames": [{"frame": int(k), "service_ms": float(service[k]),
+                                               "host_steal_ms": float(d["steal"][k]),
+                                               "through_load_ms": float(d["steal_indirect"][k])}
+                                              for k in np.nonzero(by_steal)[0][:50]],
                "worst_frame": worst}
     reasons = []
     if n_pub < n:
@@ -142,6 +222,15 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
         top = max(blame_counts, key=blame_counts.get)
         reasons.append(f"{int(budget_miss.sum())} frames exceeded the {budget:g} ms budget; the stage that blew it: "
                        f"{top} ({blame_counts[top]} frames; all: {blame_counts})")
+    if by_steal.any():
+        k = np.nonzero(by_steal)[0]
+        verdict["host_steal_note"] = (
+            f"{int(by_steal.sum())} frames were over the {budget:g} ms budget only by time the hypervisor stole "
+            f"from them (measured per frame: {d['steal'][k].min():.2f}-{d['steal'][k].max():.2f} ms; service "
+            f"{service[k].min():.2f}-{service[k].max():.2f} ms, without the steal at most "
+            f"{(service[k] - d['steal'][k]).max():.2f} ms): "
+            + ("counted as misses (--count-host-steal)" if spec.get("count_host_steal") else
+               "not counted (the emulated target has no hypervisor; --count-host-steal counts them)"))
     verdict["reasons"] = reasons
     pub_t = arrays["t_published"][published]
     cycle = np.diff(np.sort(pub_t)) * 1e3 if pub_t.size > 1 else np.array([])
@@ -208,15 +297,21 @@ def markdown(rep: dict) -> str:
     lines.append("")
     for r in v["reasons"]:
         lines.append(f"- **{r}**")
+    if v.get("host_steal_note"):
+        lines.append(f"- {v['host_steal_note']}")
     lines += ["", "| | count |", "|---|---|"]
     for k in ("frames_released", "frames_answered", "frames_published", "stale_frames_skipped",
-              "answers_dropped_sink_slow", "deadline_misses", "budget_misses"):
+              "answers_dropped_sink_slow", "deadline_misses", "frames_over_budget", "budget_over_by_host_steal",
+              "budget_misses"):
         lines.append(f"| {k.replace('_', ' ')} | {v[k]} |")
     lines.append(f"| budget blown by (stage: frames) | {v['budget_blown_by'] or '-'} |")
     lines += ["", "## Latency, ms", "", "| series | n | p50 | p90 | p99 | p99.9 | max | mean | jitter (std) |",
               "|---|---|---|---|---|---|---|---|---|"]
     rows = [("end to end (due -> published)", rep["end_to_end_ms"]), ("service (pickup -> published)", rep["service_ms"])]
     rows += [(f"stage: {s}", rep["stages_ms"][s]) for s in STAGES]
+    hs = rep.get("host", {}).get("per_frame_steal", {})
+    if hs.get("measured"):
+        rows.append(("host steal, frames stolen from", hs["ms_per_stolen_frame"]))
     rows += [("runtime processing_time_ms", rep["runtime_processing_ms"]), ("input queue wait", rep["input_queue_ms"]),
              ("feeder lateness", rep["feeder_lateness_ms"]), ("publish interval", rep["publish_interval_ms"])]
     for name, s in rows:
@@ -231,6 +326,9 @@ def markdown(rep: dict) -> str:
               (f"- objects moved to constant velocity by the overload policy: **{o['objects_to_cv_by_overload']}** "
                f"in {o['frames_with_overload']} frames (farthest first; budget {o['frame_budget_ms']} ms x margin "
                f"{o['margin']})"),
+              (f"- model calls aborted at {o['abort_margin']} x the budget (edge.watchdog): "
+               f"{o['frames_with_aborted_calls']} frames, {o['objects_to_cv_by_aborted_calls']} objects to constant "
+               f"velocity" if o.get("abort_margin") else "- model calls are never aborted (no abort_margin)"),
               (f"- predictions: model {o['model_predictions']}, constant velocity {o['cv_predictions']} "
                f"(model share {o['model_share']:.1%}); target-budget shed {o['target_budget_shed']}, object-capacity "
                f"shed {o['object_capacity_shed']}, invalid {o['invalid']}"),
@@ -251,7 +349,14 @@ def markdown(rep: dict) -> str:
         lines += ["", "## Host during the run", "",
                   (f"- CPUs busy {h['busy_share']:.0%} (all jobs on the host); hypervisor steal {h['steal_ms_total']:.0f} ms "
                    f"in total, at most {h['steal_ms_max_interval']:.0f} ms in one 0.2 s sample; "
-                   f"{h['budget_misses_near_steal']} of {h['budget_misses']} budget misses within 0.5 s of steal")]
+                   f"{h['budget_misses_near_steal']} of {h['budget_misses']} frames over budget within 0.5 s of steal")]
+        ps = h.get("per_frame_steal", {})
+        lines.append(f"- per frame (loop + publisher threads, edge.steal): {ps['frames_stolen_from']} frames stolen "
+                     f"from, {ps['ms_total']:.1f} ms in all ({ps['ms_direct']:.1f} ms from the threads themselves, "
+                     f"{ps['ms_through_load']:.1f} ms through late ends of the load's slices: "
+                     f"{ps['load_late_slices'] or 'none logged'}); {ps['frames_partly_unknown']} frames with a part "
+                     f"not measurable (the thread blocked)" if ps.get("measured") else
+                     f"- per-frame steal NOT measured: {ps.get('why_not') or 'no per-frame steal in frames.npz'}")
     lim = rep["limits"]
     lines += ["", "## Limits: requested and read back from the OS", ""]
     for k, val in lim.items():

@@ -16,7 +16,8 @@ from .config import read_config_file
 
 PRESETS_FILE = Path(__file__).resolve().parent / "budget_presets.toml"
 PRESET_KEYS = ("description", "cpus", "cpu_quota", "cgroup_period_us", "threads", "featurizer_threads", "sched_fifo", "mlock",
-               "background_load", "background_period_us", "background_fifo", "overload_margin", "overload_chunk")
+               "background_load", "background_period_us", "background_fifo", "overload_margin", "overload_chunk",
+               "abort_margin", "gil_switch_interval_ms")
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,12 @@ class BudgetSpec:
     time step is 1 / sensor_hz; a rate_hz above it replays the data faster); seed.
     Verdict -- deadline_ms: each frame's end-to-end deadline (release -> answer published);
     budget_ms: our share of it (pickup -> answer published), also the runtime's overload
-    budget. overload: run the overload policy (``BudgetConfig.frame_budget_ms = budget_ms``,
-    ``overload_margin``, ``overload_chunk`` targets per model call).
+    budget; count_host_steal: a frame over budget only because the hypervisor stole CPU from
+    it (measured per frame, ``edge.steal``) counts as a miss too (default: reported apart, not
+    counted; ``edge.budget_report``). overload: run the overload policy (``BudgetConfig.frame_budget_ms = budget_ms``,
+    ``overload_margin``, ``overload_chunk`` targets per model call; ``abort_margin``: a model
+    call still running at that share of the budget is aborted, ``BudgetConfig.abort_margin``;
+    ``gil_switch_interval_ms``: ``LoopConfig.gil_switch_interval_ms``).
     Runtime -- model: ONNX file (None: the shipped runtime default hit/weights/hit-s-scene-int8.onnx); cv: constant
     velocity only; config: an ``edge.config`` JSON file (budget/grid/cv/loop parts).
     """
@@ -56,6 +61,8 @@ class BudgetSpec:
     background_fifo: int | None = None
     overload_margin: float = 0.8
     overload_chunk: int = 8
+    abort_margin: float | None = None
+    gil_switch_interval_ms: float | None = None
     load: str = "synthetic"
     objects: int = 64
     frames: int = 600
@@ -65,6 +72,7 @@ class BudgetSpec:
     deadline_ms: float = 100.0
     budget_ms: float = 20.0
     overload: bool = True
+    count_host_steal: bool = False
     model: str | None = None
     cv: bool = False
     config: str | None = None
@@ -97,6 +105,9 @@ class BudgetSpec:
             raise ConfigError(f"overload_margin={self.overload_margin}: must be in (0, 1]")
         if int(self.overload_chunk) < 1:
             raise ConfigError(f"overload_chunk={self.overload_chunk}: must be >= 1")
+        if self.abort_margin is not None and not self.overload_margin <= self.abort_margin <= 1.0:
+            raise ConfigError(f"abort_margin={self.abort_margin}: must be in [overload_margin="
+                              f"{self.overload_margin}, 1], or none")
 
     @property
     def data_hz(self) -> float:
@@ -143,6 +154,8 @@ def spec_from(profile: str | None, presets: dict[str, dict] | None = None, **ove
             table["cpu_quota"] = None
         if table.get("sched_fifo") == 0:
             table["sched_fifo"] = None
+        if table.get("abort_margin") == 0:
+            table["abort_margin"] = None
         base = replace(base, **table)
     over = {k: v for k, v in overrides.items() if v is not None}
     return replace(base, **over)

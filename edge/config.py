@@ -38,7 +38,11 @@ class BudgetConfig:
     targets get constant velocity, counted in ``shed["overload: cv fallback"]``
     (``edge.overload``); overload_chunk: the fewest targets per model call under a frame
     budget (a call takes more while it is predicted to fit in half the planned time left; the
-    policy re-plans from the measured time between calls).
+    policy re-plans from the measured time between calls). abort_margin: with a frame budget,
+    a model call still running ``abort_margin * frame_budget_ms`` after the frame was received
+    is aborted (``edge.watchdog``) and its targets and the ones after it get constant
+    velocity, counted in ``shed["overload: model call aborted"]`` (None: calls are never
+    aborted; must be >= overload_margin).
     """
 
     max_targets: int = 64
@@ -48,6 +52,7 @@ class BudgetConfig:
     frame_budget_ms: float | None = None
     overload_margin: float = 0.8
     overload_chunk: int = 8
+    abort_margin: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "reference_xy", tuple(float(v) for v in self.reference_xy))
@@ -62,6 +67,9 @@ class BudgetConfig:
             _bad("BudgetConfig", "frame_budget_ms", self.frame_budget_ms, "must be > 0 ms or None (off)")
         if not 0.0 < self.overload_margin <= 1.0:
             _bad("BudgetConfig", "overload_margin", self.overload_margin, "must be in (0, 1]")
+        if self.abort_margin is not None and not self.overload_margin <= self.abort_margin <= 1.0:
+            _bad("BudgetConfig", "abort_margin", self.abort_margin,
+                 f"must be in [overload_margin={self.overload_margin}, 1] or None (off)")
 
     @property
     def n_nodes(self) -> int:
@@ -101,12 +109,17 @@ class ModelConfig:
     """The predictor. kind: "onnx" (needs ``onnx_path``) or "cv" (constant velocity for every
     object, no model file). intra_op_threads / inter_op_threads: ONNX Runtime session
     threads; max_modes: modes reported per object (most probable first, <= 9); min_prob:
-    modes below this probability are not reported (the most probable one always is)."""
+    modes below this probability are not reported (the most probable one always is);
+    qdq_fusion: let ONNX Runtime fuse an int8 (QDQ) graph's DequantizeLinear / op /
+    QuantizeLinear groups into its integer kernels (False, the default: the graph runs as
+    written, DQ -> fp32 op -> Q, and its constant weight DQs are folded once at load;
+    ``edge.predictor.session_options`` says why)."""
 
     kind: str = "cv"
     onnx_path: str | None = None
     intra_op_threads: int = 1
     inter_op_threads: int = 1
+    qdq_fusion: bool = False
     max_modes: int = 9
     min_prob: float = 0.0
 
@@ -162,7 +175,13 @@ class LoopConfig:
     the oldest answer is dropped, counted; the loop never waits for a slow consumer) or
     "wait" (offline replays: the loop waits, nothing is dropped); featurizer_threads:
     numba threads of the streaming featurizer; warmup: compile / warm the featurizer and the
-    model before the first frame.
+    model before the first frame; gil_switch_interval_ms: while the loop runs, Python's
+    thread switch interval (``sys.setswitchinterval``; None: leave it, Python's default is
+    5 ms). Another Python thread that wants the GIL (the publisher, a transport callback,
+    ``edge.watchdog``) forces the loop thread to hand it over after this long, mid-frame; a
+    long interval (e.g. 100 ms) makes the helpers wait until the loop releases the GIL by
+    itself, which it does in every ONNX Runtime call and while waiting for a frame. Restored
+    when the loop ends.
     """
 
     node: str = "hit-edge"
@@ -174,8 +193,11 @@ class LoopConfig:
     publish_full: str = "drop_oldest"
     featurizer_threads: int = 1
     warmup: bool = True
+    gil_switch_interval_ms: float | None = None
 
     def __post_init__(self) -> None:
+        if self.gil_switch_interval_ms is not None and not 0 < self.gil_switch_interval_ms <= 1000:
+            _bad("LoopConfig", "gil_switch_interval_ms", self.gil_switch_interval_ms, "must be in (0, 1000] ms or None")
         if self.answer not in ("newest", "every"):
             _bad("LoopConfig", "answer", self.answer, "choose 'newest' or 'every'")
         if self.publish_full not in ("drop_oldest", "wait"):

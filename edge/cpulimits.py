@@ -318,21 +318,37 @@ class CpuQuota:
         self.removed = True
 
 
+#: a load's busy slice that ends later than this is logged (``BackgroundLoad.lateness``), s
+LOAD_LATE_S = 50e-6
+
 _BURN = """
-import math, os, sys, time
+import math, os, signal, sys, time
 cpu, share, period, prio = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+late_log = sys.argv[5] if len(sys.argv) > 5 else ""
 os.sched_setaffinity(0, {cpu})
 if prio:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
     except PermissionError:     # no CAP_SYS_NICE: burn at normal priority (the harness notes it)
         pass
+late = []                       # (end of the busy slice, how late the CPU was given back), s
+
+def stop(*_):
+    if late_log:
+        with open(late_log, "w") as f:
+            f.write("\\n".join(f"{t!r} {d!r}" for t, d in late))
+    os._exit(0)
+
+signal.signal(signal.SIGTERM, stop)
 clock = time.monotonic          # CLOCK_MONOTONIC: the same clock in every process
 busy = share * period
 while True:
     start = math.floor(clock() / period) * period   # busy in [k P, k P + busy) of absolute time,
     while clock() < start + busy:                   # so every load process burns in phase
         pass
+    d = clock() - (start + busy)
+    if d > LATE_S:                                  # the vCPU was away at the end of the slice
+        late.append((start + busy, d))
     time.sleep(max(0.0, start + period - clock()))
 """
 
@@ -362,6 +378,7 @@ class BackgroundLoad:
     share: float
     period_s: float = 0.01
     priority: int = 0
+    late_dir: Path | None = None
     procs: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -375,12 +392,32 @@ class BackgroundLoad:
             raise ConfigError(f"background load {self.share} under SCHED_FIFO: at most 0.9 of a core "
                               "(the kernel throttles real-time tasks above 95 %)")
 
+    def _late_path(self, cpu: int) -> Path | None:
+        return None if self.late_dir is None else Path(self.late_dir) / f"load-late-cpu{cpu}.txt"
+
     def start(self) -> BackgroundLoad:
         for cpu in self.cpus:
-            self.procs.append(subprocess.Popen([sys.executable, "-c", _BURN, str(cpu), str(self.share),
-                                                str(self.period_s), str(int(self.priority))],
+            path = self._late_path(cpu)
+            self.procs.append(subprocess.Popen([sys.executable, "-c", _BURN.replace("LATE_S", repr(LOAD_LATE_S)),
+                                                str(cpu), str(self.share), str(self.period_s),
+                                                str(int(self.priority)), str(path or "")],
                                                stdin=subprocess.DEVNULL))
         return self
+
+    def lateness(self) -> dict[int, list[tuple[float, float]]]:
+        """After ``stop``, with ``late_dir``: per CPU, every busy slice that ended late by more than
+        ``LOAD_LATE_S``, as (scheduled end, seconds late) on CLOCK_MONOTONIC. A SCHED_FIFO load is
+        preempted by nothing in the guest but interrupts, so a late end means its vCPU was taken
+        away by the hypervisor across the end of its slice -- time a measured thread waiting for
+        that CPU then counts as waiting, not as its own steal (``edge.steal``)."""
+        out: dict[int, list[tuple[float, float]]] = {}
+        for cpu in self.cpus:
+            path = self._late_path(cpu)
+            if path is None or not path.is_file():
+                continue
+            rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+            out[cpu] = [(float(t), float(d)) for t, d in rows]
+        return out
 
     def readback(self) -> list[dict]:
         """Per load process, what the OS says (``readback``: affinity, scheduling policy and priority)."""

@@ -27,6 +27,7 @@ is ~0.5 kB, so an hour at 10 Hz would hold ~17 MB) and ``processing_ms`` (every 
 """
 from __future__ import annotations
 
+import sys
 import threading
 from array import array
 import time
@@ -147,6 +148,9 @@ class StreamingLoop:
         pub = _Publisher(self.sink, self.cfg.publish_queue, self.stats, wait=self.cfg.publish_full == "wait")
         pub.start()
         last_frame = None                      # idle time counts from the first frame
+        switch = sys.getswitchinterval()
+        if self.cfg.gil_switch_interval_ms is not None:
+            sys.setswitchinterval(self.cfg.gil_switch_interval_ms / 1e3)
         try:
             while not self._stop.is_set():
                 if self.max_frames is not None and self.stats["frames answered"] >= self.max_frames:
@@ -178,6 +182,7 @@ class StreamingLoop:
                         t_start = t_newer
                 self._answer(frame, t_start, pub)
         finally:
+            sys.setswitchinterval(switch)
             pub.close()
         if pub.error is not None:
             raise HitEdgeError(f"publisher thread failed: {type(pub.error).__name__}: {pub.error}") from pub.error

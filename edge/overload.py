@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 #: Diagnostics.shed reason for targets moved to constant velocity by this policy
 OVERLOAD_REASON = "overload: cv fallback"
+#: ... and for targets of a model call aborted at the frame's abort deadline (``edge.watchdog``)
+ABORT_REASON = "overload: model call aborted"
 
 
 @dataclass

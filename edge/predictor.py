@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import re
+import time
 from abc import ABC, abstractmethod
 from pathlib import Path
 
@@ -57,6 +58,11 @@ MODEL_CARD = "MODEL_CARD.md"
 #: the shed / stats reason of targets answered by constant velocity after an inference failure
 INFERENCE_FALLBACK = "inference failed: cv fallback"
 _failure_log = RateLimitedLog(logging.getLogger("hit_edge.predictor"), interval_s=10.0)
+
+
+class ModelCallAborted(HitEdgeError):
+    """A model call was stopped at its deadline (``edge.watchdog``); its targets get constant
+    velocity, counted apart from inference failures."""
 
 
 class InferenceError(HitEdgeError):
@@ -154,7 +160,10 @@ class Predictor(ABC):
     criteria: str = "centrality"
 
     @abstractmethod
-    def predict(self, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, inputs: dict[str, np.ndarray], deadline_s: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """``deadline_s`` (``time.perf_counter()`` s, None: none): a call still running then is
+        aborted with ``ModelCallAborted`` where the predictor can abort (ONNX); others ignore it."""
         ...
 
     def zero_inputs(self, b: int, n: int, hist_steps: int = 16, all_present: bool = False) -> dict[str, np.ndarray]:
@@ -184,26 +193,49 @@ class CVPredictor(Predictor):
     def __init__(self, cv: CVConfig | None = None, dt: float = 0.2, fut_steps: int = FUT_STEPS):
         self.cv, self.dt, self.fut_steps = cv or CVConfig(), dt, fut_steps
 
-    def predict(self, inputs):
+    def predict(self, inputs, deadline_s=None):
         hist = np.asarray(inputs["hist"])
         s = hist[:, -1, 0, :].astype(np.float64)                            # (B,6)
         traj = cv_points(s[:, 0:2], s[:, 2:4], self.cv, self.dt, self.fut_steps)[:, None]   # (B,1,F,5)
         return traj, np.ones((hist.shape[0], 1), np.float32)
 
 
+def session_options(intra_op_threads: int = 1, inter_op_threads: int = 1, qdq_fusion: bool = False):
+    """``onnxruntime.SessionOptions`` of the runtime's CPU session: sequential, the given
+    threads, and unless ``qdq_fusion`` the config entry ``session.disable_quant_qdq = 1``.
+
+    Why no QDQ fusion by default: of the int8 scene graph's 48 Gemms ONNX Runtime's CPU
+    provider fuses 5 into integer kernels; the other 43 (the unrolled GRUs' recurrent ones) run
+    as DequantizeLinear(weight) -> fp32 Gemm, and with fusion on the optimizer keeps every
+    weight DequantizeLinear in the graph (to leave it fusable), so all of them run on every call
+    (295 DQ nodes). Without fusion the constant weight DQs are folded into fp32 initializers at
+    load (295 -> 138 DQ nodes, only the activations' remain) and every op runs DQ -> fp32 ->
+    Q exactly as the graph says -- the QDQ reference semantics an int8 NPU toolchain takes.
+    Measured here (``benchmarks/bench_runtime.py``, docs): a 1-target call 1.42 -> 0.76 ms.
+    The outputs equal the fused session's except where the 5 fused integer kernels round a
+    value to the other side of a quantization step (tested: ``tests/test_edge_predictor.py``)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(intra_op_threads)
+    opts.inter_op_num_threads = int(inter_op_threads)
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    if not qdq_fusion:
+        opts.add_session_config_entry("session.disable_quant_qdq", "1")
+    return opts
+
+
 class OnnxPredictor(Predictor):
-    """ONNX Runtime session on a ``quant/export_fp32.py`` export (CPU, threads from config)."""
+    """ONNX Runtime session on a ``quant/export_fp32.py`` export (CPU, threads from config;
+    ``qdq_fusion``: ``session_options``)."""
 
     def __init__(self, path, intra_op_threads: int = 1, inter_op_threads: int = 1,
-                 expected_sha256: str | None = None):
+                 expected_sha256: str | None = None, qdq_fusion: bool = False):
         import onnxruntime as ort
 
         self.path = Path(path)
         self.sha256, self.sha256_checked = verify_model_file(self.path, expected_sha256)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_threads)
-        opts.inter_op_num_threads = int(inter_op_threads)
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts = session_options(intra_op_threads, inter_op_threads, qdq_fusion)
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts,
                                                 providers=["CPUExecutionProvider"])
@@ -230,10 +262,11 @@ class OnnxPredictor(Predictor):
         self.hist_steps = shapes["polar"][1] if isinstance(shapes["polar"][1], int) else None
         k = {o.name: o.shape for o in self.session.get_outputs()}["traj"][1]
         self.n_modes = k if isinstance(k, int) else 9
+        self._watchdog = None                    # edge.watchdog.CallWatchdog, made on the first deadline
         self._types = {i.name: (np.bool_ if i.type == "tensor(bool)" else np.int64 if i.type == "tensor(int64)"
                                 else np.float32) for i in self.session.get_inputs()}
 
-    def predict(self, inputs):
+    def predict(self, inputs, deadline_s=None):
         if self.is_scene and "agent_hist" not in inputs:
             inputs = scene_from_windows(inputs)
         feed = {name: np.ascontiguousarray(np.asarray(inputs[name]), dtype=self._types[name])
@@ -242,11 +275,24 @@ class OnnxPredictor(Predictor):
         if self.n_nodes is not None and n != self.n_nodes:
             raise ConfigError(f"{self.path}: the model takes {self.n_nodes} nodes per window, got {n} "
                               f"(set budget.max_neighbors = {self.n_nodes - 1})")
+        ro = None
+        if deadline_s is not None:
+            if self._watchdog is None:
+                from .watchdog import CallWatchdog
+
+                self._watchdog = CallWatchdog()
+            ro = self._watchdog.arm(deadline_s)
+        t0 = time.perf_counter()
         try:
-            res = self.session.run(self._outputs, feed)
+            res = self.session.run(self._outputs, feed, ro)
         except Exception as exc:  # onnxruntime raises its own exception types
+            if ro is not None and self._watchdog.disarm():
+                raise ModelCallAborted(f"{self.path}: model call on a batch of {_batch_desc(feed)} aborted at "
+                                       f"its deadline after {(time.perf_counter() - t0) * 1e3:.2f} ms") from exc
             raise InferenceError(f"{self.path}: inference failed on a batch of {_batch_desc(feed)}: "
                                  f"{type(exc).__name__}: {exc}") from exc
+        if ro is not None:
+            self._watchdog.disarm()
         traj, logp = res[0], res[1]
         if not (np.isfinite(traj).all() and np.isfinite(logp).all()):
             raise InferenceError(f"{self.path}: the model returned non-finite values for a batch of "
@@ -268,7 +314,8 @@ def _batch_desc(feed: dict[str, np.ndarray]) -> str:
 def make_predictor(model_cfg, cv: CVConfig, dt: float = 0.2) -> Predictor:
     """The predictor a ``ModelConfig`` names."""
     if model_cfg.kind == "onnx":
-        return OnnxPredictor(model_cfg.onnx_path, model_cfg.intra_op_threads, model_cfg.inter_op_threads)
+        return OnnxPredictor(model_cfg.onnx_path, model_cfg.intra_op_threads, model_cfg.inter_op_threads,
+                             qdq_fusion=model_cfg.qdq_fusion)
     if model_cfg.kind == "cv":
         return CVPredictor(cv, dt)
     raise ConfigError(f"unknown predictor kind {model_cfg.kind!r}")

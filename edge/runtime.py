@@ -65,8 +65,8 @@ from transports.frames import DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, P
 from .assemble import model_inputs_np, nearest_first, translate_to_target
 from .buffers import TrackBuffers
 from .config import EdgeConfig
-from .overload import OVERLOAD_REASON, CostModel, plan
-from .predictor import CVPredictor, Predictor, cv_points, make_predictor, note_inference_failure
+from .overload import ABORT_REASON, OVERLOAD_REASON, CostModel, plan
+from .predictor import CVPredictor, ModelCallAborted, Predictor, cv_points, make_predictor, note_inference_failure
 from .sanitize import CV_ONLY, REJECT, RESET, FrameSanitizer
 
 _STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
@@ -122,6 +122,10 @@ class EdgeRuntime:
         self.predictor.warmup(self.cfg.budget.n_nodes, self.cfg.grid.hist_steps)
         if self.use_model and self.cfg.budget.frame_budget_ms is not None:
             self._calibrate_cost()
+            if self.cfg.budget.abort_margin is not None:    # start edge.watchdog's thread now, not in a frame
+                n = self.predictor.n_nodes or self.cfg.budget.n_nodes
+                self.predictor.predict(self.predictor.zero_inputs(2, n, self.cfg.grid.hist_steps),
+                                       time.perf_counter() + 60.0)
         self.warmed = True
 
     def _calibrate_cost(self, sizes: tuple[int, ...] = (4, 16, 32, 64), reps: int = 3) -> None:
@@ -297,7 +301,8 @@ class EdgeRuntime:
             return
         d2 = (xy[:, 0] - b.reference_xy[0]) ** 2 + (xy[:, 1] - b.reference_xy[1]) ** 2
         order = [need[j] for j in np.argsort(d2, kind="stable").tolist()]      # nearest first
-        done = 0
+        deadline = None if b.abort_margin is None else t_start + b.abort_margin * b.frame_budget_ms / 1e3
+        done, aborted = 0, 0
         while done < len(order):
             n_ok = plan(len(order) - done, b.frame_budget_ms, b.overload_margin,
                         (time.perf_counter() - t_start) * 1e3, self.cost)
@@ -305,11 +310,22 @@ class EdgeRuntime:
                 break
             take = sorted(order[done:done + min(n_ok, self._chunk_size(t_start))])
             t_m = time.perf_counter()
-            self._run_model(keys[take])
+            try:
+                self._run_model(keys[take], deadline)
+            except ModelCallAborted:
+                aborted = len(take)
+                self.stats["model calls aborted"] += 1
             self.cost.observe(len(take), (time.perf_counter() - t_m) * 1e3)
             done += len(take)
+            if aborted:
+                break
         if done == 0:
             self.cost.forget()           # no sample this frame: drift back to the calibration
+        if aborted:
+            lost = order[done - aborted:done]
+            use_model[lost] = False
+            shed[ABORT_REASON] += aborted
+            self.stats[ABORT_REASON] += aborted
         far = order[done:]
         if far:
             use_model[far] = False
@@ -384,9 +400,12 @@ class EdgeRuntime:
                   **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in feats.items()}}
         return inputs, origin
 
-    def _run_model(self, keys: np.ndarray) -> None:
+    def _run_model(self, keys: np.ndarray, deadline_s: float | None = None) -> None:
         inputs, origin = (self.scene_inputs if self.predictor.is_scene else self.window_inputs)(keys)
-        traj, probs = self.predictor.predict(inputs)
+        if deadline_s is None:
+            traj, probs = self.predictor.predict(inputs)
+        else:
+            traj, probs = self.predictor.predict(inputs, deadline_s)
         mc = self.cfg.model
         order = np.argsort(-probs, axis=1, kind="stable")[:, :mc.max_modes]      # most probable first
         p = np.take_along_axis(probs, order, axis=1).astype(np.float32)          # (B,k)

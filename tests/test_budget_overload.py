@@ -203,9 +203,9 @@ def test_chunks_are_as_large_as_half_the_time_left_allows(per_target_ms, expect)
     sizes = []
     run = rt._run_model
 
-    def spy(keys):
+    def spy(keys, *deadline):
         sizes.append(len(keys))
-        return run(keys)
+        return run(keys, *deadline)
 
     rt._run_model = spy
     if expect == "minimum chunks":              # plan() lets every target through (predicted cost 0) ...
@@ -218,3 +218,53 @@ def test_chunks_are_as_large_as_half_the_time_left_allows(per_target_ms, expect)
         assert sizes == [n]
     else:
         assert sizes[:-1] == [4] * (len(sizes) - 1) and 1 <= sizes[-1] <= 4
+
+
+def test_a_model_call_past_its_abort_deadline_is_stopped_and_its_targets_get_cv():
+    """abort_margin (edge.watchdog): the plan lets every target in (TokenCost), but the frame's
+    abort deadline (0.5 x 2 ms after receipt) has passed by the time the call runs."""
+    from edge.overload import ABORT_REASON
+
+    ld = make_load(LoadConfig(n_objects=24))
+    frames = [ld.frame(k) for k in range(41)]
+    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(DEFAULT_ONNX)),
+                     budget=BudgetConfig(frame_budget_ms=2.0, overload_margin=0.5, abort_margin=0.5),
+                     loop=LoopConfig(warmup=False))
+    rt, free = EdgeRuntime(cfg), _runtime(None)
+    rt.cost = TokenCost(10_000)
+    for f in frames[:40]:
+        rt.process(f)
+        free.process(f)
+    rt._cache.clear()
+    p_free, _ = free.process(frames[40])
+    eligible = int((~p_free.cv_fallback).sum())
+    p, d = rt.process(frames[40])
+    assert eligible > 8
+    assert d.shed[ABORT_REASON] == eligible and p.cv_fallback.all()
+    assert rt.stats["model calls aborted"] >= 1 and rt.stats[ABORT_REASON] >= eligible
+    assert d.received == d.predicted + d.shed.get("object capacity", 0) + d.shed.get("target budget", 0) \
+        + d.invalid_total
+
+
+def test_watchdog_aborts_a_late_call_and_leaves_the_next_one_alone():
+    import time
+
+    from edge.predictor import ModelCallAborted, OnnxPredictor
+
+    pr = OnnxPredictor(DEFAULT_ONNX)
+    big = pr.zero_inputs(256, 9, all_present=True)          # a call of ~20 ms here
+    small = pr.zero_inputs(4, 9, all_present=True)
+    ref = pr.predict(small)
+    t0 = time.perf_counter()
+    with pytest.raises(ModelCallAborted, match="aborted at its deadline"):
+        pr.predict(big, deadline_s=time.perf_counter() + 0.001)
+    aborted_ms = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    pr.predict(big)
+    full_ms = (time.perf_counter() - t0) * 1e3
+    assert aborted_ms < full_ms, (aborted_ms, full_ms)
+    fired = pr._watchdog.fired_count
+    out = pr.predict(small, deadline_s=time.perf_counter() + 10.0)    # far deadline: not touched
+    assert pr._watchdog.fired_count == fired
+    for a, b in zip(out, ref):
+        np.testing.assert_array_equal(a, b)

@@ -160,6 +160,12 @@ def test_generous_budget_passes_with_exit_0(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rc == 0 and rep["verdict"]["passed"] is True and rep["verdict"]["frames_published"] == 20
     assert rep["limits"]["onnxruntime_session"] is None and rep["limits"]["model"] == "cv"
+    ps = rep["host"]["per_frame_steal"]                  # edge.steal: measured per frame and thread
+    assert ps["measured"] is True, ps["why_not"]
+    with np.load(out / "frames.npz") as z:
+        for k in ("steal_decode_ms", "steal_loop_ms", "steal_publish_ms"):
+            x = z[k]
+            assert np.isfinite(x).sum() >= 15 and (x[np.isfinite(x)] >= 0).all(), k
 
 
 def test_config_files_fail_with_the_file_and_the_reason(tmp_path):

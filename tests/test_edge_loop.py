@@ -217,3 +217,23 @@ def test_run_warms_up_once_and_before_subscribing(monkeypatch):
     monkeypatch.setattr(EdgeRuntime, "warmup", warmup)
     cli.main(EdgeConfig(model=ModelConfig(kind="cv")), _Src("s"), _Sink("k"))
     assert events == ["warmup", "open source"]
+
+
+def test_gil_switch_interval_is_set_while_the_loop_runs_and_restored(us101_frames):
+    import sys
+
+    from hit.errors import ConfigError
+
+    before = sys.getswitchinterval()
+    seen = []
+    cfg = EdgeConfig(loop=LoopConfig(answer="every", warmup=False, idle_timeout_s=0.3, gil_switch_interval_ms=100))
+    ch, out = InprocChannel(1000), InprocChannel(1000)
+    for f in us101_frames[:5]:
+        ch.put(f)
+    with InprocSource(ch) as src, InprocSink(out) as sink:
+        StreamingLoop(src, sink, EdgeRuntime(cfg), send_diagnostics=False,
+                      on_answer=lambda p, d: seen.append(sys.getswitchinterval())).run()
+    assert len(seen) == 5 and all(s == pytest.approx(0.1) for s in seen)
+    assert sys.getswitchinterval() == before
+    with pytest.raises(ConfigError, match="gil_switch_interval_ms"):
+        LoopConfig(gil_switch_interval_ms=0)

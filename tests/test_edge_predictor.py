@@ -129,3 +129,43 @@ def test_onnx_predictor_equals_pytorch_on_runtime_windows(onnx_model, us101_path
     traj_f, probs_f = pred_onnx.predict(full)
     np.testing.assert_allclose(traj_f, traj, atol=1e-5)
     np.testing.assert_allclose(probs_f, probs, atol=1e-6)
+
+
+def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us101_path, tmp_path):
+    """edge.predictor.session_options: without QDQ fusion ONNX Runtime folds the constant weight
+    DequantizeLinear nodes (fewer DQ nodes left in the optimized graph) and the outputs equal the
+    fused session's except for quantization-step rounding flips of its few integer kernels."""
+    import onnx
+    import onnxruntime as ort
+
+    from edge.cli import DEFAULT_ONNX
+    from edge.predictor import session_options
+    from transports.replay import open_replay
+
+    def dq_nodes(qdq_fusion):
+        so = session_options(1, 1, qdq_fusion)
+        so.optimized_model_filepath = str(tmp_path / f"opt-{qdq_fusion}.onnx")
+        ort.InferenceSession(str(DEFAULT_ONNX), so, providers=["CPUExecutionProvider"])
+        m = onnx.load(so.optimized_model_filepath)
+        return sum(n.op_type == "DequantizeLinear" for n in m.graph.node)
+
+    raw = sum(n.op_type == "DequantizeLinear" for n in onnx.load(str(DEFAULT_ONNX)).graph.node)
+    assert dq_nodes(False) < 0.6 * dq_nodes(True) and dq_nodes(True) >= raw * 0.9
+
+    unfused = OnnxPredictor(DEFAULT_ONNX, intra_op_threads=1)
+    fused = OnnxPredictor(DEFAULT_ONNX, intra_op_threads=1, qdq_fusion=True)
+    rt = EdgeRuntime(EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(DEFAULT_ONNX)),
+                                loop=LoopConfig(warmup=False)), predictor=unfused)
+    diffs, n_targets = [], 0
+    with open_replay(us101_path, max_frames=600) as src:
+        for k, frame in enumerate(src):
+            rt.process(frame)
+            if k % 20 == 19 and rt._cache:
+                inputs, _ = rt.scene_inputs(np.array(list(rt._cache)))
+                a, b = unfused.predict(inputs)[0], fused.predict(inputs)[0]
+                diffs.append(np.abs(a - b).reshape(a.shape[0], -1).max(axis=1))      # per target, m
+                n_targets += a.shape[0]
+    d = np.concatenate(diffs)
+    assert n_targets >= 100
+    assert (d == 0).mean() > 0.8, f"only {(d == 0).mean():.0%} of targets bit-identical"
+    assert np.median(d) == 0 and d.max() < 1.0

@@ -1,0 +1,113 @@
+"""Per-frame hypervisor steal (edge.steal) and how the budget verdict uses it."""
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from edge.budget_report import build_report
+from edge.steal import ThreadClock, ThreadTimes, stolen_ms, thread_clock
+from tests.test_budget_report import _arrays, _child, _spec
+
+
+def test_stolen_is_wall_minus_cpu_minus_wait_and_unknown_when_the_thread_blocked():
+    a = ThreadTimes(wall_ns=1_000_000, cpu_ns=500_000, wait_ns=100_000, voluntary=7)
+    b = ThreadTimes(wall_ns=11_000_000, cpu_ns=5_500_000, wait_ns=3_100_000, voluntary=7)
+    assert stolen_ms(a, b) == pytest.approx(10.0 - 5.0 - 3.0)
+    assert math.isnan(stolen_ms(a, b._replace(voluntary=8)))          # blocked: sleep or steal?
+    assert math.isnan(stolen_ms(a._replace(wait_ns=-1), b))           # run_delay not kept
+    assert stolen_ms(a, b._replace(cpu_ns=9_000_000)) == 0.0          # clock-read rounding: never < 0
+
+
+def _cpu_steal_ticks(cpu: int) -> int:
+    with open("/proc/stat") as f:
+        for line in f:
+            if line.startswith(f"cpu{cpu} "):
+                return int(line.split()[8])
+    raise AssertionError(f"cpu{cpu} not in /proc/stat")
+
+
+def test_preemption_is_waiting_not_steal_and_a_sleep_is_unknown():
+    """A thread sharing its CPU with a busy process waits about half the time; that must land
+    in run_delay, not in the steal figure (which may not exceed what the hypervisor reports
+    for that CPU in /proc/stat, rounded to its 10 ms ticks)."""
+    clock = ThreadClock()
+    if not clock.available:
+        pytest.skip(clock.error)
+    cpu = max(os.sched_getaffinity(0))
+    old = os.sched_getaffinity(0)
+    hog = subprocess.Popen([sys.executable, "-c", f"import os,time\nos.sched_setaffinity(0,{{{cpu}}})\n"
+                            "t=time.monotonic()+5\nwhile time.monotonic()<t: pass"])
+    try:
+        os.sched_setaffinity(0, {cpu})
+        time.sleep(0.3)                                # the hog is running on the CPU
+        s0 = _cpu_steal_ticks(cpu)
+        a = clock.read()
+        t_end = time.monotonic() + 0.4
+        while time.monotonic() < t_end:
+            pass
+        b = clock.read()
+        s1 = _cpu_steal_ticks(cpu)
+    finally:
+        os.sched_setaffinity(0, old)
+        hog.kill()
+        hog.wait()
+    wall = (b.wall_ns - a.wall_ns) / 1e6
+    wait = (b.wait_ns - a.wait_ns) / 1e6
+    assert wait > 0.25 * wall, (wait, wall)          # it shared the CPU
+    steal = stolen_ms(a, b)
+    assert not math.isnan(steal)
+    assert steal <= (s1 - s0 + 1) * 10.0 + 1.0, (steal, s1 - s0)
+    a = thread_clock().read()
+    time.sleep(0.01)
+    assert math.isnan(stolen_ms(a, thread_clock().read()))
+
+
+def _stolen_frame_arrays(steal_ms: float, unknown: bool = False) -> dict:
+    """Frame 2 of ``_arrays`` takes 32.5 ms of service against an 8 ms budget; here ``steal_ms``
+    of it was stolen on the loop thread (NaN decode steal on frame 2 when ``unknown``)."""
+    a = _arrays()
+    n = a["t_due"].shape[0]
+    for k in ("steal_decode_ms", "steal_loop_ms", "steal_publish_ms"):
+        a[k] = np.zeros(n)
+    a["steal_loop_ms"][2] = steal_ms
+    a["steal_decode_ms"][2] = math.nan if unknown else 0.0
+    a["answered"][4] = True                       # every frame answered: the budget alone decides
+    a["t_pick"][4], a["decode_ms"][4] = a["t_put"][4] + 0.0005, 0.2
+    for k, v in (("buffering_ms", 0.5), ("featurize_ms", 1.0), ("infer_ms", 3.0), ("output_ms", 0.4)):
+        a[k][4] = v
+    a["processing_ms"][4] = 4.9
+    a["t_queued"][4] = a["t_pick"][4] + 5.2e-3
+    a["t_published"][4] = a["t_queued"][4] + 0.3e-3
+    return a
+
+
+def _verdict(a, **spec):
+    return build_report(_spec(deadline_ms=100.0, **spec), a, _child(50.0),
+                        {"t_spawn": 50.0, "rss": [], "limits": {}, "notes": []})["verdict"]
+
+
+def test_a_frame_over_budget_only_by_measured_steal_is_reported_apart_not_counted():
+    a = _stolen_frame_arrays(steal_ms=28.0)           # 32.5 - 28 = 4.5 ms <= 8 ms
+    v = _verdict(a)
+    assert v["frames_over_budget"] == 1 and v["budget_over_by_host_steal"] == 1
+    assert v["budget_misses"] == 0 and v["passed"] is True
+    assert v["over_by_host_steal_frames"][0]["frame"] == 2
+    assert "stole" in v["host_steal_note"] and "not counted" in v["host_steal_note"]
+    strict = _verdict(a, count_host_steal=True)
+    assert strict["budget_misses"] == 1 and strict["passed"] is False
+    assert strict["budget_blown_by"] == {"infer": 1}
+
+
+def test_steal_that_does_not_explain_the_overrun_or_is_unknown_still_fails():
+    v = _verdict(_stolen_frame_arrays(steal_ms=20.0))      # 12.5 ms without it: still over
+    assert v["budget_misses"] == 1 and v["budget_over_by_host_steal"] == 0 and v["passed"] is False
+    unknown = _stolen_frame_arrays(steal_ms=0.0, unknown=True)
+    unknown["steal_loop_ms"][2] = math.nan                  # the thread blocked: nothing is excused
+    v = _verdict(unknown)
+    assert v["budget_misses"] == 1 and v["passed"] is False
+    no_field = _arrays()                                     # an old frames.npz: no steal at all
+    assert _verdict(no_field)["budget_over_by_host_steal"] == 0
