@@ -143,7 +143,7 @@ def _ort_options(runtime) -> dict | None:
 
 def _cost(runtime) -> dict:
     c = runtime.cost
-    return {"fixed_ms": c.fixed_ms, "per_target_ms": c.per_target_ms, "scale": c.scale,
+    return {"fixed_ms": c.fixed_ms, "per_target_ms": c.per_target_ms, "calibrated_fixed_ms": c.calibrated_fixed_ms,
             "output_ms": c.output_ms, "observed": c.observed}
 
 
@@ -177,7 +177,8 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
     f64 = lambda: np.full(n, np.nan)
     rec = {k: f64() for k in ("t_due", "t_put", "t_pick", "decode_ms", "t_queued", "t_published", "processing_ms",
                               "buffering_ms", "featurize_ms", "infer_ms", "output_ms", "cyclic_ms",
-                              "steal_decode_ms", "steal_loop_ms", "steal_publish_ms", "t_proc0", "t_proc1",
+                              "steal_decode_ms", "steal_poll_ms", "steal_loop_ms", "steal_handover_ms", "steal_publish_ms",
+                              "t_proc0", "t_proc1",
                               "loop_wait_ms")}
     for k in ("received", "predicted", "model", "cv", "overload_cv", "aborted_cv", "target_shed", "capacity_shed",
               "invalid"):
@@ -187,6 +188,8 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
     channel = InprocChannel(maxsize=4 * n + 16)
     done = threading.Event()
     pub_t0: dict = {}         # frame -> the publisher thread's clocks when its answer is taken up
+    decoded: dict = {}        # frame -> the loop thread's clocks after its decode
+    processed: dict = {}      # frame -> the loop thread's clocks after its processing
 
     class FeedSource(Source):
         """The channel's receiving end; times the decode of each frame."""
@@ -201,7 +204,8 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
             t1 = time.perf_counter()
             if frame is not None and frame.seq < n:
                 rec["t_pick"][frame.seq] = t0
-                rec["steal_decode_ms"][frame.seq] = stolen_ms(c0, thread_clock().read())
+                decoded[frame.seq] = c1 = thread_clock().read()
+                rec["steal_decode_ms"][frame.seq] = stolen_ms(c0, c1)
                 rec["decode_ms"][frame.seq] = (t1 - t0) * 1e3
             return frame
 
@@ -231,6 +235,9 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
         if k >= n:
             return
         rec["t_queued"][k] = time.perf_counter()
+        c1 = processed.pop(k, None)
+        if c1 is not None:                           # processing -> handed to the publisher
+            rec["steal_handover_ms"][k] = stolen_ms(c1, thread_clock().read())
         rec["answered"][k] = True
         rec["in_time"][k] = diag.is_processing_in_time
         rec["processing_ms"][k] = diag.processing_time_ms
@@ -275,6 +282,10 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
             if frame.seq < n:
                 c1, k = thread_clock().read(), frame.seq
                 rec["steal_loop_ms"][k] = stolen_ms(c0, c1)
+                dec = decoded.pop(k, None)        # after its decode -> processing: the poll for newer frames
+                if dec is not None:
+                    rec["steal_poll_ms"][k] = stolen_ms(dec, c0)
+                processed[k] = c1
                 rec["t_proc0"][k], rec["t_proc1"][k] = c0.wall_ns / 1e9, c1.wall_ns / 1e9
                 rec["loop_wait_ms"][k] = (c1.wait_ns - c0.wait_ns) / 1e6 if c0.wait_ns >= 0 else np.nan
 

@@ -15,8 +15,9 @@ Per released frame k (``frames.npz`` from ``edge.budget_child``, perf-counter se
 - also ``queue`` (put -> pickup: waiting in the input channel) and ``feeder_late`` (due ->
   put: the paced feeder's own lateness, which counts against e2e).
 
-- ``steal``: hypervisor steal measured during the frame on the loop thread (its decode, and
-  processing -> queued) plus the publisher thread (its send), ms (``edge.steal``; a part the thread blocked in is
+- ``steal``: hypervisor steal measured during the frame on the loop thread (its decode, the
+  poll for newer frames, processing, the hand-over to the publisher) plus the publisher thread
+  (its send), ms (``edge.steal``; a part the thread blocked in is
   unknown and counts 0, so the figure never overstates). A frame over budget whose
   ``service - steal`` is within budget was over *only* because the host took the CPU away:
   reported apart (``budget_over_by_host_steal``) and, unless ``count_host_steal``, not a miss.
@@ -42,6 +43,8 @@ from pathlib import Path
 import numpy as np
 
 STAGES = ("decode", "buffering", "featurize", "infer", "output", "other", "publish")
+#: per-frame measured steal, ms, by thread segment (``edge.budget_child``)
+STEAL_PARTS = ("steal_decode_ms", "steal_poll_ms", "steal_loop_ms", "steal_handover_ms", "steal_publish_ms")
 PERCENTILES = (50, 90, 99, 99.9)
 
 
@@ -67,7 +70,7 @@ def derive(a: dict, load_late: dict | None = None, load_period_s: float = 0.0, l
            "decode": a["decode_ms"], "buffering": a["buffering_ms"], "featurize": a["featurize_ms"],
            "infer": a["infer_ms"], "output": a["output_ms"], "publish": (a["t_published"] - a["t_queued"]) * ms,
            "processing": a["processing_ms"]}
-    parts = [a[k] for k in ("steal_decode_ms", "steal_loop_ms", "steal_publish_ms") if k in a]
+    parts = [a[k] for k in STEAL_PARTS if k in a]
     n = a["t_due"].shape[0]
     out["steal_direct"] = sum((np.nan_to_num(x, nan=0.0) for x in parts), np.zeros(n))
     out["steal_indirect"] = indirect_steal(a, load_late or {}, load_period_s, load_busy_s)

@@ -335,12 +335,17 @@ class EdgeRuntime:
     def _chunk_size(self, t_start: float) -> int:
         """Targets in the next model call under a frame budget: at least ``budget.overload_chunk``,
         more while one call is predicted to take at most half of the frame's planned time left
-        (``overload_margin * frame_budget_ms`` - elapsed - output). Few large calls when there is
-        time (each call has a fixed cost: ~1 ms here, so 16 calls of 4 cost twice one call of 64);
-        short ones near the end, so a call that runs slow (a throttled CPU) overruns by little."""
+        (``overload_margin * frame_budget_ms`` - elapsed - output) -- or all of it when calls
+        have a deadline (``budget.abort_margin``: the watchdog bounds a slow call). Few large
+        calls when there is time (each call has a fixed cost: ~1 ms here, so 16 calls of 4 cost
+        twice one call of 64); without a deadline short ones near the end, so a call that runs
+        slow (a throttled CPU) overruns by little. On the half-speed cores of the budget
+        harness a call costs ~5.5 ms whatever its size (1-8 targets), more than half of what a
+        frame has left, so the half rule kept every call at the minimum chunk."""
         b = self.cfg.budget
         left = b.overload_margin * b.frame_budget_ms - (time.perf_counter() - t_start) * 1e3 - self.cost.output_ms
-        return max(b.overload_chunk, self.cost.affordable(0.5 * left))
+        share = 1.0 if b.abort_margin is not None else 0.5
+        return max(b.overload_chunk, self.cost.affordable(share * left))
 
     def _node_keys(self, keys: np.ndarray, trim: bool | None) -> tuple[np.ndarray, dict]:
         """Node instance keys (B,N') (-1 absent; N' = N, or trimmed after

@@ -36,25 +36,26 @@ def test_cost_quantile_equals_numpy_percentile(q):
 def test_one_stall_does_not_shut_the_model_out_a_sustained_slowdown_is_believed():
     c = CostModel(fixed_ms=0.0, per_target_ms=1.0, window=16)
     for _ in range(10):
-        c.observe(8, 8.0)                      # 1 ms per target
-    c.observe(8, 560.0)                        # one call stalled 70 ms per target
-    assert c.predict(8) == pytest.approx(8.0)
+        c.observe(8, 8.0)                      # 1 ms per target, nothing fixed
+    c.observe(8, 560.0)                        # one call stalled by 552 ms
+    assert c.predict(8) == pytest.approx(8.01)
     for _ in range(8):
-        c.observe(8, 16.0)                     # then 2 ms per target, sustained
-    assert c.predict(8) == pytest.approx(16.0) and c.effective_per_target_ms() == pytest.approx(2.0)
-    assert c.scale == pytest.approx(np.percentile([1.0] * 7 + [70.0] + [2.0] * 8, 75))
+        c.observe(8, 16.0)                     # then 8 ms more per call, sustained
+    assert c.predict(8) == pytest.approx(16.0) and c.per_target_ms == 1.0
+    assert c.fixed_ms == pytest.approx(np.percentile([0.01] * 7 + [552.0] + [8.0] * 8, 75))
 
 
-def test_a_slowdown_seen_on_small_calls_scales_the_whole_line():
-    """A CPU at half speed seen only through calls of 1 target predicts twice the time for 32
-    targets, not more: charging the slower call's fixed part to its one target (ms - fixed) / n
-    would predict 45.8 ms instead of 14.8 and the policy would afford ever smaller calls."""
+def test_a_call_that_costs_more_in_the_loop_is_charged_per_call_not_per_target():
+    """Warm-up calls (hot caches) say 1 ms per call + 0.2 per target; in the loop a 1-target call
+    takes 5.2 ms. Learning the fixed part predicts 32 targets at 5 + 6.4 ms and affords 50 in 15 ms;
+    scaling the whole line by 5.2 / 1.2 (the session-4 model) would afford 12, charging each
+    target 0.87 ms it does not cost."""
     c = CostModel()
     c.calibrate([(1, 1.2), (4, 1.8), (16, 4.2), (32, 7.4)])   # fixed 1.0, 0.2 per target
     assert c.fixed_ms == pytest.approx(1.0) and c.per_target_ms == pytest.approx(0.2)
     for _ in range(16):
-        c.observe(1, 2.4)                      # every call twice as slow as calibrated
-    assert c.predict(32) == pytest.approx(2 * 7.4) and c.affordable(15.0) == 32
+        c.observe(1, 5.2)
+    assert c.predict(32) == pytest.approx(5.0 + 6.4) and c.affordable(15.01) == 50
 
 
 def test_forgetting_returns_to_the_calibration_so_the_policy_cannot_lock_out():
@@ -62,11 +63,11 @@ def test_forgetting_returns_to_the_calibration_so_the_policy_cannot_lock_out():
     c.calibrate([(1, 1.5), (4, 4.5), (16, 16.5)])
     assert c.per_target_ms == pytest.approx(1.0) and c.fixed_ms == pytest.approx(0.5)
     for _ in range(4):
-        c.observe(4, 400.5)                    # everything stalled: ~100 ms per target
+        c.observe(4, 400.5)                    # everything stalled: ~400 ms per call
     assert c.affordable(20.0) == 0
     for _ in range(4):                         # frames that could afford nothing
         c.forget()
-    assert c.scale == 1.0 and c.affordable(20.0) == 19
+    assert c.fixed_ms == pytest.approx(0.5) and c.affordable(20.0) == 19
 
 
 def _plan_reference(n_need, budget, margin, elapsed, c):
@@ -268,3 +269,21 @@ def test_watchdog_aborts_a_late_call_and_leaves_the_next_one_alone():
     assert pr._watchdog.fired_count == fired
     for a, b in zip(out, ref):
         np.testing.assert_array_equal(a, b)
+
+
+def test_with_a_call_deadline_a_chunk_may_take_all_the_time_left_not_half():
+    """_chunk_size asks the cost model what fits in half the planned time left -- or in all of it
+    when budget.abort_margin gives calls a deadline (the watchdog bounds a slow one)."""
+    from dataclasses import replace
+
+    asked = {}
+    for abort in (None, 1.0):
+        rt = _runtime(1000.0)
+        rt.cfg = replace(rt.cfg, budget=replace(rt.cfg.budget, abort_margin=abort))
+        rt.cost = FrozenCost(fixed_ms=0.0, per_target_ms=1.0, output_ms=0.0)
+        calls = []
+        rt.cost.affordable = lambda remaining_ms, calls=calls: calls.append(remaining_ms) or 4
+        t0 = __import__("time").perf_counter()
+        rt._chunk_size(t0)
+        asked[abort] = calls[-1]
+    assert asked[1.0] == pytest.approx(2 * asked[None], rel=0.01) and asked[None] > 400

@@ -7,6 +7,7 @@ import pytest
 
 from edge.budget_report import (
     STAGES,
+    STEAL_PARTS,
     blown_by,
     build_report,
     derive,
@@ -163,7 +164,7 @@ def test_generous_budget_passes_with_exit_0(tmp_path):
     ps = rep["host"]["per_frame_steal"]                  # edge.steal: measured per frame and thread
     assert ps["measured"] is True, ps["why_not"]
     with np.load(out / "frames.npz") as z:
-        for k in ("steal_decode_ms", "steal_loop_ms", "steal_publish_ms"):
+        for k in STEAL_PARTS:
             x = z[k]
             assert np.isfinite(x).sum() >= 15 and (x[np.isfinite(x)] >= 0).all(), k
 

@@ -111,3 +111,32 @@ def test_steal_that_does_not_explain_the_overrun_or_is_unknown_still_fails():
     assert v["budget_misses"] == 1 and v["passed"] is False
     no_field = _arrays()                                     # an old frames.npz: no steal at all
     assert _verdict(no_field)["budget_over_by_host_steal"] == 0
+
+
+def test_schedule_wait_equals_a_brute_force_overlap():
+    from edge.budget_report import schedule_wait_ms
+
+    rng = np.random.default_rng(0)
+    period, busy = 1e-3, 0.5e-3
+    t0 = 5000.0 + rng.uniform(0, 1, 200)
+    t1 = t0 + rng.uniform(0, 0.03, 200)
+    got = schedule_wait_ms(t0, t1, period, busy)
+    for a, b, g in zip(t0, t1, got):
+        ks = np.arange(np.floor(a / period) - 1, np.ceil(b / period) + 1)
+        ref = sum(max(0.0, min(b, k * period + busy) - max(a, k * period)) for k in ks) * 1e3
+        assert g == pytest.approx(ref, abs=1e-6)
+
+
+def test_steal_through_the_load_is_bounded_by_the_extra_wait_and_by_both_cpus():
+    """A frame processing over [t, t + 10 ms] below a 0.5/1 ms FIFO load waits 5 ms by schedule.
+    Both loads ended the slice at t + 2.5 ms late (by 2 and 3 ms): at most min = 2 ms reached
+    the thread, and only as much as it really waited beyond the schedule."""
+    from edge.budget_report import indirect_steal
+
+    period, busy, t = 1e-3, 0.5e-3, 7000.0
+    a = {"t_due": np.zeros(3), "t_proc0": np.full(3, t), "t_proc1": np.full(3, t + 0.010),
+         "loop_wait_ms": np.array([5.0 + 4.0, 5.0 + 1.0, 5.0])}
+    late = {0: [(t + 0.0025, 0.002), (t + 0.0045, 0.004)], 1: [(t + 0.0025, 0.003)]}
+    got = indirect_steal(a, late, period, busy)
+    np.testing.assert_allclose(got, [2.0, 1.0, 0.0], atol=1e-9)   # CPU 1 was on time at t + 4.5 ms
+    assert indirect_steal(a, {}, period, busy).sum() == 0.0
