@@ -103,7 +103,7 @@ def indirect_steal(a: dict, load_late: dict, period_s: float, busy_s: float) -> 
     excess[ok] = np.maximum(wait[ok] - schedule_wait_ms(t0[ok], t1[ok], period_s, busy_s), 0.0)
     per_cpu = []                                        # slice index -> lateness, s, per CPU
     for rows in load_late.values():
-        per_cpu.append({int(round((t - busy_s) / period_s)): d for t, d in rows})
+        per_cpu.append({round((t - busy_s) / period_s): d for t, d in rows})
     if not per_cpu:
         return np.zeros(n)
     common = set.intersection(*(set(c) for c in per_cpu))

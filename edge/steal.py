@@ -37,6 +37,7 @@ import threading
 import time
 from typing import NamedTuple
 
+
 class ThreadTimes(NamedTuple):
     """One reading of the calling thread's clocks, ns (and a count)."""
 

@@ -3,13 +3,12 @@ import math
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 from edge.budget_report import build_report
-from edge.steal import ThreadClock, ThreadTimes, stolen_ms, thread_clock
+from edge.steal import ThreadTimes, stolen_ms
 from tests.test_budget_report import _arrays, _child, _spec
 
 
@@ -22,48 +21,54 @@ def test_stolen_is_wall_minus_cpu_minus_wait_and_unknown_when_the_thread_blocked
     assert stolen_ms(a, b._replace(cpu_ns=9_000_000)) == 0.0          # clock-read rounding: never < 0
 
 
-def _cpu_steal_ticks(cpu: int) -> int:
-    with open("/proc/stat") as f:
-        for line in f:
-            if line.startswith(f"cpu{cpu} "):
-                return int(line.split()[8])
-    raise AssertionError(f"cpu{cpu} not in /proc/stat")
+_PROBE = """
+import json, math, os, subprocess, sys, time
+from edge.steal import ThreadClock, stolen_ms
+
+def cpu_steal(cpu):
+    for line in open("/proc/stat"):
+        if line.startswith(f"cpu{cpu} "):
+            return int(line.split()[8])
+
+clock = ThreadClock()
+if not clock.available:
+    print(json.dumps({"skip": clock.error})); sys.exit(0)
+cpu = max(os.sched_getaffinity(0))
+hog = subprocess.Popen([sys.executable, "-c", f"import os,time\\nos.sched_setaffinity(0,{{{cpu}}})\\n"
+                        "t=time.monotonic()+5\\nwhile time.monotonic()<t: pass"])
+os.sched_setaffinity(0, {cpu})
+time.sleep(0.3)                                  # the hog is running on the CPU
+s0, a = cpu_steal(cpu), clock.read()
+t_end = time.monotonic() + 0.4
+while time.monotonic() < t_end:
+    pass
+b, s1 = clock.read(), cpu_steal(cpu)
+hog.kill()
+a2 = clock.read(); time.sleep(0.01); b2 = clock.read()
+print(json.dumps({"wall": (b.wall_ns - a.wall_ns) / 1e6, "wait": (b.wait_ns - a.wait_ns) / 1e6,
+                  "steal": stolen_ms(a, b), "proc_stat_ticks": s1 - s0, "after_sleep": stolen_ms(a2, b2)}))
+"""
 
 
 def test_preemption_is_waiting_not_steal_and_a_sleep_is_unknown():
     """A thread sharing its CPU with a busy process waits about half the time; that must land
     in run_delay, not in the steal figure (which may not exceed what the hypervisor reports
-    for that CPU in /proc/stat, rounded to its 10 ms ticks)."""
-    clock = ThreadClock()
-    if not clock.available:
-        pytest.skip(clock.error)
-    cpu = max(os.sched_getaffinity(0))
-    old = os.sched_getaffinity(0)
-    hog = subprocess.Popen([sys.executable, "-c", f"import os,time\nos.sched_setaffinity(0,{{{cpu}}})\n"
-                            "t=time.monotonic()+5\nwhile time.monotonic()<t: pass"])
-    try:
-        os.sched_setaffinity(0, {cpu})
-        time.sleep(0.3)                                # the hog is running on the CPU
-        s0 = _cpu_steal_ticks(cpu)
-        a = clock.read()
-        t_end = time.monotonic() + 0.4
-        while time.monotonic() < t_end:
-            pass
-        b = clock.read()
-        s1 = _cpu_steal_ticks(cpu)
-    finally:
-        os.sched_setaffinity(0, old)
-        hog.kill()
-        hog.wait()
-    wall = (b.wall_ns - a.wall_ns) / 1e6
-    wait = (b.wait_ns - a.wait_ns) / 1e6
-    assert wait > 0.25 * wall, (wait, wall)          # it shared the CPU
-    steal = stolen_ms(a, b)
-    assert not math.isnan(steal)
-    assert steal <= (s1 - s0 + 1) * 10.0 + 1.0, (steal, s1 - s0)
-    a = thread_clock().read()
-    time.sleep(0.01)
-    assert math.isnan(stolen_ms(a, thread_clock().read()))
+    for that CPU in /proc/stat, rounded to its 10 ms ticks). In a fresh process: a thread of
+    this one could be made to block by another one wanting the GIL, which is a sleep."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, cwd=root, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(root)))
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    if "skip" in r:
+        pytest.skip(r["skip"])
+    assert r["wait"] > 0.25 * r["wall"], r                  # it shared the CPU
+    assert not math.isnan(r["steal"]), r                     # and never blocked
+    assert r["steal"] <= (r["proc_stat_ticks"] + 1) * 10.0 + 1.0, r
+    assert r["after_sleep"] is None or math.isnan(r["after_sleep"]), r      # a sleep is unknown, not steal
 
 
 def _stolen_frame_arrays(steal_ms: float, unknown: bool = False) -> dict:
