@@ -40,7 +40,10 @@ model, the farthest get constant velocity, counted in ``shed["overload: cv fallb
 chunks, nearest first -- at least ``budget.overload_chunk`` targets, more while one call is
 predicted to fit in half of the planned time left (``_chunk_size``) -- re-planning from the
 measured time before each chunk, so a slow chunk (a throttled CPU) moves more targets to CV
-instead of overrunning the budget.
+instead of overrunning the budget. With ``budget.abort_margin`` every call has a deadline
+(``edge.watchdog``): a call still running ``abort_margin * frame_budget_ms`` after the frame
+was received is aborted, its targets and the rest get constant velocity, counted in
+``shed["overload: model call aborted"]`` (and ``stats["model calls aborted"]``).
 
 Stage timings: after each ``process`` call ``last_stages`` holds the wall time, ms, of
 "buffering" (validation, capacity, resampling), "featurize" (featurizer steps), "infer"
