@@ -52,7 +52,6 @@ class ThreadClock:
     opened). Create it in the thread to be measured; ``thread_clock()`` does that per thread."""
 
     def __init__(self):
-        self.tid = threading.get_native_id()
         self.error: str | None = None
         try:
             self._f = open("/proc/thread-self/schedstat", "rb", buffering=0)
