@@ -485,6 +485,56 @@ def hyperedge(mu, p, hinc, i):
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def window_scratch(work, n_t):
+    """Views of a window kernel's scratch ``work`` (8 * T + 12,) float64: the fuzzy-pair series
+    zb, azb, gb (T,), the age weights gam (T,), webm_core's xb, xf, yb, yf (T,), and the step
+    criteria scratch sc (14,), which overlaps xb.. (free outside webm_core)."""
+    return (work[0:n_t], work[n_t:2 * n_t], work[2 * n_t:3 * n_t], work[3 * n_t:4 * n_t],
+            work[4 * n_t:5 * n_t], work[5 * n_t:6 * n_t], work[6 * n_t:7 * n_t], work[7 * n_t:8 * n_t],
+            work[4 * n_t:4 * n_t + 14])
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def put_step(sc, t, i, bie, bfe, bie_n, bfe_n):
+    """Write a step's criteria ``sc[0:12]`` (bie, bfe, bie_n, bfe_n) at step t of node i."""
+    for k in range(3):
+        bie[t, i, k] = sc[k]
+        bfe[t, i, k] = sc[3 + k]
+        bie_n[t, i, k] = sc[6 + k]
+        bfe_n[t, i, k] = sc[9 + k]
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def clear_step(t, i, bie, bfe, bie_n, bfe_n):
+    """Zero the criteria at step t of node i (no step there)."""
+    for k in range(3):
+        bie[t, i, k] = 0.0
+        bfe[t, i, k] = 0.0
+        bie_n[t, i, k] = 0.0
+        bfe_n[t, i, k] = 0.0
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def node_score(zb, azb, gb, m, p, xb, xf, yb, yf, score, valid, hinc, i):
+    """Score node i from its m fuzzy pairs (q-ROFWEBM; m == 0: s = 0, low), valid = m >= 1,
+    and its hyperedge incidence row."""
+    mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf, False)
+    score[i] = mu
+    valid[i] = m >= 1
+    hyperedge(mu, p, hinc, i)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def no_score(score, valid, hinc, i):
+    """Node i absent at every step: no score, not valid, incidence row zero."""
+    score[i] = 0.0
+    valid[i] = False
+    hinc[i, 0] = 0.0
+    hinc[i, 1] = 0.0
+    hinc[i, 2] = 0.0
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, work):
     """Criteria, fuzzy inference and score for one target's window.
 
@@ -495,15 +545,7 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
     """
     n_t = cent.shape[0]
     n_nodes = cent.shape[1]
-    zb = work[0:n_t]
-    azb = work[n_t:2 * n_t]
-    gb = work[2 * n_t:3 * n_t]
-    gam = work[3 * n_t:4 * n_t]
-    xb = work[4 * n_t:5 * n_t]
-    xf = work[5 * n_t:6 * n_t]
-    yb = work[6 * n_t:7 * n_t]
-    yf = work[7 * n_t:8 * n_t]
-    sc = work[4 * n_t:4 * n_t + 14]     # step_criteria scratch; overlaps xb.. (free outside webm_core)
+    zb, azb, gb, gam, xb, xf, yb, yf, sc = window_scratch(work, n_t)
     gamma_by_age(n_t, p, gam)
     for i in range(n_nodes):
         ever = False
@@ -514,16 +556,8 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
         if not ever:                      # fast path: a node absent at every step
             for t in range(n_t):
                 zstep[t, i] = 0.0
-                for k in range(3):
-                    bie[t, i, k] = 0.0
-                    bfe[t, i, k] = 0.0
-                    bie_n[t, i, k] = 0.0
-                    bfe_n[t, i, k] = 0.0
-            score[i] = 0.0
-            valid[i] = False
-            hinc[i, 0] = 0.0
-            hinc[i, 1] = 0.0
-            hinc[i, 2] = 0.0
+                clear_step(t, i, bie, bfe, bie_n, bfe_n)
+            no_score(score, valid, hinc, i)
             continue
         m = 0
         for t in range(n_t):
@@ -531,28 +565,17 @@ def window_scores(cent, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, valid, hi
             d2 = d1 and t >= 2 and pres[t - 2, i]
             zstep[t, i] = 0.0
             if not d1:
-                for k in range(3):
-                    bie[t, i, k] = 0.0
-                    bfe[t, i, k] = 0.0
-                    bie_n[t, i, k] = 0.0
-                    bfe_n[t, i, k] = 0.0
+                clear_step(t, i, bie, bfe, bie_n, bfe_n)
                 continue
             t2 = t - 2 if t >= 2 else t
             step_criteria(cent[t, i, 0], cent[t, i, 1], cent[t, i, 2],
                           cent[t - 1, i, 0], cent[t - 1, i, 1], cent[t - 1, i, 2],
                           cent[t2, i, 0], cent[t2, i, 1], cent[t2, i, 2], d2, p, sc)
-            for k in range(3):
-                bie[t, i, k] = sc[k]
-                bfe[t, i, k] = sc[3 + k]
-                bie_n[t, i, k] = sc[6 + k]
-                bfe_n[t, i, k] = sc[9 + k]
+            put_step(sc, t, i, bie, bfe, bie_n, bfe_n)
             if d2:
                 zstep[t, i] = sc[12]
                 zb[m] = sc[12]
                 azb[m] = sc[13]
                 gb[m] = gam[n_t - 1 - t]
                 m += 1
-        mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf, False)
-        score[i] = mu
-        valid[i] = m >= 1
-        hyperedge(mu, p, hinc, i)
+        node_score(zb, azb, gb, m, p, xb, xf, yb, yf, score, valid, hinc, i)

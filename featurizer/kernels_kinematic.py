@@ -49,7 +49,15 @@ import numpy as np
 from numba import njit
 
 from featurizer.config import FASTMATH, P_DT
-from featurizer.kernels_fuzzy import fuzzy_step, gamma_by_age, hyperedge, webm_core
+from featurizer.kernels_fuzzy import (
+    clear_step,
+    fuzzy_step,
+    gamma_by_age,
+    no_score,
+    node_score,
+    put_step,
+    window_scratch,
+)
 
 SAME_LANE_DX = 1.5      # m, |lateral offset| below which a node ahead counts as in the same lane
 MIN_GAP = 2.0           # m, floor of the centre-to-centre gap in the inverse time headway
@@ -137,36 +145,22 @@ def kinematic_window_scores(lev, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, 
     valid (N,) bool; hinc (N, 3). work (8 * T + 12,) float64 scratch."""
     n_t = lev.shape[0]
     n_nodes = lev.shape[1]
-    zb = work[0:n_t]
-    azb = work[n_t:2 * n_t]
-    gb = work[2 * n_t:3 * n_t]
-    gam = work[3 * n_t:4 * n_t]
-    xb = work[4 * n_t:5 * n_t]
-    xf = work[5 * n_t:6 * n_t]
-    yb = work[6 * n_t:7 * n_t]
-    yf = work[7 * n_t:8 * n_t]
-    sc = work[4 * n_t:4 * n_t + 14]     # kinematic_step_criteria scratch; overlaps xb.. (free outside webm_core)
+    zb, azb, gb, gam, xb, xf, yb, yf, sc = window_scratch(work, n_t)
     gamma_by_age(n_t, p, gam)
     for i in range(n_nodes):
         m = 0
+        ever = False
         for t in range(n_t):
             zstep[t, i] = 0.0
             if not pres[t, i]:
-                for k in range(3):
-                    bie[t, i, k] = 0.0
-                    bfe[t, i, k] = 0.0
-                    bie_n[t, i, k] = 0.0
-                    bfe_n[t, i, k] = 0.0
+                clear_step(t, i, bie, bfe, bie_n, bfe_n)
                 continue
+            ever = True
             d1 = t >= 1 and pres[t - 1, i]
             tp = t - 1 if d1 else t
             kinematic_step_criteria(lev[t, i, 0], lev[t, i, 1], lev[t, i, 2], lev[tp, i, 0],
                                     lev[tp, i, 1], lev[tp, i, 2], d1, p, sc)
-            for k in range(3):
-                bie[t, i, k] = sc[k]
-                bfe[t, i, k] = sc[3 + k]
-                bie_n[t, i, k] = sc[6 + k]
-                bfe_n[t, i, k] = sc[9 + k]
+            put_step(sc, t, i, bie, bfe, bie_n, bfe_n)
             if d1:
                 z = sc[12]
                 zstep[t, i] = z
@@ -174,19 +168,7 @@ def kinematic_window_scores(lev, pres, p, bie, bfe, bie_n, bfe_n, zstep, score, 
                 azb[m] = sc[13]
                 gb[m] = gam[n_t - 1 - t]
                 m += 1
-        ever = False
-        for t in range(n_t):
-            if pres[t, i]:
-                ever = True
-                break
         if not ever:                      # absent at every step: no score, incidence row zero
-            score[i] = 0.0
-            valid[i] = False
-            hinc[i, 0] = 0.0
-            hinc[i, 1] = 0.0
-            hinc[i, 2] = 0.0
+            no_score(score, valid, hinc, i)
             continue
-        mu, _nu = webm_core(zb, azb, gb, m, p, xb, xf, yb, yf, False)   # m == 0: s = 0 (low)
-        score[i] = mu
-        valid[i] = m >= 1
-        hyperedge(mu, p, hinc, i)
+        node_score(zb, azb, gb, m, p, xb, xf, yb, yf, score, valid, hinc, i)   # m == 0: s = 0 (low)

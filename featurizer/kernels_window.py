@@ -221,6 +221,21 @@ def _target_graph_step(k, tgt, tgt_prev, pos, prev, states, obj_state, slots, cr
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def _chunk_buffers(n_t, n_nodes, k_max, p, work):
+    """Per-chunk buffers of both streaming branches: the neighbour search's (nb_d, nb_slot, nb_k,
+    k_max), the node set's ``present``, the step criteria scratch sc (14,), the age weights gam
+    (T,), per node the fuzzy-pair series zs, azs, gs (N, T) and their counts ms (N,), and
+    webm_core's xb, xf, yb, yf views of ``work``."""
+    gam = np.zeros(n_t, np.float64)
+    gamma_by_age(n_t, p, gam)
+    return (np.zeros(k_max, np.float64), np.zeros(k_max, np.int64), np.zeros(k_max, np.int64),
+            np.zeros(n_nodes, np.bool_), np.zeros(14, np.float64), gam,
+            np.zeros((n_nodes, n_t), np.float64), np.zeros((n_nodes, n_t), np.float64),
+            np.zeros((n_nodes, n_t), np.float64), np.zeros(n_nodes, np.int64),
+            work[4 * n_t:5 * n_t], work[5 * n_t:6 * n_t], work[6 * n_t:7 * n_t], work[7 * n_t:8 * n_t])
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, cring, oring, dring,
                     p, k_max, reg_lat, reg_along, ncols, node_slots, n_shed, polar_out, cent_out,
                     bie, bfe, bie_n, bfe_n, zstep, score, valid, hinc, eig_fail):
@@ -228,21 +243,8 @@ def _stream_targets(lo, hi, pos, frame_no, slots, states, obj_state, obj_pres, c
     n_t = obj_state.shape[1]
     n_nodes = node_slots.shape[1]
     idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, _cent, _pres, work = _scratch(n_t, n_nodes)
-    nb_d = np.zeros(k_max, np.float64)
-    nb_slot = np.zeros(k_max, np.int64)
-    nb_k = np.zeros(k_max, np.int64)
-    present = np.zeros(n_nodes, np.bool_)
-    sc = np.zeros(14, np.float64)
-    gam = np.zeros(n_t, np.float64)
-    gamma_by_age(n_t, p, gam)
-    zs = np.zeros((n_nodes, n_t), np.float64)      # per node: the fuzzy-pair series
-    azs = np.zeros((n_nodes, n_t), np.float64)
-    gs = np.zeros((n_nodes, n_t), np.float64)
-    ms = np.zeros(n_nodes, np.int64)
-    xb = work[4 * n_t:5 * n_t]
-    xf = work[5 * n_t:6 * n_t]
-    yb = work[6 * n_t:7 * n_t]
-    yf = work[7 * n_t:8 * n_t]
+    (nb_d, nb_slot, nb_k, present, sc, gam, zs, azs, gs, ms,
+     xb, xf, yb, yf) = _chunk_buffers(n_t, n_nodes, k_max, p, work)
     prev = (pos - 1) % n_t
     prev2 = (pos - 2) % n_t
     for k in range(lo, hi):
@@ -439,22 +441,9 @@ def _stream_targets_kinematic(lo, hi, pos, frame_no, slots, states, obj_state, o
     n_t = obj_state.shape[1]
     n_nodes = node_slots.shape[1]
     idx, ab, mc, vec, comp, stack, state, polar, cent_t, warm, _cent, _pres, work = _scratch(n_t, n_nodes)
-    nb_d = np.zeros(k_max, np.float64)
-    nb_slot = np.zeros(k_max, np.int64)
-    nb_k = np.zeros(k_max, np.int64)
-    present = np.zeros(n_nodes, np.bool_)
+    (nb_d, nb_slot, nb_k, present, sc, gam, zs, azs, gs, ms,
+     xb, xf, yb, yf) = _chunk_buffers(n_t, n_nodes, k_max, p, work)
     lev = np.zeros((n_nodes, 3), np.float64)
-    sc = np.zeros(14, np.float64)
-    gam = np.zeros(n_t, np.float64)
-    gamma_by_age(n_t, p, gam)
-    zs = np.zeros((n_nodes, n_t), np.float64)      # per node: the fuzzy-pair series
-    azs = np.zeros((n_nodes, n_t), np.float64)
-    gs = np.zeros((n_nodes, n_t), np.float64)
-    ms = np.zeros(n_nodes, np.int64)
-    xb = work[4 * n_t:5 * n_t]
-    xf = work[5 * n_t:6 * n_t]
-    yb = work[6 * n_t:7 * n_t]
-    yf = work[7 * n_t:8 * n_t]
     prev = (pos - 1) % n_t
     for k in range(lo, hi):
         tgt = slots[k]
