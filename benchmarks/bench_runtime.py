@@ -1,6 +1,6 @@
 """Runtime speed (issue 5, item 5): ingest -> publish per frame with 24 and 64 tracked objects.
 
-    .venv/bin/python benchmarks/bench_runtime.py [--model FILE.onnx ...] [--objects 24 64] [--threads 2]
+    .venv/bin/python benchmarks/bench_runtime.py [--model FILE.onnx ...] [--objects 24 64] [--parts 2]
     .venv/bin/python -m pytest benchmarks/bench_runtime.py --benchmark-enable     # same figures, printed
 
 What runs: a synthetic 4-lane highway (``featurizer.synthetic.make_scene``) sampled at 10 Hz
@@ -29,8 +29,11 @@ Models: ``--model`` (repeatable) or the environment variable ``HIT_BENCH_ONNX`` 
 separated by ``:``); default: the shipped ones -- the runtime default
 ``hit-s-scene-int8.onnx`` (scene-level, pruned, int8), ``hit-s-scene.onnx`` (scene-level fp32),
 ``hit-s-int8.onnx`` (per-target, pruned, int8) and ``hit-s.onnx`` (per-target fp32, GRU ops). "2 cores": ONNX Runtime intra-op threads
-(``--threads``, default 2); the featurizer runs on 1 numba thread. The machine's load average
-is printed with the figures: the cores are shared, so the figures are noisy.
+(``--threads``, default 1) and the model batch split into ``--parts`` concurrent calls
+(``ModelConfig.batch_parts``, default 1: in this paced loop two parts were *slower* than one,
+see the README); the featurizer runs on ``--featurizer-threads`` numba threads (default 1).
+The machine's load average is printed with the figures: the cores are shared, so the
+figures are noisy.
 """
 from __future__ import annotations
 
@@ -113,11 +116,13 @@ class _TimedSink(Sink):
             self.sent[frame.seq] = time.perf_counter()
 
 
-def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 2, speed: float = 2.0) -> dict:
+def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 1, speed: float = 2.0,
+            parts: int = 1, featurizer_threads: int = 1) -> dict:
     """One run (module docstring); returns figures in ms and counts."""
-    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(model), intra_op_threads=threads),
+    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(model), intra_op_threads=threads,
+                                       batch_parts=parts),
                      loop=LoopConfig(answer="every", publish_full="wait", deadline_ms=BARS_MS.get(n_objects, 10.0),
-                                     publish_queue=64))
+                                     publish_queue=64, featurizer_threads=featurizer_threads))
     runtime = EdgeRuntime(cfg)
     runtime.warmup()
     tracks = scene_tracks(n_objects, n_frames)
@@ -171,7 +176,8 @@ def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 2, 
 
     st = [stages[d.seq] for d in diags if d.seq in stages]
     stage_med = {k: float(np.median([x[k] for x in st])) for k in (st[0] if st else {})}
-    return {"model": model.name, "objects": n_objects, "frames": len(diags), "threads": threads,
+    return {"model": model.name, "objects": n_objects, "frames": len(diags), "threads": threads, "parts": parts,
+            "featurizer_threads": featurizer_threads,
             "stages": stage_med,
             "all": q(proc), "model_frames": q(model_frames), "other_frames": q(other_frames), "wire": q(wire),
             "cpu": q(cpu_ms), "cpu_model": q(cpu_model),
@@ -193,9 +199,10 @@ def format_row(r: dict) -> str:
             + ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items()))
 
 
-def header(threads: int, speed: float) -> str:
+def header(threads: int, speed: float, parts: int = 1, featurizer_threads: int = 1) -> str:
     load = os.getloadavg()
-    return (f"== runtime benchmark: ingest -> publish per frame; ORT {threads} threads, featurizer 1 thread, "
+    return (f"== runtime benchmark: ingest -> publish per frame; model batch in {parts} parts, ORT {threads} "
+            f"intra-op threads per part, featurizer {featurizer_threads} numba threads, "
             f"10 Hz input at {speed:g}x; load average {load[0]:.2f} on {os.cpu_count()} cores ==")
 
 
@@ -206,13 +213,17 @@ def main(argv=None) -> int:
                    "and int8 if present, or $HIT_BENCH_ONNX)")
     p.add_argument("--objects", type=int, nargs="+", default=[24, 64])
     p.add_argument("--frames", type=int, default=230, help="frames per run, 10 Hz (the first 32 are not counted)")
-    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
+    p.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads (per batch part)")
+    p.add_argument("--parts", type=int, default=1, help="model batch split into this many parts run at the same "
+                   "time, one thread each (ModelConfig.batch_parts; 1 = one call)")
+    p.add_argument("--featurizer-threads", type=int, default=1, help="numba threads of the featurizer step")
     p.add_argument("--speed", type=float, default=2.0, help="input pace factor (2 = 20 frames/s)")
     args = p.parse_args(argv)
-    print(header(args.threads, args.speed), flush=True)
+    print(header(args.threads, args.speed, args.parts, args.featurizer_threads), flush=True)
     for model in args.model or default_models():
         for n in args.objects:
-            print(format_row(measure(model, n, args.frames, args.threads, args.speed)), flush=True)
+            print(format_row(measure(model, n, args.frames, args.threads, args.speed, args.parts,
+                                     args.featurizer_threads)), flush=True)
     return 0
 
 
@@ -228,7 +239,7 @@ if pytest is not None:
     def test_runtime_ingest_to_publish(model, n_objects, capsys):
         r = measure(model, n_objects)
         with capsys.disabled():
-            print("\n" + header(r["threads"], 2.0) + "\n" + format_row(r))
+            print("\n" + header(r["threads"], 2.0, r["parts"], r["featurizer_threads"]) + "\n" + format_row(r))
         # the run itself must be whole: every frame answered, none dropped, the model used
         assert r["answered"] == 230 and r["dropped"] == 0 and r["model predictions"] > 0
 

@@ -26,6 +26,7 @@ All times are ``time.perf_counter()`` (CLOCK_MONOTONIC, comparable with the pare
 """
 from __future__ import annotations
 
+import gc
 import json
 import os
 import sys
@@ -68,6 +69,9 @@ def main(spec_path: str, out_dir: str) -> int:
     runtime = EdgeRuntime(cfg)
     t_built = time.monotonic()
     runtime.warmup()
+    if cfg.loop.gc_freeze:     # what StreamingLoop.run does (LoopConfig.gc_freeze), before the feeder starts
+        gc.collect()
+        gc.freeze()
     t_warm = time.monotonic()
     load = encode_load(make_load(LoadConfig(kind=spec.load, n_objects=spec.objects, sensor_hz=spec.data_hz,
                                             seed=spec.seed)), spec.frames)
@@ -290,6 +294,16 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
                 rec["loop_wait_ms"][k] = (c1.wait_ns - c0.wait_ns) / 1e6 if c0.wait_ns >= 0 else np.nan
 
     runtime.process = timed_process
+    gc_runs: list = []        # (start perf_counter s, ms, generation) of every cyclic-GC collection in the run
+    gc_start = [0.0]
+
+    def on_gc(phase, info):
+        if phase == "start":
+            gc_start[0] = time.perf_counter()
+        else:
+            gc_runs.append((gc_start[0], (time.perf_counter() - gc_start[0]) * 1e3, int(info["generation"])))
+
+    gc.callbacks.append(on_gc)
     src, sink = FeedSource("budget-feed"), TimingSink()
     feed = threading.Thread(target=feeder, name="hit-edge-budget-feeder", daemon=True)
     with src, sink:
@@ -299,13 +313,24 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
         loop.run()
         t_run1 = time.perf_counter()
         feed.join(5.0)
+    gc.callbacks.remove(on_gc)
     from edge.cpulimits import proc_status
 
     st = proc_status(os.getpid())
     return {"arrays": rec, "loop_stats": dict(loop.stats), "runtime_stats": dict(runtime.stats),
             "source_dropped": dict(src.dropped), "sink_bytes": sink.bytes, "run_s": t_run1 - t_run0,
             "restarts": dict(runtime.buffers.restarts), "vm_hwm_kib": st.get("VmHWM"),
-            "vm_rss_kib_end": st.get("VmRSS"), "threads_end": st.get("Threads")}
+            "vm_rss_kib_end": st.get("VmRSS"), "threads_end": st.get("Threads"),
+            "gc": gc_summary(gc_runs, gc.get_freeze_count())}
+
+
+def gc_summary(runs: list, frozen: int) -> dict:
+    """Cyclic-GC collections of a run, ``runs`` = [(start s, ms, generation)]: count per
+    generation, total and longest ms, the 10 longest, and how many objects were frozen."""
+    ms = [r[1] for r in runs]
+    return {"frozen_objects": int(frozen), "collections": {str(g): sum(r[2] == g for r in runs) for g in (0, 1, 2)},
+            "total_ms": float(sum(ms)), "max_ms": float(max(ms, default=0.0)),
+            "longest": [list(r) for r in sorted(runs, key=lambda r: -r[1])[:10]]}
 
 
 if __name__ == "__main__":

@@ -250,6 +250,7 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
         "limits": parent.get("limits", {}), "notes": parent.get("notes", []),
         "loop_stats": loop, "runtime_stats": child.get("runtime_stats", {}),
         "track_restarts": child.get("restarts", {}), "run_s": child.get("run_s"),
+        "gc": child.get("gc"),
     }
 
 
@@ -347,6 +348,11 @@ def markdown(rep: dict) -> str:
     lines += ["", "## Memory (RSS of the measured process)", "",
               (f"- start {_fmt(m['start_mib'])} MiB, max {_fmt(m['max_mib'])} MiB, end {_fmt(m['end_mib'])} MiB "
                f"(growth {_fmt(m['growth_mib'])} MiB, {m['samples']} samples), VmHWM {m['vm_hwm']}")]
+    g = rep.get("gc")
+    if g:
+        lines.append(f"- Python cyclic GC in the run: {g['frozen_objects']} objects frozen after warm-up "
+                     f"(LoopConfig.gc_freeze); collections by generation {g['collections']}, "
+                     f"{g['total_ms']:.1f} ms in all, longest {g['max_ms']:.2f} ms")
     h = rep.get("host", {})
     if h.get("samples", 0) >= 2:
         lines += ["", "## Host during the run", "",

@@ -113,13 +113,16 @@ class ModelConfig:
     qdq_fusion: let ONNX Runtime fuse an int8 (QDQ) graph's DequantizeLinear / op /
     QuantizeLinear groups into its integer kernels (False, the default: the graph runs as
     written, DQ -> fp32 op -> Q, and its constant weight DQs are folded once at load;
-    ``edge.predictor.session_options`` says why)."""
+    ``edge.predictor.session_options`` says why); batch_parts: split a model call's batch
+    into up to this many parts run at the same time, one thread each (``OnnxPredictor``; 1:
+    one call in the calling thread; 2 uses both cores of the 2-core target)."""
 
     kind: str = "cv"
     onnx_path: str | None = None
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     qdq_fusion: bool = False
+    batch_parts: int = 1
     max_modes: int = 9
     min_prob: float = 0.0
 
@@ -128,7 +131,7 @@ class ModelConfig:
             _bad("ModelConfig", "kind", self.kind, "choose 'onnx' or 'cv'")
         if self.kind == "onnx" and not self.onnx_path:
             _bad("ModelConfig", "onnx_path", self.onnx_path, "kind 'onnx' needs the path of the .onnx file")
-        for name in ("intra_op_threads", "inter_op_threads"):
+        for name in ("intra_op_threads", "inter_op_threads", "batch_parts"):
             if int(getattr(self, name)) < 1:
                 _bad("ModelConfig", name, getattr(self, name), "must be >= 1")
         if not 1 <= int(self.max_modes) <= 9:
@@ -181,7 +184,16 @@ class LoopConfig:
     ``edge.watchdog``) forces the loop thread to hand it over after this long, mid-frame; a
     long interval (e.g. 100 ms) makes the helpers wait until the loop releases the GIL by
     itself, which it does in every ONNX Runtime call and while waiting for a frame. Restored
-    when the loop ends.
+    when the loop ends. gc_freeze: after the warm-up, run one full garbage collection and
+    move every object then alive into Python's permanent generation (``gc.freeze``), so the
+    cyclic collector's full collections during the loop only walk objects made since. Why:
+    the warmed runtime holds ~114,000 tracked objects (numba, ONNX Runtime, the transports);
+    a full collection over them takes 23-26 ms at full core speed here (frozen: ~0.1 ms),
+    a whole frame budget on half-speed cores. The loop itself allocates few containers (the
+    budget harness, which records every collection, saw 4-5 young-generation collections in
+    3000 frames and no full one), so such a pause is rare -- hours apart -- but it would land
+    in a frame. Undone (``gc.unfreeze``) when the loop ends, unless something else had frozen
+    objects first.
     """
 
     node: str = "hit-edge"
@@ -194,6 +206,7 @@ class LoopConfig:
     featurizer_threads: int = 1
     warmup: bool = True
     gil_switch_interval_ms: float | None = None
+    gc_freeze: bool = True
 
     def __post_init__(self) -> None:
         if self.gil_switch_interval_ms is not None and not 0 < self.gil_switch_interval_ms <= 1000:

@@ -27,6 +27,7 @@ is ~0.5 kB, so an hour at 10 Hz would hold ~17 MB) and ``processing_ms`` (every 
 """
 from __future__ import annotations
 
+import gc
 import sys
 import threading
 from array import array
@@ -151,6 +152,10 @@ class StreamingLoop:
         switch = sys.getswitchinterval()
         if self.cfg.gil_switch_interval_ms is not None:
             sys.setswitchinterval(self.cfg.gil_switch_interval_ms / 1e3)
+        froze = self.cfg.gc_freeze and gc.get_freeze_count() == 0
+        if froze:                              # LoopConfig.gc_freeze: no full collection walks the warm heap
+            gc.collect()
+            gc.freeze()
         try:
             while not self._stop.is_set():
                 if self.max_frames is not None and self.stats["frames answered"] >= self.max_frames:
@@ -183,6 +188,8 @@ class StreamingLoop:
                 self._answer(frame, t_start, pub)
         finally:
             sys.setswitchinterval(switch)
+            if froze:
+                gc.unfreeze()
             pub.close()
         if pub.error is not None:
             raise HitEdgeError(f"publisher thread failed: {type(pub.error).__name__}: {pub.error}") from pub.error

@@ -40,6 +40,7 @@ import logging
 import re
 import time
 from abc import ABC, abstractmethod
+from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,9 @@ from .config import CVConfig
 from .sanitize import RateLimitedLog
 
 FUT_STEPS = 25
+#: ``OnnxPredictor(batch_parts=k)`` splits a batch into parts of at least this many targets (a
+#: part's call has a fixed cost of ~0.4 ms here whatever its size; 2 targets as 1 + 1 buy nothing)
+MIN_PART_TARGETS = 4
 MODEL_CARD = "MODEL_CARD.md"
 #: the shed / stats reason of targets answered by constant velocity after an inference failure
 INFERENCE_FALLBACK = "inference failed: cv fallback"
@@ -180,9 +184,11 @@ class Predictor(ABC):
         return scene_of_targets(win) if self.is_scene else win
 
     def warmup(self, n_nodes: int, hist_steps: int = 16) -> None:
-        """Run once on a zero batch of 2 so first-frame costs (allocation, kernel selection)
-        do not count against a frame's budget."""
-        self.predict(self.zero_inputs(2, self.n_nodes or n_nodes, hist_steps))
+        """Run once on a zero batch (of 2, or big enough to use every batch-part thread) so
+        first-frame costs (allocation, kernel selection, thread start) do not count against a
+        frame's budget."""
+        b = 2 if getattr(self, "batch_parts", 1) < 2 else self.batch_parts * MIN_PART_TARGETS
+        self.predict(self.zero_inputs(b, self.n_nodes or n_nodes, hist_steps))
 
 
 class CVPredictor(Predictor):
@@ -227,12 +233,34 @@ def session_options(intra_op_threads: int = 1, inter_op_threads: int = 1, qdq_fu
 
 class OnnxPredictor(Predictor):
     """ONNX Runtime session on a ``quant/export_fp32.py`` export (CPU, threads from config;
-    ``qdq_fusion``: ``session_options``)."""
+    ``qdq_fusion``: ``session_options``).
+
+    ``batch_parts`` = k > 1: a call on B >= 2·``MIN_PART_TARGETS`` targets is split into
+    min(k, B // MIN_PART_TARGETS) contiguous parts of the batch, run at the same time on the
+    one session (ONNX Runtime's ``run`` is thread-safe and releases the GIL): the calling
+    thread runs the first part, k - 1 worker threads the others, and the outputs are
+    concatenated in batch order. Why not ONNX Runtime's own intra-op threads: the graphs'
+    ops are small (an unrolled GRU step is a (3B, 64) x (64, 192) Gemm and a few element-wise
+    ops on (3B, 64)), so splitting each op over threads costs more in hand-over than it saves
+    (measured: 2 intra-op threads no faster than 1), while a batch part is ~1-4 ms of
+    independent work: calls back to back on 2 cores, 24 targets 3.05 -> 2.17 ms, 64 targets
+    7.7 -> 5.0 ms. In a loop paced at 10-20 frames/s on this VM two parts were *slower* (24
+    targets 3.4 -> 5.4 ms): a core idle between frames runs the next call cold (README,
+    "Runtime speed"). Hence ``ModelConfig.batch_parts`` defaults to 1.
+    Every target's output depends only on its own rows (and, for a scene-level graph, on the
+    agents its nodes name), so a part gives the same values as the whole call up to the
+    summation order inside ONNX Runtime's kernels (tested). A scene-level part takes only
+    the agents its ``node_agent`` rows name (``np.unique``), so no agent is encoded twice in
+    one part. A deadline (``deadline_s``) applies to every part (one shared ``RunOptions``)."""
 
     def __init__(self, path, intra_op_threads: int = 1, inter_op_threads: int = 1,
-                 expected_sha256: str | None = None, qdq_fusion: bool = False):
+                 expected_sha256: str | None = None, qdq_fusion: bool = False, batch_parts: int = 1):
         import onnxruntime as ort
 
+        if int(batch_parts) < 1:
+            raise ConfigError(f"batch_parts={batch_parts!r}: must be >= 1")
+        self.batch_parts = int(batch_parts)
+        self._pool = None                        # ThreadPoolExecutor of batch_parts - 1 workers, made on first split
         self.path = Path(path)
         self.sha256, self.sha256_checked = verify_model_file(self.path, expected_sha256)
         opts = session_options(intra_op_threads, inter_op_threads, qdq_fusion)
@@ -284,7 +312,7 @@ class OnnxPredictor(Predictor):
             ro = self._watchdog.arm(deadline_s)
         t0 = time.perf_counter()
         try:
-            res = self.session.run(self._outputs, feed, ro)
+            res = self._run_parts(feed, ro)
         except Exception as exc:  # onnxruntime raises its own exception types
             if ro is not None and self._watchdog.disarm():
                 raise ModelCallAborted(f"{self.path}: model call on a batch of {_batch_desc(feed)} aborted at "
@@ -303,6 +331,39 @@ class OnnxPredictor(Predictor):
             probs = np.take_along_axis(probs, res[2].astype(np.int64), axis=1)
         return traj.astype(np.float32, copy=False), probs.astype(np.float32)
 
+    def _run(self, feed, ro):
+        return self.session.run(self._outputs, feed, ro)
+
+    def _run_parts(self, feed: dict[str, np.ndarray], ro) -> list[np.ndarray]:
+        """The outputs of one call on ``feed``, its batch split into parts (class docstring)."""
+        b = feed["node_mask"].shape[0]
+        k = min(self.batch_parts, b // MIN_PART_TARGETS)
+        if k < 2:
+            return self._run(feed, ro)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.batch_parts - 1, thread_name_prefix="hit-edge-batch-part")
+        bounds = np.linspace(0, b, k + 1).round().astype(int)
+        parts = [self._part_feed(feed, lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:])]
+        futures = [self._pool.submit(self._run, part, ro) for part in parts[1:]]
+        try:
+            first = self._run(parts[0], ro)
+        except BaseException:
+            wait(futures)                        # never leave a part running on a call that has ended
+            raise
+        results = [first] + [f.result() for f in futures]   # re-raises a worker's exception
+        return [np.concatenate([r[i] for r in results], axis=0) for i in range(len(results[0]))]
+
+    def _part_feed(self, feed: dict[str, np.ndarray], lo: int, hi: int) -> dict[str, np.ndarray]:
+        """Targets ``lo:hi`` of ``feed``; a scene-level feed keeps only the agents they name
+        (``node_agent`` renumbered into that subset)."""
+        part = {name: (a if name in ("agent_hist", "agent_mask") else a[lo:hi]) for name, a in feed.items()}
+        if self.is_scene:
+            rows, inverse = np.unique(part["node_agent"], return_inverse=True)
+            part["node_agent"] = inverse.reshape(part["node_agent"].shape).astype(np.int64)
+            part["agent_hist"] = feed["agent_hist"][rows]
+            part["agent_mask"] = feed["agent_mask"][rows]
+        return part
+
 
 def _batch_desc(feed: dict[str, np.ndarray]) -> str:
     """"B targets x N nodes" of a model feed (for messages)."""
@@ -315,7 +376,7 @@ def make_predictor(model_cfg, cv: CVConfig, dt: float = 0.2) -> Predictor:
     """The predictor a ``ModelConfig`` names."""
     if model_cfg.kind == "onnx":
         return OnnxPredictor(model_cfg.onnx_path, model_cfg.intra_op_threads, model_cfg.inter_op_threads,
-                             qdq_fusion=model_cfg.qdq_fusion)
+                             qdq_fusion=model_cfg.qdq_fusion, batch_parts=model_cfg.batch_parts)
     if model_cfg.kind == "cv":
         return CVPredictor(cv, dt)
     raise ConfigError(f"unknown predictor kind {model_cfg.kind!r}")

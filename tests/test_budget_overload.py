@@ -247,12 +247,13 @@ def test_a_model_call_past_its_abort_deadline_is_stopped_and_its_targets_get_cv(
         + d.invalid_total
 
 
-def test_watchdog_aborts_a_late_call_and_leaves_the_next_one_alone():
+@pytest.mark.parametrize("parts", [1, 2])
+def test_watchdog_aborts_a_late_call_and_leaves_the_next_one_alone(parts):
     import time
 
     from edge.predictor import ModelCallAborted, OnnxPredictor
 
-    pr = OnnxPredictor(DEFAULT_ONNX)
+    pr = OnnxPredictor(DEFAULT_ONNX, batch_parts=parts)     # 2: both batch parts see the abort
     big = pr.zero_inputs(256, 9, all_present=True)          # a call of ~20 ms here
     small = pr.zero_inputs(4, 9, all_present=True)
     ref = pr.predict(small)

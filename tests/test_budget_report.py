@@ -163,6 +163,10 @@ def test_generous_budget_passes_with_exit_0(tmp_path):
     assert rep["limits"]["onnxruntime_session"] is None and rep["limits"]["model"] == "cv"
     ps = rep["host"]["per_frame_steal"]                  # edge.steal: measured per frame and thread
     assert ps["measured"] is True, ps["why_not"]
+    g = rep["gc"]                                        # LoopConfig.gc_freeze in the measured process
+    assert g["frozen_objects"] > 10_000 and set(g["collections"]) == {"0", "1", "2"}
+    assert g["max_ms"] <= g["total_ms"] and len(g["longest"]) <= 10
+    assert "Python cyclic GC in the run" in (out / "report.md").read_text()
     with np.load(out / "frames.npz") as z:
         for k in STEAL_PARTS:
             x = z[k]

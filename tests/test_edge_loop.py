@@ -237,3 +237,24 @@ def test_gil_switch_interval_is_set_while_the_loop_runs_and_restored(us101_frame
     assert sys.getswitchinterval() == before
     with pytest.raises(ConfigError, match="gil_switch_interval_ms"):
         LoopConfig(gil_switch_interval_ms=0)
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_gc_heap_is_frozen_while_the_loop_runs_and_unfrozen_after(us101_frames, freeze):
+    import gc
+
+    assert gc.get_freeze_count() == 0          # nothing else in the test process freezes
+    seen = []
+    cfg = EdgeConfig(loop=LoopConfig(answer="every", warmup=False, idle_timeout_s=0.3, gc_freeze=freeze))
+    ch, out = InprocChannel(1000), InprocChannel(1000)
+    for f in us101_frames[:3]:
+        ch.put(f)
+    with InprocSource(ch) as src, InprocSink(out) as sink:
+        StreamingLoop(src, sink, EdgeRuntime(cfg), send_diagnostics=False,
+                      on_answer=lambda p, d: seen.append(gc.get_freeze_count())).run()
+    assert len(seen) == 3
+    if freeze:   # the warm heap (imports, the runtime, the transports) is in the permanent generation
+        assert all(n > 10_000 for n in seen)
+    else:
+        assert seen == [0, 0, 0]
+    assert gc.get_freeze_count() == 0
