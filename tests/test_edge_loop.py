@@ -219,20 +219,29 @@ def test_run_warms_up_once_and_before_subscribing(monkeypatch):
     assert events == ["warmup", "open source"]
 
 
+def _seen_while_running(frames, loop_cfg: LoopConfig, probe) -> list:
+    """Replay ``frames`` through a CV runtime with ``loop_cfg`` (answer every frame, no warm-up);
+    ``probe()`` after each answer, in the loop thread."""
+    from dataclasses import replace
+
+    seen = []
+    cfg = EdgeConfig(loop=replace(loop_cfg, answer="every", warmup=False, idle_timeout_s=0.3))
+    ch, out = InprocChannel(1000), InprocChannel(1000)
+    for f in frames:
+        ch.put(f)
+    with InprocSource(ch) as src, InprocSink(out) as sink:
+        StreamingLoop(src, sink, EdgeRuntime(cfg), send_diagnostics=False,
+                      on_answer=lambda p, d: seen.append(probe())).run()
+    return seen
+
+
 def test_gil_switch_interval_is_set_while_the_loop_runs_and_restored(us101_frames):
     import sys
 
     from hit.errors import ConfigError
 
     before = sys.getswitchinterval()
-    seen = []
-    cfg = EdgeConfig(loop=LoopConfig(answer="every", warmup=False, idle_timeout_s=0.3, gil_switch_interval_ms=100))
-    ch, out = InprocChannel(1000), InprocChannel(1000)
-    for f in us101_frames[:5]:
-        ch.put(f)
-    with InprocSource(ch) as src, InprocSink(out) as sink:
-        StreamingLoop(src, sink, EdgeRuntime(cfg), send_diagnostics=False,
-                      on_answer=lambda p, d: seen.append(sys.getswitchinterval())).run()
+    seen = _seen_while_running(us101_frames[:5], LoopConfig(gil_switch_interval_ms=100), sys.getswitchinterval)
     assert len(seen) == 5 and all(s == pytest.approx(0.1) for s in seen)
     assert sys.getswitchinterval() == before
     with pytest.raises(ConfigError, match="gil_switch_interval_ms"):
@@ -244,14 +253,7 @@ def test_gc_heap_is_frozen_while_the_loop_runs_and_unfrozen_after(us101_frames, 
     import gc
 
     assert gc.get_freeze_count() == 0          # nothing else in the test process freezes
-    seen = []
-    cfg = EdgeConfig(loop=LoopConfig(answer="every", warmup=False, idle_timeout_s=0.3, gc_freeze=freeze))
-    ch, out = InprocChannel(1000), InprocChannel(1000)
-    for f in us101_frames[:3]:
-        ch.put(f)
-    with InprocSource(ch) as src, InprocSink(out) as sink:
-        StreamingLoop(src, sink, EdgeRuntime(cfg), send_diagnostics=False,
-                      on_answer=lambda p, d: seen.append(gc.get_freeze_count())).run()
+    seen = _seen_while_running(us101_frames[:3], LoopConfig(gc_freeze=freeze), gc.get_freeze_count)
     assert len(seen) == 3
     if freeze:   # the warm heap (imports, the runtime, the transports) is in the permanent generation
         assert all(n > 10_000 for n in seen)

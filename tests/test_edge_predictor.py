@@ -140,7 +140,6 @@ def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us1
 
     from edge.cli import DEFAULT_ONNX
     from edge.predictor import session_options
-    from transports.replay import open_replay
 
     def dq_nodes(qdq_fusion):
         so = session_options(1, 1, qdq_fusion)
@@ -154,17 +153,11 @@ def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us1
 
     unfused = OnnxPredictor(DEFAULT_ONNX, intra_op_threads=1)
     fused = OnnxPredictor(DEFAULT_ONNX, intra_op_threads=1, qdq_fusion=True)
-    rt = EdgeRuntime(EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(DEFAULT_ONNX)),
-                                loop=LoopConfig(warmup=False)), predictor=unfused)
     diffs, n_targets = [], 0
-    with open_replay(us101_path, max_frames=600) as src:
-        for k, frame in enumerate(src):
-            rt.process(frame)
-            if k % 20 == 19 and rt._cache:
-                inputs, _ = rt.scene_inputs(np.array(list(rt._cache)))
-                a, b = unfused.predict(inputs)[0], fused.predict(inputs)[0]
-                diffs.append(np.abs(a - b).reshape(a.shape[0], -1).max(axis=1))      # per target, m
-                n_targets += a.shape[0]
+    for inputs in _scene_inputs_of_replay(us101_path, unfused, min_targets=1):
+        a, b = unfused.predict(inputs)[0], fused.predict(inputs)[0]
+        diffs.append(np.abs(a - b).reshape(a.shape[0], -1).max(axis=1))      # per target, m
+        n_targets += a.shape[0]
     d = np.concatenate(diffs)
     assert n_targets >= 100
     assert (d == 0).mean() > 0.8, f"only {(d == 0).mean():.0%} of targets bit-identical"
@@ -177,32 +170,39 @@ def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
     half keeps only the agents its windows name. fp32: the same numbers up to summation order;
     int8: the same except where that order flips an activation's quantization step."""
     from edge.cli import DEFAULT_ONNX
-    from transports.replay import open_replay
 
     path = DEFAULT_ONNX.parent / model
     whole = OnnxPredictor(path, intra_op_threads=1)
     split = OnnxPredictor(path, intra_op_threads=1, batch_parts=2)
-    rt = EdgeRuntime(EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(path)),
-                                loop=LoopConfig(warmup=False)), predictor=whole)
     diffs, n_calls = [], 0
-    with open_replay(us101_path, max_frames=600) as src:
-        for k, frame in enumerate(src):
-            rt.process(frame)
-            if k % 20 == 19 and len(rt._cache) >= 8:
-                inputs, _ = rt.scene_inputs(np.array(list(rt._cache)))
-                b = inputs["node_mask"].shape[0]
-                half = split._part_feed(inputs, b // 2, b)
-                named = np.unique(inputs["node_agent"][b // 2:])
-                np.testing.assert_array_equal(half["agent_hist"], inputs["agent_hist"][named])
-                np.testing.assert_array_equal(named[half["node_agent"]], inputs["node_agent"][b // 2:])
-                (ta, pa), (tb, pb) = whole.predict(inputs), split.predict(inputs)
-                assert ta.shape == tb.shape and pa.shape == pb.shape
-                np.testing.assert_allclose(pb, pa, atol=1e-5)
-                diffs.append(np.abs(ta - tb).reshape(b, -1).max(axis=1))
-                n_calls += 1
+    for inputs in _scene_inputs_of_replay(us101_path, whole, min_targets=8):
+        b = inputs["node_mask"].shape[0]
+        half = split._part_feed(inputs, b // 2, b)
+        named = np.unique(inputs["node_agent"][b // 2:])
+        np.testing.assert_array_equal(half["agent_hist"], inputs["agent_hist"][named])
+        np.testing.assert_array_equal(named[half["node_agent"]], inputs["node_agent"][b // 2:])
+        (ta, pa), (tb, pb) = whole.predict(inputs), split.predict(inputs)
+        assert ta.shape == tb.shape and pa.shape == pb.shape
+        np.testing.assert_allclose(pb, pa, atol=1e-5)
+        diffs.append(np.abs(ta - tb).reshape(b, -1).max(axis=1))
+        n_calls += 1
     assert n_calls >= 10 and split._pool is not None          # the split path ran
     d = np.concatenate(diffs)
     if model.endswith("int8.onnx"):
         assert (d < 1e-4).mean() > 0.8 and d.max() < 1.0
     else:
         assert d.max() < 1e-3
+
+
+def _scene_inputs_of_replay(us101_path, predictor, min_targets: int, max_frames: int = 600):
+    """Scene-level model inputs of every target the runtime (with ``predictor``) answers, every
+    20th frame of the US-101 replay that has at least ``min_targets`` of them."""
+    from transports.replay import open_replay
+
+    rt = EdgeRuntime(EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(predictor.path)),
+                                loop=LoopConfig(warmup=False)), predictor=predictor)
+    with open_replay(us101_path, max_frames=max_frames) as src:
+        for k, frame in enumerate(src):
+            rt.process(frame)
+            if k % 20 == 19 and len(rt._cache) >= min_targets:
+                yield rt.scene_inputs(np.array(list(rt._cache)))[0]
