@@ -195,6 +195,9 @@ class HiTConfig:
     enc_channels: tuple[int, ...] = ()  # O_tok channels (of d) the encoder units write, ascending; () = first enc_units
     head_dim: int = 0  # d_k per attention head; 0 = d_model // n_heads
     dec_units: int = 0  # hidden units of the decoder GRU; 0 = d_model
+    # initial bias of φ_beh's Linear (its weights scaled by 0.1): with 1.0 the gate φ(O_beh) starts
+    # at ~1, so the decoder starts as -BA and learns how far to let behavior scale it; 0 = PyTorch's init
+    beh_gate_init: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "enc_channels", tuple(int(c) for c in self.enc_channels))  # lists from checkpoints
@@ -427,6 +430,10 @@ class MultimodalDecoder(nn.Module):
         d = cfg.d_model
         self.cfg = cfg
         self.phi_beh = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope)) if cfg.use_behavior else None
+        if self.phi_beh is not None and cfg.beh_gate_init:
+            with torch.no_grad():
+                self.phi_beh[0].weight.mul_(0.1)
+                self.phi_beh[0].bias.fill_(cfg.beh_gate_init)
         self.phi_int = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(cfg.leaky_slope))
         self.gn = nn.GroupNorm(cfg.group_norm_groups, d)
         self.lat_head = nn.Linear(d, N_LAT)

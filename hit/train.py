@@ -71,6 +71,7 @@ from hit.model import (
 MODEL_CHOICES = {
     "hit": ("hit", {}),
     "hit-ba": ("hit", {"use_behavior": False}),
+    "hit-gate1": ("hit", {"beh_gate_init": 1.0}),
     "hit-scene": ("hit", {"scene_level": True}),
     "vlstm": ("vlstm", {}),
 }
@@ -400,7 +401,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output directory (last.pt, best.pt, history.json)")
     parser.add_argument("--model", choices=sorted(MODEL_CHOICES), default=d.model,
                         help="hit = HiT (S); hit-ba = without the behavior module; hit-scene = the scene-level "
-                             "variant (each agent encoded once per frame, hit.model choice 9); vlstm = target-only LSTM")
+                             "variant (each agent encoded once per frame, hit.model choice 9); vlstm = target-only LSTM; "
+                             "hit-gate1 = HiT (S) with its behavior gate started at 1 (HiTConfig.beh_gate_init; an "
+                             "experiment, docs/behavior-check.md)")
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--batch-size", type=int, default=d.batch_size)
     parser.add_argument("--lr", type=float, default=d.lr, help="initial learning rate (default %(default)s)")

@@ -242,3 +242,22 @@ def test_checkpoint_errors(tmp_path):
 def test_behavior_stats_validation():
     with pytest.raises(ConfigError):
         HiT().set_behavior_stats(np.zeros(6), np.zeros(6))
+
+
+def test_behavior_gate_init_starts_the_gate_at_one_and_leaves_the_default_alone():
+    """HiTConfig.beh_gate_init = 1: φ(O_beh) = LeakyReLU(0.1·W O + 1) ≈ 1 for O of unit scale,
+    so the fused input φ(O_beh) ⊙ φ(O_int) starts close to -BA's φ(O_int); 0 (default) keeps
+    PyTorch's init bit for bit (same seed, same parameters)."""
+    gated, plain = _model(beh_gate_init=1.0), _model()
+    for name, p in plain.named_parameters():       # every parameter but φ_beh's is unchanged
+        q = dict(gated.named_parameters())[name]
+        if name.startswith("decoder.phi_beh.0."):
+            continue
+        assert torch.equal(p, q), name
+    w, b = gated.decoder.phi_beh[0].weight, gated.decoder.phi_beh[0].bias
+    torch.testing.assert_close(w, 0.1 * plain.decoder.phi_beh[0].weight)
+    assert torch.equal(b, torch.ones(64))
+    O = torch.randn(512, 64)
+    g = gated.decoder.phi_beh(O)
+    assert 0.5 < float(g.min()) and float(g.max()) < 1.5 and abs(float(g.mean()) - 1.0) < 0.05
+    assert float(plain.decoder.phi_beh(O).mean()) < 0.5          # the default gate is nowhere near 1
