@@ -69,9 +69,10 @@ def main(spec_path: str, out_dir: str) -> int:
     runtime = EdgeRuntime(cfg)
     t_built = time.monotonic()
     runtime.warmup()
-    if cfg.loop.gc_freeze:     # what StreamingLoop.run does (LoopConfig.gc_freeze), before the feeder starts
-        gc.collect()
-        gc.freeze()
+    if cfg.loop.gc_freeze:     # what StreamingLoop.run does, here before the paced feeder starts
+        from edge.loop import freeze_heap
+
+        freeze_heap()
     t_warm = time.monotonic()
     load = encode_load(make_load(LoadConfig(kind=spec.load, n_objects=spec.objects, sensor_hz=spec.data_hz,
                                             seed=spec.seed)), spec.frames)

@@ -91,6 +91,17 @@ class _Publisher:
             self.stats["publisher did not stop"] += 1
 
 
+def freeze_heap() -> bool:
+    """``LoopConfig.gc_freeze``: one full garbage collection, then every object alive moves to
+    Python's permanent generation (``gc.freeze``), so no later full collection walks the warm
+    heap. False (and nothing done) if objects were frozen already: whoever froze them unfreezes."""
+    if gc.get_freeze_count():
+        return False
+    gc.collect()
+    gc.freeze()
+    return True
+
+
 class StreamingLoop:
     """See the module docstring. ``source`` and ``sink`` must be open; ``send_diagnostics``:
     also publish each frame's ``Diagnostics`` (after its prediction frame)."""
@@ -152,10 +163,7 @@ class StreamingLoop:
         switch = sys.getswitchinterval()
         if self.cfg.gil_switch_interval_ms is not None:
             sys.setswitchinterval(self.cfg.gil_switch_interval_ms / 1e3)
-        froze = self.cfg.gc_freeze and gc.get_freeze_count() == 0
-        if froze:                              # LoopConfig.gc_freeze: no full collection walks the warm heap
-            gc.collect()
-            gc.freeze()
+        froze = self.cfg.gc_freeze and freeze_heap()
         try:
             while not self._stop.is_set():
                 if self.max_frames is not None and self.stats["frames answered"] >= self.max_frames:

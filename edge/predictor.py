@@ -162,6 +162,8 @@ class Predictor(ABC):
     is_scene: bool = False
     #: featurizer criteria its behavior inputs must be computed with (``FeaturizerConfig.criteria``)
     criteria: str = "centrality"
+    #: concurrent parts a call's batch is split into (``OnnxPredictor``)
+    batch_parts: int = 1
 
     @abstractmethod
     def predict(self, inputs: dict[str, np.ndarray], deadline_s: float | None = None
@@ -187,7 +189,7 @@ class Predictor(ABC):
         """Run once on a zero batch (of 2, or big enough to use every batch-part thread) so
         first-frame costs (allocation, kernel selection, thread start) do not count against a
         frame's budget."""
-        b = 2 if getattr(self, "batch_parts", 1) < 2 else self.batch_parts * MIN_PART_TARGETS
+        b = 2 if self.batch_parts < 2 else self.batch_parts * MIN_PART_TARGETS
         self.predict(self.zero_inputs(b, self.n_nodes or n_nodes, hist_steps))
 
 
