@@ -15,9 +15,11 @@ Figures per frame (median and p99, ms):
 - ``ingest->publish``: the runtime's ``processing_time_ms`` (frame received -> answer queued
   for publishing, ``edge.loop``), over all frames -- the figure the issue's bar is about
   (p99 <= 4 ms at 24 objects, <= 10 ms at 64);
-- the same over *model frames* only (frames during which an ONNX batch ran: a 5 Hz grid
-  tick's featurizer step + model) and over the other frames (between ticks they reuse the
-  tick's predictions);
+- the same over *model frames* only (frames during which an ONNX batch ran: a grid tick's
+  featurizer step + model) and over the other frames (between ticks they reuse the tick's
+  predictions). With the default two grid phases (``GridConfig.phases``, ``--phases``) each
+  10 Hz frame ticks one phase and predicts its half of the targets, so (nearly) every frame
+  is a model frame; with ``--phases 1`` every other frame predicts all of them;
 - ``to the wire``: frame received -> its prediction frame encoded and handed to the sink
   (adds the hand-over to the publisher thread and the wire encoding);
 - ``loop-thread CPU``: CPU time the loop thread spent on the frame (``time.thread_time``),
@@ -51,7 +53,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 os.environ.setdefault("NUMBA_CACHE_DIR", str(REPO / ".numba_cache"))
 
-from edge.config import EdgeConfig, LoopConfig, ModelConfig
+from edge.config import EdgeConfig, GridConfig, LoopConfig, ModelConfig
 from edge.loop import StreamingLoop
 from edge.runtime import EdgeRuntime
 from featurizer.synthetic import SceneConfig, make_scene
@@ -117,10 +119,10 @@ class _TimedSink(Sink):
 
 
 def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 1, speed: float = 2.0,
-            parts: int = 1, featurizer_threads: int = 1) -> dict:
+            parts: int = 1, featurizer_threads: int = 1, phases: int = GridConfig().phases) -> dict:
     """One run (module docstring); returns figures in ms and counts."""
     cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(model), intra_op_threads=threads,
-                                       batch_parts=parts),
+                                       batch_parts=parts), grid=GridConfig(phases=phases),
                      loop=LoopConfig(answer="every", publish_full="wait", deadline_ms=BARS_MS.get(n_objects, 10.0),
                                      publish_queue=64, featurizer_threads=featurizer_threads))
     runtime = EdgeRuntime(cfg)
@@ -177,6 +179,7 @@ def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 1, 
     st = [stages[d.seq] for d in diags if d.seq in stages]
     stage_med = {k: float(np.median([x[k] for x in st])) for k in (st[0] if st else {})}
     return {"model": model.name, "objects": n_objects, "frames": len(diags), "threads": threads, "parts": parts,
+            "phases": phases,
             "featurizer_threads": featurizer_threads,
             "stages": stage_med,
             "all": q(proc), "model_frames": q(model_frames), "other_frames": q(other_frames), "wire": q(wire),
@@ -189,7 +192,7 @@ def measure(model: Path, n_objects: int, n_frames: int = 230, threads: int = 1, 
 def format_row(r: dict) -> str:
     bar = BARS_MS.get(r["objects"])
     verdict = "" if bar is None else (f"bar p99 <= {bar:g} ms: " + ("met" if r["all"][1] <= bar else "NOT met"))
-    return (f"{r['model']:<20} {r['objects']:3d} objects, {r['frames']} frames: ingest->publish median "
+    return (f"{r['model']:<20} P={r['phases']} {r['objects']:3d} objects, {r['frames']} frames: ingest->publish median "
             f"{r['all'][0]:6.2f} p99 {r['all'][1]:6.2f} ms | model frames median {r['model_frames'][0]:6.2f} "
             f"p99 {r['model_frames'][1]:6.2f} ({r['n_model_frames']}) | other frames median {r['other_frames'][0]:5.2f} "
             f"p99 {r['other_frames'][1]:5.2f} | loop-thread CPU p99 {r['cpu'][1]:6.2f}, model frames median "
@@ -218,12 +221,15 @@ def main(argv=None) -> int:
                    "time, one thread each (ModelConfig.batch_parts; 1 = one call)")
     p.add_argument("--featurizer-threads", type=int, default=1, help="numba threads of the featurizer step")
     p.add_argument("--speed", type=float, default=2.0, help="input pace factor (2 = 20 frames/s)")
+    p.add_argument("--phases", type=int, nargs="+", default=[GridConfig().phases],
+                   help="grid phases (GridConfig.phases; several: one run each; default %(default)s)")
     args = p.parse_args(argv)
     print(header(args.threads, args.speed, args.parts, args.featurizer_threads), flush=True)
     for model in args.model or default_models():
-        for n in args.objects:
-            print(format_row(measure(model, n, args.frames, args.threads, args.speed, args.parts,
-                                     args.featurizer_threads)), flush=True)
+        for phases in args.phases:
+            for n in args.objects:
+                print(format_row(measure(model, n, args.frames, args.threads, args.speed, args.parts,
+                                         args.featurizer_threads, phases)), flush=True)
     return 0
 
 

@@ -14,15 +14,20 @@ Variants (each an ONNX file built in ``--work``, default ``runs/profile``):
 * ``int8-allops-minmax``: every op onnxruntime can quantize in int8 (shows why the element-wise
   GRU arithmetic stays fp32); ``int8-dynamic``: ``quantize_dynamic`` (weights int8, activations
   quantized per call);
-* ``p25-*`` / ``p50-*``: the pruned checkpoints (``--pruned``; ``quant.prune``), fp32 and int8
-  static with each method; skipped with a note when a checkpoint does not exist.
+* ``p25-*`` / ``p50-*``: the pruned checkpoints (``--pruned``; ``quant.prune``), fp32, int8
+  static with each method and int8 dynamic; skipped with a note when a checkpoint does not exist.
 
 For each: parameters, file size, RMSE at 1-5 s / ADE / FDE / minADE / NLL / maneuver accuracy
 (most likely *predicted* mode, ``hit.eval``'s definitions) on the US-101 test split
 (``--us101``, split 2) and the SUMO test seed (``--sim``, every window), and latency median /
 p99 per ``session.run`` at batch 1, 24, 64 (x 25 nodes, random inputs) with 1 and 2 intra-op
-threads. The shipped runtime default is chosen as the most pruned int8 static variant whose
-RMSE stays within +2 % of ``fp32`` at every horizon on the US-101 test split.
+threads. The shipped int8 file is chosen as the most pruned int8 static variant whose
+RMSE stays within +2 % of ``fp32`` at every horizon on the US-101 test split (static QDQ: what
+an NPU toolchain takes). With ``--cpu-default`` (the scene-level runtime graph, which ONNX
+Runtime runs on the CPU) dynamic int8 variants compete too, and among the most pruned
+qualifying ones the fastest at B = 24, 1 thread is chosen: on this CPU ONNX Runtime runs a
+static QDQ graph as DequantizeLinear -> fp32 op -> QuantizeLinear (slower than fp32), while a
+dynamic one runs integer MatMuls on int8 weights.
 
 Outputs in ``--out`` (default ``docs``): ``quant-profile.md`` and ``profile/profile.csv``,
 ``profile/profile.json``, ``profile/rmse_horizon.png``, ``profile/accuracy_latency.png``,
@@ -95,6 +100,7 @@ class ProfileConfig:
     eval_threads: int = 2
     eval_batch: int = 256
     qdq_debug: bool = True
+    cpu_default: bool = False  # choose_default among static and dynamic int8, the fastest (see module doc)
     work: str = str(ROOT / "runs" / "profile")
     out: str = str(ROOT / "docs")
 
@@ -130,7 +136,7 @@ def variants(cfg: ProfileConfig) -> tuple[list[Variant], list[str]]:
     out += [Variant(f"int8-{m}", cfg.checkpoint, "-", "int8 static", m) for m in cfg.methods]
     if cfg.extras:
         out.append(Variant("int8-allops-minmax", cfg.checkpoint, "-", "int8 static, all ops", "minmax"))
-    out.append(Variant("int8-dynamic", cfg.checkpoint, "-", "int8 dynamic"))
+    out.append(Variant("int8-dynamic", cfg.checkpoint, "-", "int8 dynamic", "dynamic"))
     notes = []
     for p in cfg.pruned:
         tag = Path(p).stem.rsplit("-", 1)[-1]  # hit-s-p25 -> p25
@@ -140,6 +146,7 @@ def variants(cfg: ProfileConfig) -> tuple[list[Variant], list[str]]:
             continue
         out.append(Variant(f"{tag}-fp32", p, tag, "fp32"))
         out += [Variant(f"{tag}-int8-{m}", p, tag, "int8 static", m) for m in cfg.methods]
+        out.append(Variant(f"{tag}-int8-dynamic", p, tag, "int8 dynamic", "dynamic"))
     return out, notes
 
 
@@ -176,10 +183,15 @@ def _parameters(checkpoint: str) -> int:
     return int(sum(p.numel() for p in model.parameters()))
 
 
-def choose_default(rows: list[dict], tol: float = RMSE_TOL) -> tuple[dict | None, str]:
+def choose_default(rows: list[dict], tol: float = RMSE_TOL, cpu: bool = False,
+                   latency_key: str = "lat_b24_t1_median_ms") -> tuple[dict | None, str]:
     """Item 5: the most pruned int8 static variant within ``tol`` of fp32 at every horizon on
-    US-101 test (ties: the lower mean RMSE). Returns (row or None, the reason in words)."""
+    US-101 test (ties: the lower mean RMSE). ``cpu``: int8 static and dynamic variants compete,
+    and among the most pruned qualifying ones the one with the lowest ``latency_key`` wins.
+    Returns (row or None, the reason in words)."""
     ref = next(r for r in rows if r["variant"] == "fp32")
+    kinds = ("int8 static", "int8 dynamic") if cpu else ("int8 static",)
+    what = "int8 (static or dynamic)" if cpu else "int8 static"
 
     def ok(r):
         return all(r[f"us101_{k}"] <= (1.0 + tol) * ref[f"us101_{k}"] for k in RMSE_KEYS)
@@ -187,11 +199,17 @@ def choose_default(rows: list[dict], tol: float = RMSE_TOL) -> tuple[dict | None
     def ratio(r):
         return 0 if r["prune"] == "-" else int("".join(c for c in r["prune"] if c.isdigit()) or 0)
 
-    cand = [r for r in rows if r["precision"] == "int8 static" and ok(r)]
+    cand = [r for r in rows if r["precision"] in kinds and ok(r)]
     if not cand:
-        return None, f"no int8 static variant stays within +{100 * tol:.0f} % of fp32 at every horizon"
+        return None, f"no {what} variant stays within +{100 * tol:.0f} % of fp32 at every horizon"
+    if cpu:
+        most = max(ratio(r) for r in cand)
+        best = min((r for r in cand if ratio(r) == most), key=lambda r: float(r[latency_key]))
+        return best, (f"`{best['variant']}`: among the most pruned {what} variants within +{100 * tol:.0f} % of "
+                      f"fp32 at every horizon on the US-101 test split ({len(cand)} qualify), the fastest at "
+                      f"B = 24, 1 thread (the CPU runtime's rule, `--cpu-default`)")
     best = max(cand, key=lambda r: (ratio(r), -float(np.mean([r[f"us101_{k}"] for k in RMSE_KEYS]))))
-    return best, (f"`{best['variant']}`: the most pruned int8 static variant within +{100 * tol:.0f} % of fp32 "
+    return best, (f"`{best['variant']}`: the most pruned {what} variant within +{100 * tol:.0f} % of fp32 "
                   f"at every horizon on the US-101 test split ({len(cand)} qualify)")
 
 
@@ -231,9 +249,10 @@ def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
         for row in rows:
             row[f"lat_b{b}_t{t}_median_ms"] = lat[row["variant"]]["median_ms"]
             row[f"lat_b{b}_t{t}_p99_ms"] = lat[row["variant"]]["p99_ms"]
-    default, why = choose_default(rows)
+    lat_key = f"lat_b{24 if 24 in cfg.latency.batches else cfg.latency.batches[-1]}_t1_median_ms"
+    default, why = choose_default(rows, cpu=cfg.cpu_default, latency_key=lat_key)
     qdq = None
-    if cfg.qdq_debug and default is not None:
+    if cfg.qdq_debug and default is not None and default["precision"] == "int8 static":  # QDQ tensors to match
         from quant.int8 import qdq_error_report
 
         qdq = qdq_error_report(cache[default["checkpoint_path"]], paths[default["variant"]], calib_inputs)
@@ -427,6 +446,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_decode_modes_argument(parser, d.decode_modes)  # e.g. 3 for the scene-level runtime graph
     parser.add_argument("--no-extras", action="store_true", help="skip the fp32 GRU-op and int8 all-ops rows")
+    parser.add_argument("--cpu-default", action="store_true",
+                        help="choose the shipped int8 file among static AND dynamic int8 variants: of the most "
+                             "pruned ones within +2 %% of fp32, the fastest at B=24, 1 thread (the CPU runtime's "
+                             "graph; default: static QDQ only, what NPU toolchains take)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -439,7 +462,7 @@ def config_from_args(args: argparse.Namespace) -> ProfileConfig:
                    calib=calib, methods=tuple(args.methods) if args.methods else base.methods,
                    max_windows=args.max_windows if args.max_windows is not None else base.max_windows,
                    eval_threads=args.threads, work=args.work, out=args.out, decode_modes=args.decode_modes,
-                   extras=base.extras and not args.no_extras)
+                   extras=base.extras and not args.no_extras, cpu_default=args.cpu_default)
 
 
 def build_default_windows(paths) -> None:
@@ -470,6 +493,8 @@ def _non_default_options(args: argparse.Namespace) -> str:
         out.append(f"--decode-modes {args.decode_modes}")
     if args.no_extras:
         out.append("--no-extras")
+    if args.cpu_default:
+        out.append("--cpu-default")
     if args.work != d.work:
         out.append(f"--work {_rel(args.work)}")
     if args.out != d.out:

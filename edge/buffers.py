@@ -1,18 +1,25 @@
 """Per-track ring buffers resampled onto the model's 5 Hz grid, from any input rate.
 
-The grid: instants ``k * dt`` on the source clock (tick k, an integer; dt = 0.2 s), so every
-track of a source shares the same instants and the featurizer sees one frame per tick.
+The grid: instants ``k * dt / P`` on the source clock (tick k, an integer; dt = 0.2 s; P =
+``GridConfig.phases``), so every track of a source shares the same instants. The P *phases*
+are P interleaved 5 Hz grids offset by dt/P: tick k belongs to phase ``k mod P``, and a
+model window ending at tick k takes the T ticks ``k - (T-1)·P, ..., k - P, k`` of its own
+phase (spacing dt, what the model was trained on). P = 1 is the plain 5 Hz grid. Why phases:
+the runtime predicts each target on the ticks of one phase (``edge.runtime``), so with P = 2
+and 10 Hz input every frame predicts about half the targets instead of every other frame
+all of them -- the same 5 Hz refresh per target and the same age of its newest sample, half
+the peak work per frame.
 
 Method (linear interpolation between consecutive samples of one track, causal):
 
-- A frame at time ``t`` *finalises* every tick k with ``last_t_frame < k*dt <= t`` (at most
-  ``hist_steps + 1`` of them after a long silence; older ones are skipped and counted --
+- A frame at time ``t`` *finalises* every tick k with ``last_t_frame < k*dt/P <= t`` (at most
+  ``P·(hist_steps + 1)`` of them after a long silence; older ones are skipped and counted --
   nothing could continue across them anyway). A tick, once finalised, never changes.
 - A track seen at ``t`` whose previous sample was at ``t_prev`` (a *continuation*: ``0 <
   t - t_prev <= max_gap_s`` and the jump ``|p - p_prev| / (t - t_prev) <= max_speed``) gets,
   at every finalised tick in ``(t_prev, t]``, the linear interpolation of all six state
   columns ``x, y, vx, vy, ax, ay`` between the two samples: ``s = s_prev + w (s - s_prev)``,
-  ``w = (k*dt - t_prev) / (t - t_prev)``. This equals ``np.interp`` of each column over the
+  ``w = (τ_k - t_prev) / (t - t_prev)``, τ_k = k·dt/P. This equals ``np.interp`` of each column over the
   track's samples (tested at 10 Hz and 13 Hz input). Positions and velocities are
   interpolated independently (no kinematic smoothing).
 - Ticks in ``(t_prev, t]`` that were already finalised by earlier frames in which the track
@@ -32,8 +39,8 @@ Each track *instance* gets a ``key`` (int64, increasing, never reused within one
 ``TrackBuffers``): the featurizer and the loop use keys, not source ids, so a restarted
 or reused id never inherits an old history.
 
-Storage: fixed pools of ``capacity`` slots: ``ring (C, T, 6) float64`` indexed by ``tick % T``
-with ``ring_tick (C, T) int64`` saying which tick a cell holds (a cell is present at tick k
+Storage: fixed pools of ``capacity`` slots: ``ring (C, P·T, 6) float64`` indexed by
+``tick % (P·T)`` with ``ring_tick (C, P·T) int64`` saying which tick a cell holds (a cell is present at tick k
 iff ``ring_tick == k``), and each slot's last raw sample (``last_t``, ``last_state``).
 """
 from __future__ import annotations
@@ -66,14 +73,18 @@ class IngestResult:
 
 
 class TrackBuffers:
-    """Ring buffers of ``capacity`` track instances on the ``cfg.dt`` grid (see module doc)."""
+    """Ring buffers of ``capacity`` track instances on the grid of ``cfg.phases`` interleaved
+    ``cfg.dt`` grids (see module doc)."""
 
     def __init__(self, cfg: GridConfig | None = None, capacity: int = 320):
         self.cfg = cfg or GridConfig()
-        c, t = int(capacity), self.cfg.hist_steps
+        self.phases = int(self.cfg.phases)
+        self.step_s = self.cfg.dt / self.phases              # tick spacing, s
+        self.cells = self.cfg.hist_steps * self.phases       # ring cells per slot
+        c = int(capacity)
         self.capacity = c
-        self.ring = np.zeros((c, t, 6), np.float64)
-        self.ring_tick = np.full((c, t), _NO_TICK, np.int64)
+        self.ring = np.zeros((c, self.cells, 6), np.float64)
+        self.ring_tick = np.full((c, self.cells), _NO_TICK, np.int64)
         self.last_t = np.full(c, -np.inf, np.float64)
         self.last_state = np.zeros((c, 6), np.float64)
         self.key = np.full(c, -1, np.int64)
@@ -89,11 +100,20 @@ class TrackBuffers:
     # ---- grid -------------------------------------------------------------------------------
     def tick_of(self, t: float) -> int:
         """The last tick at or before ``t`` seconds (within ``time_eps_s``)."""
-        return int(np.floor((t + self.cfg.time_eps_s) / self.cfg.dt))
+        return int(np.floor((t + self.cfg.time_eps_s) / self.step_s))
 
     def tick_time(self, k) -> np.ndarray | float:
         """Time of tick(s) ``k``, seconds."""
-        return np.asarray(k, np.float64) * self.cfg.dt
+        return np.asarray(k, np.float64) * self.step_s
+
+    def phase_of(self, k: int) -> int:
+        """The phase (0 .. P-1) of tick ``k``."""
+        return int(k) % self.phases
+
+    def window_ticks(self, k: int) -> np.ndarray:
+        """(T,) int64: the ticks of the window ending at tick ``k``, oldest first (spacing P)."""
+        T, P = self.cfg.hist_steps, self.phases
+        return np.arange(k - (T - 1) * P, k + 1, P, dtype=np.int64)
 
     # ---- slots ------------------------------------------------------------------------------
     def _forget_stale(self, t: float, keep: set) -> None:
@@ -153,9 +173,10 @@ class TrackBuffers:
         k_new = self.tick_of(t)
         k_first = k_new if self.last_tick is None else self.last_tick + 1
         skipped = 0
-        if k_new - k_first + 1 > self.cfg.hist_steps + 1:
-            skipped = k_new - k_first + 1 - (self.cfg.hist_steps + 1)
-            k_first = k_new - self.cfg.hist_steps
+        keep = self.phases * (self.cfg.hist_steps + 1)
+        if k_new - k_first + 1 > keep:
+            skipped = k_new - k_first + 1 - keep
+            k_first = k_new - keep + 1
         ticks = np.arange(k_first, k_new + 1, dtype=np.int64)
         id_list = ids.tolist()
         self._forget_stale(t, set(id_list))
@@ -184,7 +205,7 @@ class TrackBuffers:
 
         # write the finalised ticks
         if ticks.size and m:
-            tau = ticks.astype(np.float64) * self.cfg.dt          # (K,)
+            tau = ticks.astype(np.float64) * self.step_s          # (K,)
             t_prev = self.last_t[slots]                            # (M,)
             s_prev = self.last_state[slots]                        # (M, 6)
             eps = self.cfg.time_eps_s
@@ -197,7 +218,7 @@ class TrackBuffers:
             oi, ki = np.nonzero(write)
             if oi.size:
                 vals = s_prev[oi] + w[oi, ki, None] * (states[oi] - s_prev[oi])
-                cells = ticks[ki] % self.cfg.hist_steps
+                cells = ticks[ki] % self.cells
                 self.ring[slots[oi], cells] = vals
                 self.ring_tick[slots[oi], cells] = ticks[ki]
         self.last_t[slots] = t
@@ -211,29 +232,27 @@ class TrackBuffers:
     def tick_members(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Track instances present at tick ``k``: (keys (P,) int64, states (P, 6) float64),
         ascending slot order."""
-        cell = k % self.cfg.hist_steps
+        cell = k % self.cells
         slots = np.nonzero(self.ring_tick[:, cell] == k)[0]
         return self.key[slots], self.ring[slots, cell]
 
     def present(self, slots: np.ndarray, k: int) -> np.ndarray:
-        """(S, T) bool: slot present at ticks k-T+1 .. k (slot -1: never)."""
+        """(S, T) bool: slot present at the window ticks of ``k`` (``window_ticks``; slot -1: never)."""
         slots = np.asarray(slots, np.int64)
-        ticks = np.arange(k - self.cfg.hist_steps + 1, k + 1, dtype=np.int64)
-        cells = ticks % self.cfg.hist_steps
+        ticks = self.window_ticks(k)
+        cells = ticks % self.cells
         safe = np.maximum(slots, 0)
         out = self.ring_tick[safe[:, None], cells[None, :]] == ticks[None, :]
         out &= (slots >= 0)[:, None]
         return out
 
     def history(self, node_slots: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Windows ending at tick ``k`` for node slots ``(B, N) int64`` (-1 absent):
-        ``hist (B, T, N, 6) float64`` (source frame, untranslated; 0 where absent) and
+        """Windows ending at tick ``k`` (its ``window_ticks``) for node slots ``(B, N) int64`` (-1
+        absent): ``hist (B, T, N, 6) float64`` (source frame, untranslated; 0 where absent) and
         ``hist_mask (B, T, N) bool``."""
         node_slots = np.asarray(node_slots, np.int64)
-        b, n = node_slots.shape
-        T = self.cfg.hist_steps
-        ticks = np.arange(k - T + 1, k + 1, dtype=np.int64)
-        cells = ticks % T
+        ticks = self.window_ticks(k)
+        cells = ticks % self.cells
         safe = np.maximum(node_slots, 0)
         mask = self.ring_tick[safe[:, None, :], cells[None, :, None]] == ticks[None, :, None]   # (B,T,N)
         mask &= (node_slots >= 0)[:, None, :]

@@ -15,7 +15,7 @@ is answered). Sinks: ``zenoh`` publishes on ``hit/predictions/<source>`` and
 The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.export`` /
 ``python -m quant.int8``), else the config's ``model`` part, else the shipped runtime default
 ``hit/weights/hit-s-scene-int8.onnx`` (the scene-level HiT (S) variant, each agent encoded once per
-frame; 25 %-pruned, int8 static, the 3 most probable modes decoded; ``hit/weights/MODEL_CARD.md``)
+frame; 25 %-pruned, int8 dynamic, the 3 most probable modes decoded; ``hit/weights/MODEL_CARD.md``)
 if present, else constant velocity for every object (said on stderr). A summary goes to stderr at the end.
 """
 from __future__ import annotations

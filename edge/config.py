@@ -86,10 +86,20 @@ class GridConfig:
     -- the track restarts (a new history) at the later sample; max_speed: m/s, a jump between
     consecutive samples faster than this is taken as id reuse (a new object, history
     restarts); time_eps_s: a sample within this of a grid instant counts as on it.
+
+    phases: P interleaved 5 Hz grids offset by dt/P (``edge.buffers``); each target is predicted
+    on the ticks of one of them (phase = its track instance key mod P, ``edge.runtime``). With
+    P = 2 and 10 Hz input every frame predicts about half the targets, instead of every other
+    frame all of them: each target still gets a fresh prediction every dt from a window of the
+    model's spacing dt, and its newest sample is no older -- but the peak work per frame is
+    about halved. Input at or below 1/dt (5 Hz) finalises a tick of every phase in each frame,
+    so P > 1 then only splits the frame's model call in P (a little more fixed cost per frame);
+    set P = 1 for such sources. P = 1: the plain 5 Hz grid.
     """
 
     dt: float = 0.2
     hist_steps: int = 16
+    phases: int = 2
     max_gap_s: float = 0.5
     max_speed: float = 80.0
     time_eps_s: float = 1e-6
@@ -98,6 +108,8 @@ class GridConfig:
         for name in ("dt", "max_gap_s", "max_speed", "time_eps_s"):
             if not float(getattr(self, name)) > 0:
                 _bad("GridConfig", name, getattr(self, name), "must be > 0")
+        if int(self.phases) < 1 or int(self.phases) != self.phases:
+            _bad("GridConfig", "phases", self.phases, "must be an integer >= 1")
         if int(self.hist_steps) < 3:
             _bad("GridConfig", "hist_steps", self.hist_steps, "must be >= 3 (the featurizer's BFE needs 3)")
         if self.max_gap_s < self.dt / 2:

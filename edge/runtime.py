@@ -9,20 +9,26 @@
    (``stats["acceleration missing"]``). The other objects of the frame go on.
 2. *Capacity*: past ``budget.max_objects`` the farthest objects (from ``reference_xy``) are
    ``shed["object capacity"]``: they are neither tracked nor predicted.
-3. *Resample* (``edge.buffers``) onto the 5 Hz grid; every grid tick the frame finalises is
-   one ``StreamingFeaturizer.step`` over the track instances present at that tick (the
-   featurizer is keyed by instance key, so restarts and id reuse start fresh).
+3. *Resample* (``edge.buffers``) onto the grid of ``grid.phases`` (P) interleaved 5 Hz
+   phases; every tick the frame finalises is one ``StreamingFeaturizer.step`` of that tick's
+   phase (one featurizer per phase, each seeing a 5 Hz stream) over the track instances
+   present at that tick (the featurizer is keyed by instance key, so restarts and id reuse
+   start fresh).
 4. *Targets*: the nearest ``budget.max_targets`` objects are answered, the rest
    ``shed["target budget"]``. Neighbours past K per target are counted (summed over targets)
    in ``shed["neighbour budget"]`` -- those objects may still be targets themselves.
-5. *Predict*: a target present at all T ticks of the window ending at the newest tick gets
+5. *Predict*: each target belongs to the phase ``key mod P`` of its track instance key (keys
+   are handed out in order, so the phases share the targets about evenly). A target present
+   at all T ticks of the window ending at its phase's newest tick gets
    the model (``edge.assemble``: the featurizer's node set, the buffers' history, the numpy
    twin of ``hit.model.model_inputs``; the node axis trimmed to the nodes present when the
    model allows it; for a scene-level graph, ``scene_inputs``: every agent of the batch's
    windows once, so each history is encoded once per tick however many windows hold it),
    anchored at that tick (``t_obj`` = tick time, which
    is at most one grid step before the frame time). A model prediction is computed once per
-   tick and reused by later frames before the next tick (10 Hz input: every other frame).
+   tick of its phase and reused by later frames before that phase's next tick (10 Hz input,
+   P = 2: each frame predicts the targets of the phase it ticked; P = 1: every other frame
+   predicts all of them). One model call per phase that needs one.
    Any other target (too little history, not on the newest tick) gets constant velocity
    from its latest raw sample (``t_obj`` = that sample's time), flagged ``cv_fallback``.
    Output points are translated back to the source frame; modes are sorted by probability,
@@ -57,11 +63,12 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from featurizer.config import FeaturizerConfig
-from featurizer.streaming import StreamingFeaturizer
+from featurizer.streaming import StreamFrame, StreamingFeaturizer
 from hit.errors import BudgetExceeded, ConfigError, DataFormatError
 from transports.frames import DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, PredictionFrame, TrackFrame
 
@@ -73,6 +80,19 @@ from .predictor import CVPredictor, ModelCallAborted, Predictor, cv_points, make
 from .sanitize import CV_ONLY, REJECT, RESET, FrameSanitizer
 
 _STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
+
+
+@dataclass
+class Phase:
+    """One grid phase's state: its featurizer, the StreamFrame of its newest tick (``feat``,
+    ``row``: instance key -> row of it, ``tick``) and the model predictions made on that tick
+    (``cache``: key -> (probs (M,) float32, points (M, F, 5) float32), source frame)."""
+
+    featurizer: StreamingFeaturizer
+    feat: StreamFrame | None = None
+    row: dict[int, int] = field(default_factory=dict)
+    tick: int | None = None
+    cache: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
 
 class EdgeRuntime:
@@ -99,11 +119,8 @@ class EdgeRuntime:
                               f"{self.predictor.n_nodes - 1}")
         self.use_model = not isinstance(self.predictor, CVPredictor)
         self.buffers = TrackBuffers(cfg.grid, capacity=2 * cfg.budget.max_objects)
-        self.featurizer = StreamingFeaturizer(self.featurizer_cfg, n_threads=cfg.loop.featurizer_threads)
-        self._feat = None            # StreamFrame of the newest tick (valid until the next step)
-        self._feat_row: dict[int, int] = {}
-        self._feat_tick: int | None = None
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # key -> (probs (M,), points (M,F,5))
+        self.phases = self._new_phases()
+        self.newest_phase: Phase | None = None   # the phase of the newest tick
         self.stats: Counter = Counter()
         self.sanitizer = FrameSanitizer(cfg.sanitize)   # frame-time gate and object checks (edge.sanitize)
         self._last_start: float | None = None
@@ -182,12 +199,21 @@ class EdgeRuntime:
     def _states(self, frame: TrackFrame, invalid: Counter) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.sanitizer.objects(frame, invalid, self.stats)
 
+    def _new_featurizer(self) -> StreamingFeaturizer:
+        return StreamingFeaturizer(self.featurizer_cfg, n_threads=self.cfg.loop.featurizer_threads)
+
+    def _new_phases(self) -> list[Phase]:
+        return [Phase(self._new_featurizer()) for _ in range(self.buffers.phases)]
+
+    def phase_of_key(self, key: int) -> Phase:
+        """The grid phase a target (track instance ``key``) is predicted on: key mod P."""
+        return self.phases[int(key) % len(self.phases)]
+
     def _restart_tracks(self) -> None:
         """Forget every track (a confirmed source clock jump, ``edge.sanitize``)."""
         self.buffers = TrackBuffers(self.cfg.grid, capacity=self.buffers.capacity)
-        self.featurizer = StreamingFeaturizer(self.featurizer_cfg, n_threads=self.cfg.loop.featurizer_threads)
-        self._feat, self._feat_row, self._feat_tick = None, {}, None
-        self._cache.clear()
+        self.phases = self._new_phases()
+        self.newest_phase = None
 
     def _answer(self, frame: TrackFrame, shed: Counter, invalid: Counter, ingest_only: bool,
                 t_start: float | None = None) -> PredictionFrame:
@@ -220,26 +246,30 @@ class EdgeRuntime:
         stages["buffering"] = (t_mark - t_start) * 1e3
         if res.skipped_ticks:
             self.stats["silent ticks skipped"] += res.skipped_ticks
+        newest = None
         for k in res.ticks.tolist():
+            ph = self.phases[self.buffers.phase_of(k)]
             keys, states = self.buffers.tick_members(k)
             try:
-                self._feat = self.featurizer.step(keys, states)
+                ph.feat = ph.featurizer.step(keys, states)
             except BudgetExceeded:
                 # more track instances within T ticks than its capacity (heavy id churn):
                 # start the featurizer afresh (its history is lost, counted) and step again
                 self.stats["featurizer reset: capacity"] += 1
-                self.featurizer = StreamingFeaturizer(self.featurizer_cfg, n_threads=self.cfg.loop.featurizer_threads)
-                self._feat = self.featurizer.step(keys, states)
-            self._feat_row = {key: i for i, key in enumerate(keys.tolist())}
-            self._feat_tick = k
-            self._cache.clear()
+                ph.featurizer = self._new_featurizer()
+                ph.feat = ph.featurizer.step(keys, states)
+            ph.row = {key: i for i, key in enumerate(keys.tolist())}
+            ph.tick = k
+            ph.cache.clear()
+            newest = ph
             self.stats["ticks"] += 1
         if ingest_only:
             return PredictionFrame.empty(frame.source, frame.t, frame.seq)
         t_feat = time.perf_counter()
         stages["featurize"] = (t_feat - t_mark) * 1e3
-        if self._feat is not None and res.ticks.size:
-            shed_nb = int(self._feat.features.n_shed.sum())
+        if newest is not None:            # the newest tick's count (one per frame whatever P is)
+            self.newest_phase = newest
+            shed_nb = int(newest.feat.features.n_shed.sum())
             if shed_nb:
                 shed["neighbour budget"] += shed_nb
 
@@ -250,16 +280,21 @@ class EdgeRuntime:
         keys = res.keys[targets]
         slots = res.slots[targets]
         use_model = np.zeros(len(targets), bool)
-        if self.use_model and self._feat_tick is not None:
-            full = self.buffers.present(slots, self._feat_tick).all(axis=1)
-            in_feat = np.array([k in self._feat_row for k in keys.tolist()], bool)
-            use_model = full & in_feat
-        need = [i for i in np.nonzero(use_model)[0].tolist() if int(keys[i]) not in self._cache]
+        if self.use_model:
+            phase_idx = keys % len(self.phases)
+            for p, ph in enumerate(self.phases):
+                sel = np.nonzero(phase_idx == p)[0]
+                if ph.tick is None or not sel.size:
+                    continue
+                full = self.buffers.present(slots[sel], ph.tick).all(axis=1)
+                in_feat = np.array([k in ph.row for k in keys[sel].tolist()], bool)
+                use_model[sel] = full & in_feat
+        need = [i for i in np.nonzero(use_model)[0].tolist() if int(keys[i]) not in self.phase_of_key(keys[i]).cache]
         if need:
             try:
                 self._run_model_budgeted(need, st[targets[need], :2], keys, use_model, shed, t_start)
             except Exception as exc:  # inference failure: targets left without a model answer get CV (edge.predictor)
-                failed = [i for i in need if int(keys[i]) not in self._cache]
+                failed = [i for i in need if int(keys[i]) not in self.phase_of_key(keys[i]).cache]
                 use_model[failed] = False
                 note_inference_failure(exc, len(failed), shed, self.stats)
         t_out = time.perf_counter()
@@ -271,10 +306,11 @@ class EdgeRuntime:
         t_obj = np.full(n, frame.t, np.float64)
         cv_idx = np.nonzero(~use_model)[0]
         for i in np.nonzero(use_model)[0].tolist():
-            p, q = self._cache[int(keys[i])]
+            ph = self.phase_of_key(keys[i])
+            p, q = ph.cache[int(keys[i])]
             m = p.shape[0]
             probs[i, :m], points[i, :m], n_modes[i] = p, q, m
-            t_obj[i] = float(self.buffers.tick_time(self._feat_tick))
+            t_obj[i] = float(self.buffers.tick_time(ph.tick))
         if cv_idx.size:
             s = self.buffers.last_state[slots[cv_idx]]
             points[cv_idx, 0] = cv_points(s[:, 0:2], s[:, 2:4], self.cfg.cv, self.cfg.grid.dt, HORIZON)
@@ -350,51 +386,60 @@ class EdgeRuntime:
         share = 1.0 if b.abort_margin is not None else 0.5
         return max(b.overload_chunk, self.cost.affordable(share * left))
 
-    def _node_keys(self, keys: np.ndarray, trim: bool | None) -> tuple[np.ndarray, dict]:
+    def phase_of_keys(self, keys: np.ndarray) -> Phase:
+        """The one grid phase of targets ``keys`` (``ConfigError`` if they span several)."""
+        p = np.unique(np.asarray(keys, np.int64) % len(self.phases))
+        if p.size != 1:
+            raise ConfigError(f"the targets of one model call must share a grid phase, got phases {p.tolist()}")
+        return self.phases[int(p[0])]
+
+    def _node_keys(self, keys: np.ndarray, trim: bool | None, ph: Phase) -> tuple[np.ndarray, dict]:
         """Node instance keys (B,N') (-1 absent; N' = N, or trimmed after
         the last node present in any window of the batch) and the window features of targets
-        ``keys`` at the newest tick. Trimming is exact: absent nodes contribute nothing to HiT
+        ``keys`` at phase ``ph``'s newest tick. Trimming is exact: absent nodes contribute nothing to HiT
         and the ONNX exports have a dynamic node axis. Default: trim when the predictor takes
         any node count."""
         if trim is None:
             trim = self.predictor.n_nodes is None
-        rows = np.array([self._feat_row[int(k)] for k in keys], np.int64)
-        node_keys = self._feat.node_ids[rows]                                   # (B,N) keys, -1 absent
+        rows = np.array([ph.row[int(k)] for k in keys], np.int64)
+        node_keys = ph.feat.node_ids[rows]                                      # (B,N) keys, -1 absent
         n_keep = node_keys.shape[1]
         if trim:
             used = np.nonzero((node_keys >= 0).any(axis=0))[0]
             n_keep = int(used[-1]) + 1 if used.size else 1
             node_keys = node_keys[:, :n_keep]
-        f = self._feat.features
+        f = ph.feat.features
         feats = {"polar": f.polar[rows, :, :n_keep], "bie": f.bie[rows, :, :n_keep],
                  "bfe": f.bfe[rows, :, :n_keep], "H": f.H[rows, :n_keep]}
         return node_keys, feats
 
     def window_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        """Model inputs for targets (instance ``keys``) at the newest tick: (inputs of
-        ``model_inputs_np``, origin (B, 2) float64 metres = each target at t0, source frame).
-        trim: see ``_node_keys``."""
-        node_keys, feats = self._node_keys(keys, trim)
+        """Model inputs for targets (instance ``keys``, all of one grid phase) at their phase's
+        newest tick: (inputs of ``model_inputs_np``, origin (B, 2) float64 metres = each target
+        at t0, source frame). trim: see ``_node_keys``."""
+        ph = self.phase_of_keys(keys)
+        node_keys, feats = self._node_keys(keys, trim, ph)
         node_slots = np.array([[self.buffers.slot_of_key(k) if k >= 0 else -1 for k in row]
                                for row in node_keys.tolist()], np.int64)
-        hist, mask = self.buffers.history(node_slots, self._feat_tick)
+        hist, mask = self.buffers.history(node_slots, ph.tick)
         hist, origin = translate_to_target(hist, mask)
         return model_inputs_np({"hist": hist, "hist_mask": mask}, feats), origin
 
     def scene_inputs(self, keys: np.ndarray, trim: bool | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        """Inputs of a scene-level graph (``SCENE_INPUT_NAMES``) for targets ``keys`` at the
-        newest tick -- every agent that is a target or a node of one appears **once** in
+        """Inputs of a scene-level graph (``SCENE_INPUT_NAMES``) for targets ``keys`` (all of one
+        grid phase) at their phase's newest tick -- every agent that is a target or a node of one appears **once** in
         ``agent_hist (A,T,6) float32`` -- and the origin (B, 2) float64 metres (each target at
         t0, source frame; the graph's μ are relative to it). ``agent_hist`` is translated by
         the first target's t0 position (float64 subtraction, then float32: source frames may
         have large coordinates; the model is translation-invariant). trim: see ``_node_keys``."""
-        node_keys, feats = self._node_keys(keys, trim)
+        ph = self.phase_of_keys(keys)
+        node_keys, feats = self._node_keys(keys, trim, ph)
         present = node_keys >= 0
         uniq, inv = np.unique(node_keys[present], return_inverse=True)
         node_agent = np.zeros(node_keys.shape, np.int64)
         node_agent[present] = inv
         slots = np.array([self.buffers.slot_of_key(k) for k in uniq.tolist()], np.int64)
-        hist, mask = self.buffers.history(slots[None, :], self._feat_tick)      # (1,T,A,6), (1,T,A)
+        hist, mask = self.buffers.history(slots[None, :], ph.tick)              # (1,T,A,6), (1,T,A)
         hist, mask = hist[0].transpose(1, 0, 2), mask[0].T                      # (A,T,6), (A,T)
         if not mask[node_agent[:, 0], -1].all():
             raise ConfigError("scene_inputs: every target must be present at t0")
@@ -409,6 +454,23 @@ class EdgeRuntime:
         return inputs, origin
 
     def _run_model(self, keys: np.ndarray, deadline_s: float | None = None) -> None:
+        """The model for targets ``keys``: one call per grid phase among them (usually one), the
+        answers into that phase's ``cache``. A failing call does not cost the other phases theirs:
+        they run, then the first error is raised (the caller gives CV to what is left uncached);
+        an aborted call (``ModelCallAborted``: the frame's deadline has passed) stops at once."""
+        phase_idx = keys % len(self.phases)
+        error = None
+        for p in np.unique(phase_idx).tolist():
+            try:
+                self._run_model_phase(keys[phase_idx == p], self.phases[p], deadline_s)
+            except ModelCallAborted:
+                raise
+            except Exception as exc:  # noqa: BLE001 - re-raised below, after the other phases
+                error = error or exc
+        if error is not None:
+            raise error
+
+    def _run_model_phase(self, keys: np.ndarray, ph: Phase, deadline_s: float | None) -> None:
         inputs, origin = (self.scene_inputs if self.predictor.is_scene else self.window_inputs)(keys)
         if deadline_s is None:
             traj, probs = self.predictor.predict(inputs)
@@ -423,5 +485,5 @@ class EdgeRuntime:
         n_keep = 1 + (p[:, 1:] >= mc.min_prob).sum(axis=1)    # p is sorted: the kept modes are a prefix
         for b, key in enumerate(keys.tolist()):
             m = int(n_keep[b])
-            self._cache[int(key)] = (p[b, :m], sel[b, :m])
+            ph.cache[int(key)] = (p[b, :m], sel[b, :m])
         self.stats["model batches"] += 1

@@ -55,6 +55,10 @@ from quant.calib_data import (
 )
 
 CALIB_METHODS = ("minmax", "entropy", "percentile")
+#: what ``quantize_checkpoint`` / ``python -m quant.int8 --method`` take: a static calibration, or
+#: "dynamic" (``quantize_dynamic_model``: no calibration; the CPU runtime's graph, see
+#: ``calibration.profile`` ``--cpu-default``)
+QUANT_METHODS = CALIB_METHODS + ("dynamic",)
 ENTROPY_BINS = 2048  # histogram bins of the Entropy calibrator (128 quantized bins)
 
 
@@ -62,7 +66,8 @@ ENTROPY_BINS = 2048  # histogram bins of the Entropy calibrator (128 quantized b
 class Int8Config:
     """Static int8 quantization settings (see the module docstring).
 
-    method: calibration (``CALIB_METHODS``); percentile: the Percentile calibrator's
+    method: calibration (``CALIB_METHODS``), or "dynamic" (``QUANT_METHODS``: dynamic int8, no
+    calibration; only ``decode_modes`` applies then); percentile: the Percentile calibrator's
     percentile (of |x|); op_types: operator types quantized (None = every type onnxruntime's
     QDQ quantizer supports, the "all ops" comparison); nodes_to_exclude: node names kept fp32;
     decode_modes: modes the exported decoder runs (``quant.export``; 9 = all).
@@ -77,8 +82,8 @@ class Int8Config:
     decode_modes: int = 9
 
     def __post_init__(self):
-        if self.method not in CALIB_METHODS:
-            raise ConfigError(f"Int8Config.method={self.method!r}: choose from {CALIB_METHODS}")
+        if self.method not in QUANT_METHODS:
+            raise ConfigError(f"Int8Config.method={self.method!r}: choose from {QUANT_METHODS}")
         if not 90.0 < self.percentile <= 100.0:
             raise ConfigError(f"Int8Config.percentile={self.percentile} must be in (90, 100]")
 
@@ -192,12 +197,22 @@ def int8_matmul_report(onnx_path) -> dict:
     return {"int8": ok, "fp32": bad, "total": len(ok) + len(bad)}
 
 
-def require_int8_matmuls(onnx_path) -> dict:
-    """``ModelLoadError`` unless every MatMul/Gemm of ``onnx_path`` is int8 (``int8_matmul_report``)."""
+def require_int8_matmuls(onnx_path, weights_only: bool = False) -> dict:
+    """``ModelLoadError`` unless every MatMul/Gemm of ``onnx_path`` is int8 (``int8_matmul_report``);
+    ``weights_only`` (a dynamic-int8 graph): every one with a constant weight (an initializer
+    input) -- the products of two activations may stay fp32."""
+    import onnx
+
     rep = int8_matmul_report(onnx_path)
-    if rep["fp32"] or not rep["total"]:
-        raise ModelLoadError(f"{onnx_path}: {len(rep['fp32'])} of {rep['total']} MatMul/Gemm nodes are not int8: "
-                             f"{rep['fp32'][:5]}")
+    bad = rep["fp32"]
+    if weights_only:
+        g = onnx.load(str(onnx_path)).graph
+        inits = {i.name for i in g.initializer}
+        weighted = {n.name for n in g.node if n.op_type in ("MatMul", "Gemm") and set(n.input[:2]) & inits}
+        bad = [b for b in bad if b in weighted]
+    if bad or not rep["total"]:
+        raise ModelLoadError(f"{onnx_path}: {len(bad)} of {rep['total']} MatMul/Gemm nodes"
+                             + (" with a constant weight" if weights_only else "") + f" are not int8: {bad[:5]}")
     return rep
 
 
@@ -266,6 +281,8 @@ def export_fp32_npu(checkpoint, out, decode_modes: int = 9) -> Path:
 def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs: dict | None = None,
                         progress: bool = False) -> dict:
     """Checkpoint -> int8 static QDQ ONNX at ``out``; checks every MatMul/Gemm is int8.
+    ``cfg.method == "dynamic"``: dynamic int8 instead (``quantize_dynamic_model``; no calibration;
+    the MatMuls of two activations -- attention, hypergraph -- stay fp32, reported in "matmul").
 
     Returns {"path", "sha256", "size_bytes", "matmul": int8_matmul_report, "config"}.
     """
@@ -275,22 +292,36 @@ def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs:
 
     out = Path(out)
     criteria = checkpoint_criteria(load_checkpoint(checkpoint)[1])   # calibrate on the model's own features
-    if inputs is None:
+    dynamic = cfg.method == "dynamic"
+    if inputs is None and not dynamic:
         inputs = calibration_inputs(replace(cfg.calib, criteria=criteria), progress=progress)
     with tempfile.TemporaryDirectory() as d:
         fp32 = export_fp32_npu(checkpoint, Path(d) / "fp32.onnx", cfg.decode_modes)
-        quantize_static_model(fp32, out, inputs, cfg)
+        if dynamic:
+            quantize_dynamic_model(fp32, out)
+        else:
+            quantize_static_model(fp32, out, inputs, cfg)
+    if dynamic:
+        how = {"hit_edge.quantization": "int8 dynamic, per-channel symmetric int8 weights, activations "
+                                        "quantized per call (uint8), MatMul/Gemm with a constant weight",
+               "hit_edge.calibration": "none (dynamic: activation ranges measured per call)"}
+    else:
+        how = {"hit_edge.quantization": f"int8 static QDQ, {cfg.method}, per-channel symmetric int8 weights, "
+                                        f"int8 activations, op types {list(cfg.op_types or ['all'])}",
+               "hit_edge.calibration": f"{len(inputs['hist'])} train-split windows of "
+                                       + ", ".join(Path(p).name for p in cfg.calib.paths)
+                                       + f" (seed {cfg.calib.seed})"}
     stamp(out, {CRITERIA_METADATA_KEY: criteria,
                 "hit_edge.source_checkpoint": Path(checkpoint).name,
                 "hit_edge.source_sha256": sha256(checkpoint),
-                "hit_edge.quantization": f"int8 static QDQ, {cfg.method}, per-channel symmetric int8 weights, "
-                                         f"int8 activations, op types {list(cfg.op_types or ['all'])}",
-                "hit_edge.calibration": f"{len(inputs['hist'])} train-split windows of "
-                                        + ", ".join(Path(p).name for p in cfg.calib.paths)
-                                        + f" (seed {cfg.calib.seed})",
+                **how,
                 "hit_edge.decode_modes": str(cfg.decode_modes)})
-    rep = require_int8_matmuls(out) if cfg.op_types is None or {"MatMul", "Gemm"} <= set(cfg.op_types) else \
-        int8_matmul_report(out)
+    if dynamic:
+        rep = require_int8_matmuls(out, weights_only=True)
+    elif cfg.op_types is None or {"MatMul", "Gemm"} <= set(cfg.op_types):
+        rep = require_int8_matmuls(out)
+    else:
+        rep = int8_matmul_report(out)
     return {"path": str(out), "sha256": sha256(out), "size_bytes": out.stat().st_size, "matmul": rep,
             "config": asdict(cfg)}
 
@@ -301,8 +332,13 @@ PROFILE_NOTE = ("Chosen by `hit-edge profile` (docs/quant-profile.md): the most 
                 "+2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split.")
 #: the same for the scene-level variant's int8 runtime graph (the runtime's default model)
 SCENE_CARD_HEADING = "## int8 runtime model, scene-level (the runtime's default, issue 5)"
-SCENE_PROFILE_NOTE = PROFILE_NOTE.replace("docs/quant-profile.md", "docs/profile-scene/quant-profile.md") + (
-    " The same rule as issue 4 item 5, applied to the scene-level variant.")
+SCENE_PROFILE_NOTE = (
+    "Chosen by `hit-edge profile --cpu-default` (docs/profile-scene/quant-profile.md): among the most pruned int8 "
+    "variants, static or dynamic, within +2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split, the "
+    "fastest at B = 24, 1 thread. Dynamic int8, because ONNX Runtime runs this CPU runtime graph; on this CPU it "
+    "runs a static QDQ graph as DequantizeLinear -> fp32 op -> QuantizeLinear, slower than fp32, while the dynamic "
+    "graph runs integer MatMuls on int8 weights (the MatMuls of two activations -- attention, hypergraph -- stay "
+    "fp32). The static QDQ file for NPU toolchains is `hit-s-int8.onnx` (issue 4).")
 
 
 def card_section(int8_path, weights_dir, profile_note: str = "", heading: str = CARD_HEADING) -> str:
@@ -316,10 +352,13 @@ def card_section(int8_path, weights_dir, profile_note: str = "", heading: str = 
     src = weights_dir / meta.get("hit_edge.source_checkpoint", "?")
     fresh = src.is_file() and sha256(src) == meta.get("hit_edge.source_sha256")
     rep = int8_matmul_report(int8_path)
+    quant = meta.get("hit_edge.quantization", "?, ?")
+    dynamic = quant.startswith("int8 dynamic")
+    method = "dynamic" if dynamic else quant.split(", ")[1]
     lines = [
         heading, "",
         "| file | model | size | epochs run | sha256 |", "|---|---|---|---|---|",
-        f"| `{int8_path.name}` | {meta.get('hit_edge.source_checkpoint', '?')} (int8 static QDQ, "
+        f"| `{int8_path.name}` | {meta.get('hit_edge.source_checkpoint', '?')} ({quant.split(', ')[0]}, "
         f"{len(rep['int8'])}/{rep['total']} MatMul/Gemm int8) | {int8_path.stat().st_size / 1024:.0f} KiB | - | "
         f"`{sha256(int8_path)}` |", "",
         f"- Source: `{meta.get('hit_edge.source_checkpoint', '?')}` (sha256 `{meta.get('hit_edge.source_sha256', '?')}`"
@@ -331,10 +370,11 @@ def card_section(int8_path, weights_dir, profile_note: str = "", heading: str = 
         + ", then onnxruntime `quant_pre_process`.",
         f"- Quantization: {meta.get('hit_edge.quantization', '?')}; element-wise ops (GRU gate arithmetic, "
         "output head, masks, norms) stay fp32 (see `docs/quant-profile.md`).",
-        f"- Calibration data: {meta.get('hit_edge.calibration', '?')}; train split only (never val/test), "
-        "featurized by `featurizer.api`.",
+        (f"- Calibration data: {meta.get('hit_edge.calibration', '?')}." if dynamic else
+         f"- Calibration data: {meta.get('hit_edge.calibration', '?')}; train split only (never val/test), "
+         "featurized by `featurizer.api`."),
         f"- Rebuild: `.venv/bin/python -m quant.int8 hit/weights/{meta.get('hit_edge.source_checkpoint', '?')} "
-        f"hit/weights/{int8_path.name} --method {meta.get('hit_edge.quantization', ', ?').split(', ')[1]} "
+        f"hit/weights/{int8_path.name} --method {method} "
         + (f"--decode-modes {meta['hit_edge.decode_modes']} " if meta.get("hit_edge.decode_modes", "9") != "9" else "")
         + "--card hit/weights/MODEL_CARD.md` (windows files from `scripts/train_all.sh`).",
     ]
@@ -364,7 +404,9 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", help="a hit.model HiT checkpoint (.pt)")
     p.add_argument("out", help="the int8 .onnx file to write")
-    p.add_argument("--method", default="minmax", choices=CALIB_METHODS, help="calibration (default %(default)s)")
+    p.add_argument("--method", default="minmax", choices=QUANT_METHODS,
+                   help="static calibration, or dynamic (no calibration; the CPU runtime's graph) "
+                        "(default %(default)s)")
     p.add_argument("--calib-windows", nargs="+", default=list(CalibConfig().paths), metavar="W.npz",
                    help="windows files; only their train split is used (default: runs/train/w-sim-train.npz "
                         "runs/train/w-us101.npz)")

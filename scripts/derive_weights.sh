@@ -38,7 +38,7 @@ echo "== profile"
 $BIN/hit-edge profile --no-progress
 
 $BIN/hit-edge profile --checkpoint $W/hit-s-scene.pt --pruned $W/hit-s-scene-p25.pt --methods minmax percentile \
-    --decode-modes 3 --no-extras --work runs/profile-scene --out docs/profile-scene --no-progress
+    --decode-modes 3 --no-extras --cpu-default --work runs/profile-scene --out docs/profile-scene --no-progress
 
 echo "== the int8 files the profiles chose"
 chosen() {  # chosen PROFILE_JSON: "checkpoint method" of its default

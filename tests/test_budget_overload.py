@@ -7,7 +7,7 @@ import pytest
 
 from edge.budget_load import LoadConfig, make_load
 from edge.cli import DEFAULT_ONNX
-from edge.config import BudgetConfig, EdgeConfig, LoopConfig, ModelConfig
+from edge.config import BudgetConfig, EdgeConfig, GridConfig, LoopConfig, ModelConfig
 from edge.overload import OVERLOAD_REASON, CostModel, plan
 from edge.runtime import EdgeRuntime
 
@@ -110,19 +110,25 @@ class TokenCost(CostModel):
         pass
 
 
-def _runtime(budget_ms):
-    if not DEFAULT_ONNX.is_file():
-        pytest.fail(f"{DEFAULT_ONNX} (shipped weights) missing")
-    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(DEFAULT_ONNX)),
+#: one grid phase: frame 40 (t = 1004.0 s) is then a tick of every target, so all of them need the model
+ONE_PHASE = GridConfig(phases=1)
+
+
+def _runtime(budget_ms, model=DEFAULT_ONNX):
+    if not model.is_file():
+        pytest.fail(f"{model} (shipped weights) missing")
+    cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(model)),
                      budget=BudgetConfig(frame_budget_ms=budget_ms, overload_margin=1.0, overload_chunk=4),
-                     loop=LoopConfig(warmup=False))
+                     loop=LoopConfig(warmup=False), grid=ONE_PHASE)
     return EdgeRuntime(cfg)
 
 
 def test_overload_sends_the_farthest_targets_to_cv_first():
     ld = make_load(LoadConfig(n_objects=24))
     frames = [ld.frame(k) for k in range(41)]
-    free, tight = _runtime(None), _runtime(1000.0)
+    # the fp32 scene graph: a target's numbers do not depend on its batch (dynamic int8's would, a little)
+    fp32 = DEFAULT_ONNX.parent / "hit-s-scene.onnx"
+    free, tight = _runtime(None, fp32), _runtime(1000.0, fp32)
     tight.cost = TokenCost(10_000)
     for f in frames[:40]:
         free.process(f)
@@ -230,13 +236,12 @@ def test_a_model_call_past_its_abort_deadline_is_stopped_and_its_targets_get_cv(
     frames = [ld.frame(k) for k in range(41)]
     cfg = EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(DEFAULT_ONNX)),
                      budget=BudgetConfig(frame_budget_ms=2.0, overload_margin=0.5, abort_margin=0.5),
-                     loop=LoopConfig(warmup=False))
+                     loop=LoopConfig(warmup=False), grid=ONE_PHASE)
     rt, free = EdgeRuntime(cfg), _runtime(None)
     rt.cost = TokenCost(10_000)
     for f in frames[:40]:
         rt.process(f)
         free.process(f)
-    rt._cache.clear()
     p_free, _ = free.process(frames[40])
     eligible = int((~p_free.cv_fallback).sum())
     p, d = rt.process(frames[40])

@@ -135,19 +135,21 @@ def test_runtime_windows_equal_training_windows_on_us101(us101_path):
         for frame in src:
             rt.process(frame)
     t_end = frame.t
-    k = rt._feat_tick
-    assert abs(k * 0.2 - t_end) < 1e-6                      # the last frame is on a grid instant
+    ph = rt.newest_phase
+    k = ph.tick
+    assert abs(rt.buffers.tick_time(k) - t_end) < 1e-6      # the last frame is on a grid instant
     sel = np.nonzero(np.abs(w.t0 - t_end) < 1e-3)[0]
     assert len(sel) >= 5
     keys, rows = [], []
     for i in sel.tolist():
         s = rt.buffers._slot_of_id.get(int(w.node_ids[i, 0]))
-        if s is not None and rt.buffers.present(np.array([s]), k).all():
+        if (s is not None and rt.phase_of_key(rt.buffers.key[s]) is ph  # predicted on this tick
+                and rt.buffers.present(np.array([s]), k).all()):
             keys.append(int(rt.buffers.key[s]))
             rows.append(i)
     assert len(rows) >= 5
     inputs, _ = rt.window_inputs(np.array(keys))
-    node_keys = rt._feat.node_ids[[rt._feat_row[kk] for kk in keys]]
+    node_keys = ph.feat.node_ids[[ph.row[kk] for kk in keys]]
     compared = 0
     for b, i in enumerate(rows):
         ids_rt = [int(rt.buffers.track_id[rt.buffers.slot_of_key(kk)]) if kk >= 0 else -1 for kk in node_keys[b]]

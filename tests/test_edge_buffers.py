@@ -29,8 +29,9 @@ def _feed(buf, times, ids, states, present=None):
     return got
 
 
+@pytest.mark.parametrize("phases", [1, 2])
 @pytest.mark.parametrize("rate_hz,jitter", [(10.0, 0.0), (13.0, 0.004)])
-def test_resampling_equals_np_interp(rate_hz, jitter):
+def test_resampling_equals_np_interp(rate_hz, jitter, phases):
     rng = np.random.default_rng(int(rate_hz))
     t0 = 1118846985.2 if rate_hz == 10 else 1719236579.013   # epoch-scale clocks (NGSIM, radar)
     n = 60
@@ -39,9 +40,10 @@ def test_resampling_equals_np_interp(rate_hz, jitter):
     states = _tracks(rng, len(ids), times - t0)
     states[:, :, 1] *= 0.05                     # keep jumps below max_speed
     states[:, :, 0] *= 0.05
-    buf = TrackBuffers(GridConfig(max_speed=1e4))
+    buf = TrackBuffers(GridConfig(max_speed=1e4, phases=phases))
     got = _feed(buf, times, ids, states)
-    dt = 0.2
+    dt = 0.2 / phases                                  # tick spacing: P interleaved 5 Hz grids
+    assert buf.tick_time(7) == pytest.approx(7 * dt)
     grid_k = [k for k in got if times[0] <= k * dt <= times[-1]]
     assert len(grid_k) >= int((times[-1] - times[0]) / dt) - 1
     checked = 0
@@ -56,22 +58,24 @@ def test_resampling_equals_np_interp(rate_hz, jitter):
     assert checked >= 4 * (len(grid_k) - 1)
 
 
-def test_history_window_matches_interp_and_mask():
+@pytest.mark.parametrize("phases", [1, 2])
+def test_history_window_matches_interp_and_mask(phases):
+    """A window at tick k takes the T ticks k - (T-1)·P ... k of its phase: spacing dt = 0.2 s."""
     rng = np.random.default_rng(5)
     times = 100.0 + np.arange(50) * 0.1
     ids = np.array([1, 2], np.int64)
     states = _tracks(rng, 2, times - 100.0) * 0.05
     present = np.ones((2, 50), bool)
     present[1, 20:24] = False                   # a dropout of 0.4 s (< max_gap) on track 2
-    buf = TrackBuffers(GridConfig())
+    buf = TrackBuffers(GridConfig(phases=phases))
     _feed(buf, times, ids, states, present)
     k = buf.last_tick
     slots = np.array([[buf._slot_of_id[1], buf._slot_of_id[2]]])
     hist, mask = buf.history(slots, k)
-    ticks = np.arange(k - 15, k + 1)
-    for j, kk in enumerate(ticks):
+    assert hist.shape == (1, 16, 2, 6)
+    times_k = buf.tick_time(k) - 0.2 * np.arange(15, -1, -1)     # 16 instants 0.2 s apart
+    for j, tt in enumerate(times_k):
         for n, i in enumerate((0, 1)):
-            tt = kk * 0.2
             keep = present[i]
             # ticks finalised while track 2 was missing stay absent (no back-filling)
             missing = not keep[np.searchsorted(times, tt - 1e-9)]
@@ -107,12 +111,13 @@ def test_gap_and_id_reuse_restart_with_new_keys():
     assert pres.sum() == 1
 
 
-def test_time_must_increase_and_long_silence_is_bounded():
-    buf = TrackBuffers(GridConfig())
+@pytest.mark.parametrize("phases", [1, 2])
+def test_time_must_increase_and_long_silence_is_bounded(phases):
+    buf = TrackBuffers(GridConfig(phases=phases))
     st = np.zeros((1, 6))
     buf.ingest(5.0, np.array([1]), st)
     with pytest.raises(DataFormatError, match="not after"):
         buf.ingest(5.0, np.array([1]), st)
     res = buf.ingest(500.0, np.array([1]), st)
-    assert len(res.ticks) == 17 and res.skipped_ticks > 0
+    assert len(res.ticks) == 17 * phases and res.skipped_ticks > 0   # T + 1 ticks of each phase
     assert res.ticks[-1] == buf.tick_of(500.0)

@@ -94,8 +94,8 @@ def test_newest_frame_answered_stale_ones_ingested_and_counted(us101_frames):
     assert stats["frames received"] == 40
     assert stats["frames answered"] + stats["stale frames dropped"] == 40
     assert stats["stale frames dropped"] >= 39 - 1 and preds[-1].seq == us101_frames[39].seq
-    # stale frames still fed the history: 40 frames at 10 Hz = 20 grid ticks
-    assert rt.stats["ticks"] == 20
+    # stale frames still fed the history: 40 frames at 10 Hz = 20 grid ticks of each phase
+    assert rt.buffers.phases == 2 and rt.stats["ticks"] == 20 * 2
 
 
 class _SlowSink(Sink):

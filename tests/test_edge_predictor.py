@@ -101,7 +101,8 @@ def test_onnx_predictor_equals_pytorch_on_runtime_windows(onnx_model, us101_path
         for frame in src:
             last = rt.process(frame)
     pred, _ = last
-    keys = [k for k in rt._cache]
+    cache = rt.newest_phase.cache
+    keys = [k for k in cache]
     assert len(keys) >= 5
     inputs, origin = rt.window_inputs(np.array(keys))
     assert inputs["node_mask"].sum() > len(keys)            # real neighbours in the windows
@@ -115,7 +116,7 @@ def test_onnx_predictor_equals_pytorch_on_runtime_windows(onnx_model, us101_path
     np.testing.assert_allclose(probs, np.exp(out.mode_logp.numpy()), rtol=0, atol=1e-5)
     # what the runtime published = the model's modes sorted by probability, back in the source frame
     key0 = keys[0]
-    p_pub, q_pub = rt._cache[key0]
+    p_pub, q_pub = cache[key0]
     order = np.argsort(-probs[0], kind="stable")
     np.testing.assert_allclose(p_pub, probs[0, order], atol=1e-6)
     ref = out.traj.numpy()[0, order].astype(np.float64)
@@ -134,12 +135,15 @@ def test_onnx_predictor_equals_pytorch_on_runtime_windows(onnx_model, us101_path
 def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us101_path, tmp_path):
     """edge.predictor.session_options: without QDQ fusion ONNX Runtime folds the constant weight
     DequantizeLinear nodes (fewer DQ nodes left in the optimized graph) and the outputs equal the
-    fused session's except for quantization-step rounding flips of its few integer kernels."""
+    fused session's except for quantization-step rounding flips of its few integer kernels.
+    On the shipped static QDQ graph, hit-s-int8.onnx (the runtime default is dynamic int8)."""
     import onnx
     import onnxruntime as ort
 
-    from edge.cli import DEFAULT_ONNX
+    from edge.cli import DEFAULT_ONNX as SHIPPED
     from edge.predictor import session_options
+
+    DEFAULT_ONNX = SHIPPED.parent / "hit-s-int8.onnx"
 
     def dq_nodes(qdq_fusion):
         so = session_options(1, 1, qdq_fusion)
@@ -167,8 +171,10 @@ def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us1
 @pytest.mark.parametrize("model", ["hit-s-scene.onnx", "hit-s-scene-int8.onnx"])
 def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
     """OnnxPredictor(batch_parts=2) runs a batch as two concurrent calls on halves of it; each
-    half keeps only the agents its windows name. fp32: the same numbers up to summation order;
-    int8: the same except where that order flips an activation's quantization step."""
+    half keeps only the agents its windows name. fp32: the same numbers up to summation order.
+    Dynamic int8 (the runtime default) quantizes each call's activations with that call's own
+    per-tensor scale, so a target's numbers depend a little on its batch: mode probabilities
+    within 0.05 and, where the same modes are decoded, μ within centimetres for most targets."""
     from edge.cli import DEFAULT_ONNX
 
     path = DEFAULT_ONNX.parent / model
@@ -183,20 +189,22 @@ def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
         np.testing.assert_array_equal(named[half["node_agent"]], inputs["node_agent"][b // 2:])
         (ta, pa), (tb, pb) = whole.predict(inputs), split.predict(inputs)
         assert ta.shape == tb.shape and pa.shape == pb.shape
-        np.testing.assert_allclose(pb, pa, atol=1e-5)
-        diffs.append(np.abs(ta - tb).reshape(b, -1).max(axis=1))
+        np.testing.assert_allclose(pb, pa, atol=1e-5 if model == "hit-s-scene.onnx" else 0.05)
+        same = (np.argsort(-pa, axis=1, kind="stable") == np.argsort(-pb, axis=1, kind="stable")).all(axis=1)
+        diffs.append(np.abs(ta - tb)[same, ..., :2].reshape(int(same.sum()), -1).max(axis=1))
         n_calls += 1
     assert n_calls >= 10 and split._pool is not None          # the split path ran
     d = np.concatenate(diffs)
     if model.endswith("int8.onnx"):
-        assert (d < 1e-4).mean() > 0.8 and d.max() < 1.0
+        assert len(d) >= 100 and np.median(d) < 0.2 and (d < 1.0).mean() > 0.9, (np.median(d), d.max())
     else:
         assert d.max() < 1e-3
 
 
 def _scene_inputs_of_replay(us101_path, predictor, min_targets: int, max_frames: int = 600):
-    """Scene-level model inputs of every target the runtime (with ``predictor``) answers, every
-    20th frame of the US-101 replay that has at least ``min_targets`` of them."""
+    """Model inputs (scene-level, or windows for a per-target graph) of every target the runtime
+    (with ``predictor``) answers on the newest tick, every 20th frame of the US-101 replay that
+    has at least ``min_targets`` of them."""
     from transports.replay import open_replay
 
     rt = EdgeRuntime(EdgeConfig(model=ModelConfig(kind="onnx", onnx_path=str(predictor.path)),
@@ -204,5 +212,6 @@ def _scene_inputs_of_replay(us101_path, predictor, min_targets: int, max_frames:
     with open_replay(us101_path, max_frames=max_frames) as src:
         for k, frame in enumerate(src):
             rt.process(frame)
-            if k % 20 == 19 and len(rt._cache) >= min_targets:
-                yield rt.scene_inputs(np.array(list(rt._cache)))[0]
+            cache = rt.newest_phase.cache if rt.newest_phase is not None else {}
+            if k % 20 == 19 and len(cache) >= min_targets:
+                yield (rt.scene_inputs if predictor.is_scene else rt.window_inputs)(np.array(list(cache)))[0]

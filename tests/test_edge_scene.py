@@ -108,14 +108,15 @@ def test_runtime_scene_inputs_equal_window_inputs(driven):
     """Real data: scene inputs (each agent once, one common translation) and window inputs
     (per target) give the same predictions and origins, and describe the same histories."""
     rt, _, _ = driven
-    keys = np.array(sorted(rt._cache))  # the model targets of the newest tick
+    ph = rt.newest_phase
+    keys = np.array(sorted(ph.cache))  # the model targets of the newest tick
     assert len(keys) >= 5
     scene, origin_s = rt.scene_inputs(keys)
     win, origin_w = rt.window_inputs(keys)
     np.testing.assert_array_equal(origin_s, origin_w)
     # each agent once: A = the distinct instance keys among the windows' nodes (featurizer rows)
-    rows = [rt._feat_row[int(k)] for k in keys]
-    node_keys = rt._feat.node_ids[rows]
+    rows = [ph.row[int(k)] for k in keys]
+    node_keys = ph.feat.node_ids[rows]
     A = scene["agent_hist"].shape[0]
     B, N = scene["node_agent"].shape
     assert A == len(np.unique(node_keys[node_keys >= 0]))
@@ -154,10 +155,10 @@ def test_runtime_answers_with_the_scene_model(driven):
         assert np.all(np.diff(p) <= 0) and 0 < p.sum() <= 1.0 + 1e-6
         assert np.all(pred.probs[i, pred.n_modes[i]:] == 0)
     # what was published for one target = the predictor on its scene inputs, sorted, plus the origin
-    keys = np.array(sorted(rt._cache))
+    keys = np.array(sorted(rt.newest_phase.cache))
     scene, origin = rt.scene_inputs(keys)
     traj, probs = rt.predictor.predict(scene)
-    p_pub, q_pub = rt._cache[int(keys[0])]
+    p_pub, q_pub = rt.newest_phase.cache[int(keys[0])]
     order = np.argsort(-probs[0], kind="stable")
     np.testing.assert_allclose(p_pub, probs[0, order], atol=1e-6)
     ref = traj[0, order].astype(np.float64)

@@ -251,8 +251,8 @@ def test_train_eval_round_trip_uses_the_checkpoints_criteria(tmp_path):
 
     rt = runtime(kin_onnx)
     assert rt.predictor.criteria == "kinematic"
-    assert rt.featurizer_cfg.criteria == "kinematic" and rt.featurizer.cfg.criteria == "kinematic"
-    assert runtime(old_onnx).featurizer.cfg.criteria == "centrality"
+    assert rt.featurizer_cfg.criteria == "kinematic" and all(ph.featurizer.cfg.criteria == "kinematic" for ph in rt.phases)
+    assert runtime(old_onnx).phases[0].featurizer.cfg.criteria == "centrality"
     with pytest.raises(ConfigError, match="trained on 'kinematic'"):
         runtime(kin_onnx, featurizer_cfg=FeaturizerConfig())
 

@@ -110,3 +110,23 @@ def test_choose_default_is_the_most_pruned_int8_within_two_percent():
     assert choose_default(rows)[0]["variant"] == "p50-int8-minmax"
     worse = [rows[0], _row("int8-minmax", "-", "int8 static", [1.1, 2.0, 3.0, 4.0, 5.0])]
     assert choose_default(worse)[0] is None
+
+
+def test_cpu_default_is_the_fastest_of_the_most_pruned_int8_static_or_dynamic():
+    """--cpu-default: dynamic int8 competes; among the most pruned qualifying variants the
+    lowest B=24 latency wins (not the most accurate), and a slower static one still loses."""
+    base = [1.0, 2.0, 3.0, 4.0, 5.0]
+
+    def row(name, prune, precision, k, ms):
+        return {**_row(name, prune, precision, [v * k for v in base]), "lat_b24_t1_median_ms": ms}
+
+    rows = [row("fp32", "-", "fp32", 1.0, 3.0),
+            row("int8-dynamic", "-", "int8 dynamic", 1.0, 1.0),        # fastest, but not pruned
+            row("p25-int8-minmax", "p25", "int8 static", 1.005, 3.9),  # most accurate of the p25 ones
+            row("p25-int8-dynamic", "p25", "int8 dynamic", 1.01, 2.7),
+            row("p50-int8-dynamic", "p50", "int8 dynamic", 1.03, 2.0)]  # misses +2 %
+    best, why = choose_default(rows, cpu=True)
+    assert best["variant"] == "p25-int8-dynamic" and "fastest" in why and "(3 qualify)" in why
+    assert choose_default(rows)[0]["variant"] == "p25-int8-minmax"     # the NPU rule: static only
+    rows[2]["lat_b24_t1_median_ms"] = 2.0
+    assert choose_default(rows, cpu=True)[0]["variant"] == "p25-int8-minmax"

@@ -160,6 +160,21 @@ def test_dynamic_quantization_uses_integer_matmuls(models):
     rep = int8_matmul_report(dq)
     assert counts.get("MatMulInteger", 0) == len(rep["int8"]) >= 30
     assert len(rep["fp32"]) >= 1  # activation x activation products are not dynamically quantized
+    # ... which the weights-only check allows, and the full check does not
+    assert require_int8_matmuls(dq, weights_only=True)["total"] == rep["total"]
+    with pytest.raises(ModelLoadError, match="not int8"):
+        require_int8_matmuls(dq)
+    # a MatMul with a constant weight left fp32 fails the weights-only check too
+    with pytest.raises(ModelLoadError, match="with a constant weight are not int8"):
+        require_int8_matmuls(fp32, weights_only=True)
+    # the model card names a dynamic artifact as such and rebuilds it with --method dynamic
+    from quant.int8 import card_section, stamp
+
+    stamp(dq, {"hit_edge.source_checkpoint": "x.pt", "hit_edge.source_sha256": "0",
+               "hit_edge.quantization": "int8 dynamic, per-channel symmetric int8 weights",
+               "hit_edge.calibration": "none (dynamic)"})
+    sec = card_section(dq, d)
+    assert "(int8 dynamic, " in sec and "--method dynamic " in sec and "train split only" not in sec
 
 
 def test_qdq_error_report_covers_weights_and_activations(models):
@@ -203,9 +218,10 @@ def test_card_section_records_provenance_and_replaces_itself(models, tmp_path):
 
 @pytest.mark.parametrize("name", ["hit-s-int8.onnx", "hit-s-scene-int8.onnx"])
 def test_shipped_int8_artifact_if_present(name):
-    """hit/weights/hit-s-int8.onnx and hit-s-scene-int8.onnx (the runtime default; when shipped): all
-    MatMul/Gemm int8, allow-listed ops, provenance matching a shipped checkpoint, predictions close to
-    that checkpoint in PyTorch (on the modes the graph decoded)."""
+    """hit/weights/hit-s-int8.onnx (static QDQ) and hit-s-scene-int8.onnx (the runtime default,
+    dynamic int8; when shipped): all MatMul/Gemm int8 (the dynamic graph: all with a constant
+    weight), allow-listed ops, provenance matching a shipped checkpoint, predictions close to that
+    checkpoint in PyTorch (on the modes the graph decoded)."""
     from hit.model import load_checkpoint
     from quant.export import torch_outputs, translate_windows
     from quant.int8 import metadata, sha256
@@ -213,9 +229,11 @@ def test_shipped_int8_artifact_if_present(name):
     art = WEIGHTS / name
     if not art.exists():
         pytest.skip("no int8 artifact shipped yet")
-    require_int8_matmuls(art)
-    check_ops(art)
     meta = metadata(art)
+    dynamic = meta["hit_edge.quantization"].startswith("int8 dynamic")
+    assert dynamic == (name == "hit-s-scene-int8.onnx")
+    require_int8_matmuls(art, weights_only=dynamic)
+    check_ops(art)
     src = WEIGHTS / meta["hit_edge.source_checkpoint"]
     assert sha256(src) == meta["hit_edge.source_sha256"], "int8 artifact is stale: re-run python -m quant.int8"
     model, _ = load_checkpoint(src)
