@@ -68,6 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--cgroup-period-us", type=int, default=None, help="cgroup period, us (default 10000)")
     g.add_argument("--threads", type=int, help="ONNX Runtime intra-op / numba / BLAS threads")
     g.add_argument("--featurizer-threads", type=int, help="streaming featurizer threads (default 1, <= --threads)")
+    g.add_argument("--grid-phases", type=int, help="GridConfig.phases of the runtime (default: the preset's, else "
+                   "the config's, 2): 1 = every other 10 Hz frame predicts all targets, 2 = each frame half")
     g.add_argument("--sched-fifo", type=int, metavar="PRIO", help="run under SCHED_FIFO at this priority (1-99)")
     g.add_argument("--mlock", action="store_true", default=None,
                    help="lock the measured process's memory (mlockall) after warm-up")
@@ -123,7 +125,7 @@ def spec_from_args(args) -> BudgetSpec:
             "objects": args.objects, "frames": args.frames, "rate_hz": args.rate, "sensor_hz": args.sensor_hz,
             "seed": args.seed, "deadline_ms": args.deadline_ms, "budget_ms": args.budget_ms,
             "overload_margin": args.overload_margin, "abort_margin": args.abort_margin, "model": args.model,
-            "config": args.config}
+            "config": args.config, "grid_phases": args.grid_phases}
     off = {k: None for k in ("cpu_quota", "sched_fifo", "background_fifo", "abort_margin") if over[k] == 0}
     over.update({k: None for k in off})
     if args.no_overload:

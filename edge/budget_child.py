@@ -127,7 +127,8 @@ def _edge_config(spec, EdgeConfig, LoopConfig, ModelConfig, load_config):
     loop = replace(cfg.loop, answer="newest", publish_full="drop_oldest", deadline_ms=spec.deadline_ms,
                    warmup=False, featurizer_threads=spec.featurizer_threads, recv_timeout_s=0.05, idle_timeout_s=None,
                    gil_switch_interval_ms=spec.gil_switch_interval_ms)
-    return replace(cfg, model=model, budget=budget, loop=loop)
+    grid = cfg.grid if spec.grid_phases is None else replace(cfg.grid, phases=int(spec.grid_phases))
+    return replace(cfg, model=model, budget=budget, loop=loop, grid=grid)
 
 
 def _steal_clock_error() -> str | None:
@@ -320,7 +321,8 @@ def run_load(spec, runtime, load: list[bytes]) -> dict:
     st = proc_status(os.getpid())
     return {"arrays": rec, "loop_stats": dict(loop.stats), "runtime_stats": dict(runtime.stats),
             "source_dropped": dict(src.dropped), "sink_bytes": sink.bytes, "run_s": t_run1 - t_run0,
-            "restarts": dict(runtime.buffers.restarts), "vm_hwm_kib": st.get("VmHWM"),
+            "restarts": dict(runtime.buffers.restarts), "grid_phases": runtime.buffers.phases,
+            "vm_hwm_kib": st.get("VmHWM"),
             "vm_rss_kib_end": st.get("VmRSS"), "threads_end": st.get("Threads"),
             "gc": gc_summary(gc_runs, gc.get_freeze_count())}
 

@@ -185,7 +185,8 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
                 "target_budget_shed": int(arrays["target_shed"][answered].sum()),
                 "object_capacity_shed": int(arrays["capacity_shed"][answered].sum()),
                 "invalid": int(arrays["invalid"][answered].sum()),
-                "cost_model_start": r.get("cost_model"), "cost_model_end": child.get("cost_model_end")}
+                "cost_model_start": r.get("cost_model"), "cost_model_end": child.get("cost_model_end"),
+                "grid_phases": child.get("grid_phases")}
     rss = parent.get("rss", [])
     rss_mib = [m for _, m in rss]
     mem = {"samples": len(rss), "start_mib": rss_mib[0] if rss_mib else None,
@@ -335,7 +336,8 @@ def markdown(rep: dict) -> str:
                f"velocity" if o.get("abort_margin") else "- model calls are never aborted (no abort_margin)"),
               (f"- predictions: model {o['model_predictions']}, constant velocity {o['cv_predictions']} "
                f"(model share {o['model_share']:.1%}); target-budget shed {o['target_budget_shed']}, object-capacity "
-               f"shed {o['object_capacity_shed']}, invalid {o['invalid']}"),
+               f"shed {o['object_capacity_shed']}, invalid {o['invalid']}; grid phases "
+               f"{o.get('grid_phases', '?')} (GridConfig.phases)"),
               f"- cost model start {o['cost_model_start']}, end {o['cost_model_end']}"]
     c = rep["cold_start"]
     lines += ["", "## Cold start and warm-up", "",

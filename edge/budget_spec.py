@@ -17,7 +17,7 @@ from .config import read_config_file
 PRESETS_FILE = Path(__file__).resolve().parent / "budget_presets.toml"
 PRESET_KEYS = ("description", "cpus", "cpu_quota", "cgroup_period_us", "threads", "featurizer_threads", "sched_fifo", "mlock",
                "background_load", "background_period_us", "background_fifo", "overload_margin", "overload_chunk",
-               "abort_margin", "gil_switch_interval_ms")
+               "abort_margin", "gil_switch_interval_ms", "grid_phases")
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,8 @@ class BudgetSpec:
     counted; ``edge.budget_report``). overload: run the overload policy (``BudgetConfig.frame_budget_ms = budget_ms``,
     ``overload_margin``, ``overload_chunk`` targets per model call; ``abort_margin``: a model
     call still running at that share of the budget is aborted, ``BudgetConfig.abort_margin``;
-    ``gil_switch_interval_ms``: ``LoopConfig.gil_switch_interval_ms``).
+    ``gil_switch_interval_ms``: ``LoopConfig.gil_switch_interval_ms``; ``grid_phases``:
+    ``GridConfig.phases``, None = the config's).
     Runtime -- model: ONNX file (None: the shipped runtime default hit/weights/hit-s-scene-int8.onnx); cv: constant
     velocity only; config: an ``edge.config`` JSON file (budget/grid/cv/loop parts).
     """
@@ -63,6 +64,7 @@ class BudgetSpec:
     overload_chunk: int = 8
     abort_margin: float | None = None
     gil_switch_interval_ms: float | None = None
+    grid_phases: int | None = None
     load: str = "synthetic"
     objects: int = 64
     frames: int = 600
@@ -84,6 +86,8 @@ class BudgetSpec:
             raise ConfigError(f"cpu_quota={self.cpu_quota}: a share of each core in (0, 1], or none")
         if int(self.threads) < 1:
             raise ConfigError(f"threads={self.threads}: must be >= 1")
+        if self.grid_phases is not None and int(self.grid_phases) < 1:
+            raise ConfigError(f"grid_phases={self.grid_phases}: must be >= 1")
         if not 1 <= int(self.featurizer_threads) <= int(self.threads):
             raise ConfigError(f"featurizer_threads={self.featurizer_threads}: must be in 1..threads={self.threads}")
         if self.sched_fifo is not None and not 1 <= int(self.sched_fifo) <= 99:

@@ -76,6 +76,10 @@ class TrackBuffers:
     """Ring buffers of ``capacity`` track instances on the grid of ``cfg.phases`` interleaved
     ``cfg.dt`` grids (see module doc)."""
 
+    #: False: take every frame's objects one by one (``_slots_one_by_one``), the reference the
+    #: vectorized checks are tested against
+    vector_checks = True
+
     def __init__(self, cfg: GridConfig | None = None, capacity: int = 320):
         self.cfg = cfg or GridConfig()
         self.phases = int(self.cfg.phases)
@@ -89,6 +93,7 @@ class TrackBuffers:
         self.last_state = np.zeros((c, 6), np.float64)
         self.key = np.full(c, -1, np.int64)
         self.track_id = np.full(c, -1, np.int64)
+        self._in_frame = np.zeros(c, bool)   # slots of the frame being ingested: never evicted for it
         self._slot_of_id: dict[int, int] = {}
         self._slot_of_key: dict[int, int] = {}
         self._free = list(range(c - 1, -1, -1))
@@ -133,7 +138,7 @@ class TrackBuffers:
     def _new_instance(self, tid: int, t: float) -> int:
         if not self._free:
             # evict the least recently seen instance not in this frame (counted)
-            cand = np.nonzero((self.key >= 0) & (self.last_t < t))[0]
+            cand = np.nonzero((self.key >= 0) & ~self._in_frame)[0]
             if cand.size == 0:
                 raise BudgetExceeded(f"track buffers: more than {self.capacity} objects in one frame; "
                                      "raise the buffer capacity")
@@ -142,6 +147,7 @@ class TrackBuffers:
             self._release(old)
             self.restarts["evicted: buffer full"] += 1
         s = self._free.pop()
+        self._in_frame[s] = True
         self._slot_of_id[tid] = s
         self.key[s] = self._next_key
         self._slot_of_key[self._next_key] = s
@@ -181,7 +187,34 @@ class TrackBuffers:
         id_list = ids.tolist()
         self._forget_stale(t, set(id_list))
 
-        # continuation or new instance, per object
+        # continuation or new instance, per object (vectorized checks; restarts and new
+        # instances in input order, so keys are handed out as by a loop over the objects)
+        get = self._slot_of_id.get
+        known = [get(tid) for tid in id_list]
+        prev = np.array([-1 if s is None else s for s in known], np.int64)
+        have = prev >= 0
+        self._in_frame[prev[have]] = True
+        safe = np.maximum(prev, 0)
+        dt_s = t - self.last_t[safe]
+        jump = np.hypot(states[:, 0] - self.last_state[safe, 0], states[:, 1] - self.last_state[safe, 1])
+        gap = have & (dt_s > self.cfg.max_gap_s)
+        fast = have & ~gap & (jump > self.cfg.max_speed * dt_s)
+        cont = have & ~gap & ~fast
+        slots = prev.copy()
+        if not self.vector_checks:
+            return self._ingest_tail(t, ids, states, ticks, skipped, self._slots_one_by_one(t, id_list, states))
+        for i in np.nonzero(~cont)[0].tolist():
+            if have[i]:
+                self.restarts["gap" if gap[i] else "jump"] += 1
+                self._slot_of_id.pop(id_list[i])
+                self._release(int(prev[i]))
+            slots[i] = self._new_instance(id_list[i], t)
+        return self._ingest_tail(t, ids, states, ticks, skipped, (slots, cont))
+
+    def _slots_one_by_one(self, t: float, id_list: list, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``ingest``'s continuation / new-instance step as a plain loop over the objects: the
+        reference of the vectorized checks (``vector_checks``)."""
+        m = len(id_list)
         slots = np.empty(m, np.int64)
         cont = np.zeros(m, bool)
         get = self._slot_of_id.get
@@ -202,7 +235,13 @@ class TrackBuffers:
             if s is None:
                 s = self._new_instance(tid, t)
             slots[i] = s
+        return slots, cont
 
+    def _ingest_tail(self, t: float, ids: np.ndarray, states: np.ndarray, ticks: np.ndarray, skipped: int,
+                     slots_cont: tuple[np.ndarray, np.ndarray]) -> IngestResult:
+        """Write the finalised ticks of one frame, given each object's slot and continuation flag."""
+        slots, cont = slots_cont
+        m = ids.shape[0]
         # write the finalised ticks
         if ticks.size and m:
             tau = ticks.astype(np.float64) * self.step_s          # (K,)
@@ -223,6 +262,7 @@ class TrackBuffers:
                 self.ring_tick[slots[oi], cells] = ticks[ki]
         self.last_t[slots] = t
         self.last_state[slots] = states
+        self._in_frame[:] = False
         self.last_frame_t = t
         if ticks.size:
             self.last_tick = int(ticks[-1])

@@ -280,21 +280,22 @@ class EdgeRuntime:
         keys = res.keys[targets]
         slots = res.slots[targets]
         use_model = np.zeros(len(targets), bool)
+        phase_idx = (keys % len(self.phases)).tolist()             # each target's grid phase
         if self.use_model:
-            phase_idx = keys % len(self.phases)
             for p, ph in enumerate(self.phases):
-                sel = np.nonzero(phase_idx == p)[0]
+                sel = np.nonzero(keys % len(self.phases) == p)[0]
                 if ph.tick is None or not sel.size:
                     continue
                 full = self.buffers.present(slots[sel], ph.tick).all(axis=1)
                 in_feat = np.array([k in ph.row for k in keys[sel].tolist()], bool)
                 use_model[sel] = full & in_feat
-        need = [i for i in np.nonzero(use_model)[0].tolist() if int(keys[i]) not in self.phase_of_key(keys[i]).cache]
+        key_list = keys.tolist()
+        need = [i for i in np.nonzero(use_model)[0].tolist() if key_list[i] not in self.phases[phase_idx[i]].cache]
         if need:
             try:
                 self._run_model_budgeted(need, st[targets[need], :2], keys, use_model, shed, t_start)
             except Exception as exc:  # inference failure: targets left without a model answer get CV (edge.predictor)
-                failed = [i for i in need if int(keys[i]) not in self.phase_of_key(keys[i]).cache]
+                failed = [i for i in need if key_list[i] not in self.phases[phase_idx[i]].cache]
                 use_model[failed] = False
                 note_inference_failure(exc, len(failed), shed, self.stats)
         t_out = time.perf_counter()
@@ -305,12 +306,12 @@ class EdgeRuntime:
         n_modes = np.zeros(n, np.int64)
         t_obj = np.full(n, frame.t, np.float64)
         cv_idx = np.nonzero(~use_model)[0]
+        tick_t = [None if ph.tick is None else float(self.buffers.tick_time(ph.tick)) for ph in self.phases]
         for i in np.nonzero(use_model)[0].tolist():
-            ph = self.phase_of_key(keys[i])
-            p, q = ph.cache[int(keys[i])]
+            p, q = self.phases[phase_idx[i]].cache[key_list[i]]
             m = p.shape[0]
             probs[i, :m], points[i, :m], n_modes[i] = p, q, m
-            t_obj[i] = float(self.buffers.tick_time(ph.tick))
+            t_obj[i] = tick_t[phase_idx[i]]
         if cv_idx.size:
             s = self.buffers.last_state[slots[cv_idx]]
             points[cv_idx, 0] = cv_points(s[:, 0:2], s[:, 2:4], self.cfg.cv, self.cfg.grid.dt, HORIZON)
@@ -478,8 +479,9 @@ class EdgeRuntime:
             traj, probs = self.predictor.predict(inputs, deadline_s)
         mc = self.cfg.model
         order = np.argsort(-probs, axis=1, kind="stable")[:, :mc.max_modes]      # most probable first
-        p = np.take_along_axis(probs, order, axis=1).astype(np.float32)          # (B,k)
-        sel = np.take_along_axis(traj, order[:, :, None, None], axis=1).astype(np.float64)   # (B,k,F,5)
+        rows = np.arange(order.shape[0])[:, None]
+        p = probs[rows, order].astype(np.float32)                                # (B,k)
+        sel = traj[rows, order].astype(np.float64)                               # (B,k,F,5)
         sel[..., 0:2] += origin[:, None, None, :]
         sel = sel.astype(np.float32)
         n_keep = 1 + (p[:, 1:] >= mc.min_prob).sum(axis=1)    # p is sorted: the kept modes are a prefix

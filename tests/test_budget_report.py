@@ -130,6 +130,22 @@ def test_presets_file():
         spec_from("8core-npu")
 
 
+def test_grid_phases_go_from_preset_or_option_into_the_measured_runtime():
+    """2core-50pct runs one grid phase (its CPU total is what limits it); an override wins; no
+    preset: the runtime's default (2)."""
+    from edge.budget_child import _edge_config
+    from edge.config import EdgeConfig, LoopConfig, ModelConfig, load_config
+
+    def phases(spec):
+        return _edge_config(spec, EdgeConfig, LoopConfig, ModelConfig, load_config).grid.phases
+
+    assert spec_from("2core-50pct").grid_phases == 1 and phases(spec_from("2core-50pct")) == 1
+    assert phases(spec_from("2core-50pct", grid_phases=2)) == 2
+    assert spec_from("2core-full").grid_phases is None and phases(spec_from("2core-full")) == 2
+    with pytest.raises(ConfigError, match="grid_phases"):
+        spec_from("2core-full", grid_phases=0)
+
+
 def test_presets_reject_unknown_keys(tmp_path):
     p = tmp_path / "p.toml"
     p.write_text('["x"]\ncpus = [0]\nturbo = true\n')

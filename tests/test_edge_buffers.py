@@ -121,3 +121,30 @@ def test_time_must_increase_and_long_silence_is_bounded(phases):
     res = buf.ingest(500.0, np.array([1]), st)
     assert len(res.ticks) == 17 * phases and res.skipped_ticks > 0   # T + 1 ticks of each phase
     assert res.ticks[-1] == buf.tick_of(500.0)
+
+
+def test_vectorized_ingest_equals_one_by_one_under_churn():
+    """Id reuse (jumps), gaps, dropouts and a buffer small enough to evict: the vectorized
+    continuation checks give the same keys, slots, restarts and ring as the one-by-one loop,
+    and eviction takes only tracks missing from the frame (before session 7 a new object could
+    evict a track seen earlier in the same frame: two objects on one slot)."""
+    rng = np.random.default_rng(11)
+    fast, slow = TrackBuffers(GridConfig(), capacity=24), TrackBuffers(GridConfig(), capacity=24)
+    slow.vector_checks = False
+    pos = rng.uniform(0, 200, (40, 2))
+    for j in range(300):
+        t = 50.0 + 0.1 * j + (0.7 if j > 150 else 0.0)           # one gap of 0.8 s
+        ids = np.sort(rng.choice(40, size=int(rng.integers(5, 20)), replace=False)).astype(np.int64)
+        pos[ids] += rng.normal(0, 1.0, (len(ids), 2))
+        jump = rng.random(len(ids)) < 0.05                        # id reuse: far away
+        st = np.zeros((len(ids), 6))
+        st[:, :2] = pos[ids] + jump[:, None] * 500.0
+        a, b = fast.ingest(t, ids, st), slow.ingest(t, ids, st)
+        assert len(np.unique(a.slots)) == len(ids)                # an object of the frame is never evicted for another
+        np.testing.assert_array_equal(a.keys, b.keys)
+        np.testing.assert_array_equal(a.slots, b.slots)
+        np.testing.assert_array_equal(a.ticks, b.ticks)
+    assert fast.restarts == slow.restarts
+    assert fast.restarts["jump"] > 10 and fast.restarts["gap"] > 0 and fast.restarts["evicted: buffer full"] > 0
+    np.testing.assert_array_equal(fast.ring_tick, slow.ring_tick)
+    np.testing.assert_array_equal(fast.ring, slow.ring)
