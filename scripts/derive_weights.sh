@@ -6,9 +6,9 @@
 #      and of the scene-level variant at 25 %;
 #   2. the accuracy/latency profiles (hit-edge profile -> docs/quant-profile.md, docs/profile/; the
 #      scene-level one, decoding 3 modes as the runtime graph does -> docs/profile-scene/);
-#   3. the int8 files the profiles chose (quant.int8 -> hit/weights/hit-s-int8.onnx and
-#      hit/weights/hit-s-scene-int8.onnx, the runtime's default; their sections in
-#      hit/weights/MODEL_CARD.md).
+#   3. the int8 files the profiles chose (quant.int8 -> hit/weights/hit-s-int8.onnx, static QDQ,
+#      and hit/weights/hit-s-scene-int8.onnx, the runtime's default, chosen with --cpu-default:
+#      dynamic int8 since session 7; their sections in hit/weights/MODEL_CARD.md).
 # Needs the windows files of scripts/train_all.sh in runs/train (PREP_ONLY=1 bash
 # scripts/train_all.sh builds only those, ~2 min). Usage: bash scripts/derive_weights.sh
 set -euo pipefail
