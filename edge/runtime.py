@@ -280,10 +280,11 @@ class EdgeRuntime:
         keys = res.keys[targets]
         slots = res.slots[targets]
         use_model = np.zeros(len(targets), bool)
-        phase_idx = (keys % len(self.phases)).tolist()             # each target's grid phase
+        phase_of = keys % len(self.phases)                          # each target's grid phase
+        phase_idx = phase_of.tolist()
         if self.use_model:
             for p, ph in enumerate(self.phases):
-                sel = np.nonzero(keys % len(self.phases) == p)[0]
+                sel = np.nonzero(phase_of == p)[0]
                 if ph.tick is None or not sel.size:
                     continue
                 full = self.buffers.present(slots[sel], ph.tick).all(axis=1)
