@@ -190,16 +190,16 @@ class TrackBuffers:
         # continuation or new instance, per object (vectorized checks; restarts and new
         # instances in input order, so keys are handed out as by a loop over the objects)
         get = self._slot_of_id.get
-        known = [get(tid) for tid in id_list]
-        prev = np.array([-1 if s is None else s for s in known], np.int64)
+        prev = np.array([-1 if s is None else s for s in (get(tid) for tid in id_list)], np.int64)
         have = prev >= 0
+        self._in_frame[:] = False
         self._in_frame[prev[have]] = True
         safe = np.maximum(prev, 0)
         dt_s = t - self.last_t[safe]
         jump = np.hypot(states[:, 0] - self.last_state[safe, 0], states[:, 1] - self.last_state[safe, 1])
         gap = have & (dt_s > self.cfg.max_gap_s)
-        fast = have & ~gap & (jump > self.cfg.max_speed * dt_s)
-        cont = have & ~gap & ~fast
+        jumped = have & ~gap & (jump > self.cfg.max_speed * dt_s)
+        cont = have & ~gap & ~jumped
         slots = prev.copy()
         if not self.vector_checks:
             return self._ingest_tail(t, ids, states, ticks, skipped, self._slots_one_by_one(t, id_list, states))
@@ -262,7 +262,6 @@ class TrackBuffers:
                 self.ring_tick[slots[oi], cells] = ticks[ki]
         self.last_t[slots] = t
         self.last_state[slots] = states
-        self._in_frame[:] = False
         self.last_frame_t = t
         if ticks.size:
             self.last_tick = int(ticks[-1])

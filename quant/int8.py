@@ -26,9 +26,10 @@ arithmetic between them stays fp32:
 * masks/normalisations (LayerNorm, GroupNorm, the -1e9 masked-attention logit, log1p
   standardisation, Where): not MatMul-bound and range-hostile (the -1e9 constant).
 
-``quantize_dynamic_model`` adds the dynamic-quantization comparison row (weights int8,
-activations quantized per call by ``DynamicQuantizeLinear`` (uint8), MatMul with constant
-weights only). ``qdq_error_report`` lists per-tensor SQNR via ``qdq_loss_debug``
+``quantize_dynamic_model`` is dynamic quantization (weights int8, activations quantized per
+call by ``DynamicQuantizeLinear`` (uint8), MatMul with constant weights only): a row of the
+profile, and since session 7 the scene-level runtime default (``--method dynamic``; on this
+CPU ONNX Runtime runs it faster than fp32, the static QDQ graph slower). ``qdq_error_report`` lists per-tensor SQNR via ``qdq_loss_debug``
 (``create_weight_matching``/``compute_weight_error``, ``create_activation_matching``/
 ``compute_activation_error``).
 
