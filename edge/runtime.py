@@ -205,10 +205,6 @@ class EdgeRuntime:
     def _new_phases(self) -> list[Phase]:
         return [Phase(self._new_featurizer()) for _ in range(self.buffers.phases)]
 
-    def phase_of_key(self, key: int) -> Phase:
-        """The grid phase a target (track instance ``key``) is predicted on: key mod P."""
-        return self.phases[int(key) % len(self.phases)]
-
     def _restart_tracks(self) -> None:
         """Forget every track (a confirmed source clock jump, ``edge.sanitize``)."""
         self.buffers = TrackBuffers(self.cfg.grid, capacity=self.buffers.capacity)

@@ -143,7 +143,7 @@ def test_runtime_windows_equal_training_windows_on_us101(us101_path):
     keys, rows = [], []
     for i in sel.tolist():
         s = rt.buffers._slot_of_id.get(int(w.node_ids[i, 0]))
-        if (s is not None and rt.phase_of_key(rt.buffers.key[s]) is ph  # predicted on this tick
+        if (s is not None and rt.phase_of_keys([rt.buffers.key[s]]) is ph  # predicted on this tick
                 and rt.buffers.present(np.array([s]), k).all()):
             keys.append(int(rt.buffers.key[s]))
             rows.append(i)
