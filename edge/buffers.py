@@ -76,10 +76,6 @@ class TrackBuffers:
     """Ring buffers of ``capacity`` track instances on the grid of ``cfg.phases`` interleaved
     ``cfg.dt`` grids (see module doc)."""
 
-    #: False: take every frame's objects one by one (``_slots_one_by_one``), the reference the
-    #: vectorized checks are tested against
-    vector_checks = True
-
     def __init__(self, cfg: GridConfig | None = None, capacity: int = 320):
         self.cfg = cfg or GridConfig()
         self.phases = int(self.cfg.phases)
@@ -187,61 +183,13 @@ class TrackBuffers:
         id_list = ids.tolist()
         self._forget_stale(t, set(id_list))
 
-        # continuation or new instance, per object (vectorized checks; restarts and new
-        # instances in input order, so keys are handed out as by a loop over the objects)
+        # continuation or new instance, per object; the frame's tracks are never evicted for it
         get = self._slot_of_id.get
         prev = np.array([-1 if s is None else s for s in (get(tid) for tid in id_list)], np.int64)
-        have = prev >= 0
         self._in_frame[:] = False
-        self._in_frame[prev[have]] = True
-        safe = np.maximum(prev, 0)
-        dt_s = t - self.last_t[safe]
-        jump = np.hypot(states[:, 0] - self.last_state[safe, 0], states[:, 1] - self.last_state[safe, 1])
-        gap = have & (dt_s > self.cfg.max_gap_s)
-        jumped = have & ~gap & (jump > self.cfg.max_speed * dt_s)
-        cont = have & ~gap & ~jumped
-        slots = prev.copy()
-        if not self.vector_checks:
-            return self._ingest_tail(t, ids, states, ticks, skipped, self._slots_one_by_one(t, id_list, states))
-        for i in np.nonzero(~cont)[0].tolist():
-            if have[i]:
-                self.restarts["gap" if gap[i] else "jump"] += 1
-                self._slot_of_id.pop(id_list[i])
-                self._release(int(prev[i]))
-            slots[i] = self._new_instance(id_list[i], t)
-        return self._ingest_tail(t, ids, states, ticks, skipped, (slots, cont))
+        self._in_frame[prev[prev >= 0]] = True
+        slots, cont = self._slots(t, id_list, states, prev)
 
-    def _slots_one_by_one(self, t: float, id_list: list, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``ingest``'s continuation / new-instance step as a plain loop over the objects: the
-        reference of the vectorized checks (``vector_checks``)."""
-        m = len(id_list)
-        slots = np.empty(m, np.int64)
-        cont = np.zeros(m, bool)
-        get = self._slot_of_id.get
-        for i, tid in enumerate(id_list):
-            s = get(tid)
-            if s is not None:
-                dt_s = t - self.last_t[s]
-                jump = float(np.hypot(*(states[i, :2] - self.last_state[s, :2])))
-                reason = ("gap" if dt_s > self.cfg.max_gap_s
-                          else "jump" if jump > self.cfg.max_speed * dt_s else None)
-                if reason is None:
-                    cont[i] = True
-                else:
-                    self.restarts[reason] += 1
-                    self._slot_of_id.pop(tid)
-                    self._release(s)
-                    s = None
-            if s is None:
-                s = self._new_instance(tid, t)
-            slots[i] = s
-        return slots, cont
-
-    def _ingest_tail(self, t: float, ids: np.ndarray, states: np.ndarray, ticks: np.ndarray, skipped: int,
-                     slots_cont: tuple[np.ndarray, np.ndarray]) -> IngestResult:
-        """Write the finalised ticks of one frame, given each object's slot and continuation flag."""
-        slots, cont = slots_cont
-        m = ids.shape[0]
         # write the finalised ticks
         if ticks.size and m:
             tau = ticks.astype(np.float64) * self.step_s          # (K,)
@@ -266,6 +214,26 @@ class TrackBuffers:
         if ticks.size:
             self.last_tick = int(ticks[-1])
         return IngestResult(ticks=ticks, slots=slots, keys=self.key[slots].copy(), skipped_ticks=skipped)
+
+    def _slots(self, t: float, id_list: list, states: np.ndarray, prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each object's slot and whether it continues its track (``prev``: its track's slot,
+        -1 for an id not tracked). The checks are vectorized; restarts and new instances are
+        made in input order, so keys are handed out as by a loop over the objects (the loop is
+        the reference in tests/test_edge_buffers.py)."""
+        have = prev >= 0
+        safe = np.maximum(prev, 0)
+        dt_s = t - self.last_t[safe]
+        jump = np.hypot(states[:, 0] - self.last_state[safe, 0], states[:, 1] - self.last_state[safe, 1])
+        gap = have & (dt_s > self.cfg.max_gap_s)
+        cont = have & ~gap & ~(jump > self.cfg.max_speed * dt_s)
+        slots = prev.copy()
+        for i in np.nonzero(~cont)[0].tolist():
+            if have[i]:
+                self.restarts["gap" if gap[i] else "jump"] += 1
+                self._slot_of_id.pop(id_list[i])
+                self._release(int(prev[i]))
+            slots[i] = self._new_instance(id_list[i], t)
+        return slots, cont
 
     # ---- queries ----------------------------------------------------------------------------
     def tick_members(self, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -120,7 +120,6 @@ class EdgeRuntime:
         self.use_model = not isinstance(self.predictor, CVPredictor)
         self.buffers = TrackBuffers(cfg.grid, capacity=2 * cfg.budget.max_objects)
         self.phases = self._new_phases()
-        self.newest_phase: Phase | None = None   # the phase of the newest tick
         self.stats: Counter = Counter()
         self.sanitizer = FrameSanitizer(cfg.sanitize)   # frame-time gate and object checks (edge.sanitize)
         self._last_start: float | None = None
@@ -205,11 +204,16 @@ class EdgeRuntime:
     def _new_phases(self) -> list[Phase]:
         return [Phase(self._new_featurizer()) for _ in range(self.buffers.phases)]
 
+    @property
+    def newest_phase(self) -> Phase | None:
+        """The phase of the newest finalised tick (None before the first)."""
+        k = self.buffers.last_tick
+        return None if k is None else self.phases[self.buffers.phase_of(k)]
+
     def _restart_tracks(self) -> None:
         """Forget every track (a confirmed source clock jump, ``edge.sanitize``)."""
         self.buffers = TrackBuffers(self.cfg.grid, capacity=self.buffers.capacity)
         self.phases = self._new_phases()
-        self.newest_phase = None
 
     def _answer(self, frame: TrackFrame, shed: Counter, invalid: Counter, ingest_only: bool,
                 t_start: float | None = None) -> PredictionFrame:
@@ -264,7 +268,6 @@ class EdgeRuntime:
         t_feat = time.perf_counter()
         stages["featurize"] = (t_feat - t_mark) * 1e3
         if newest is not None:            # the newest tick's count (one per frame whatever P is)
-            self.newest_phase = newest
             shed_nb = int(newest.feat.features.n_shed.sum())
             if shed_nb:
                 shed["neighbour budget"] += shed_nb

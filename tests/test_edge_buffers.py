@@ -123,14 +123,40 @@ def test_time_must_increase_and_long_silence_is_bounded(phases):
     assert res.ticks[-1] == buf.tick_of(500.0)
 
 
+class OneByOne(TrackBuffers):
+    """TrackBuffers whose continuation / new-instance step is a plain loop over the objects:
+    the reference of the vectorized ``_slots``."""
+
+    def _slots(self, t, id_list, states, prev):
+        slots = np.empty(len(id_list), np.int64)
+        cont = np.zeros(len(id_list), bool)
+        for i, tid in enumerate(id_list):
+            s = self._slot_of_id.get(tid)
+            if s is not None:
+                dt_s = t - self.last_t[s]
+                jump = float(np.hypot(*(states[i, :2] - self.last_state[s, :2])))
+                reason = ("gap" if dt_s > self.cfg.max_gap_s
+                          else "jump" if jump > self.cfg.max_speed * dt_s else None)
+                if reason is None:
+                    cont[i] = True
+                else:
+                    self.restarts[reason] += 1
+                    self._slot_of_id.pop(tid)
+                    self._release(s)
+                    s = None
+            if s is None:
+                s = self._new_instance(tid, t)
+            slots[i] = s
+        return slots, cont
+
+
 def test_vectorized_ingest_equals_one_by_one_under_churn():
     """Id reuse (jumps), gaps, dropouts and a buffer small enough to evict: the vectorized
     continuation checks give the same keys, slots, restarts and ring as the one-by-one loop,
     and eviction takes only tracks missing from the frame (before session 7 a new object could
     evict a track seen earlier in the same frame: two objects on one slot)."""
     rng = np.random.default_rng(11)
-    fast, slow = TrackBuffers(GridConfig(), capacity=24), TrackBuffers(GridConfig(), capacity=24)
-    slow.vector_checks = False
+    fast, slow = TrackBuffers(GridConfig(), capacity=24), OneByOne(GridConfig(), capacity=24)
     pos = rng.uniform(0, 200, (40, 2))
     for j in range(300):
         t = 50.0 + 0.1 * j + (0.7 if j > 150 else 0.0)           # one gap of 0.8 s
