@@ -29,7 +29,8 @@ Figures per frame (median and p99, ms):
 
 Models: ``--model`` (repeatable) or the environment variable ``HIT_BENCH_ONNX`` (paths
 separated by ``:``); default: the shipped ones -- the runtime default
-``hit-s-scene-int8.onnx`` (scene-level, pruned, int8), ``hit-s-scene.onnx`` (scene-level fp32),
+``hit-s-scene-strided-int8.onnx`` (strided scene-level, pruned, int8), ``hit-s-scene-int8.onnx``
+(scene-level, pruned, int8; the default until session 8), ``hit-s-scene.onnx`` (scene-level fp32),
 ``hit-s-int8.onnx`` (per-target, pruned, int8) and ``hit-s.onnx`` (per-target fp32, GRU ops). "2 cores": ONNX Runtime intra-op threads
 (``--threads``, default 1) and the model batch split into ``--parts`` concurrent calls
 (``ModelConfig.batch_parts``, default 1: in this paced loop two parts were *slower* than one,
@@ -73,7 +74,8 @@ def default_models() -> list[Path]:
     env = os.environ.get("HIT_BENCH_ONNX")
     if env:
         return [Path(p) for p in env.split(":") if p]
-    names = ("hit-s-scene-int8.onnx", "hit-s-scene.onnx", "hit-s-int8.onnx", "hit-s.onnx")
+    names = ("hit-s-scene-strided-int8.onnx", "hit-s-scene-int8.onnx", "hit-s-scene.onnx", "hit-s-int8.onnx",
+             "hit-s.onnx")
     return [WEIGHTS / n for n in names if (WEIGHTS / n).is_file()]
 
 

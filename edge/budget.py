@@ -107,7 +107,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="count a frame that is over budget only because the hypervisor stole CPU from it "
                         "(measured per frame and thread) as a budget miss; by default such frames are "
                         "reported apart and do not fail the run (docs/budget.md)")
-    g.add_argument("--model", metavar="FILE.onnx", help="ONNX model (default the shipped runtime default hit/weights/hit-s-scene-int8.onnx; "
+    g.add_argument("--model", metavar="FILE.onnx", help="ONNX model (default the shipped runtime default "
+                   "hit/weights/hit-s-scene-strided-int8.onnx; "
                    "e.g. hit/weights/hit-s.onnx for fp32)")
     g.add_argument("--cv", action="store_true", help="constant velocity only (no model)")
     g.add_argument("--config", metavar="FILE", help="edge config JSON (budget/grid/cv/loop parts)")

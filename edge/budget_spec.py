@@ -45,7 +45,7 @@ class BudgetSpec:
     call still running at that share of the budget is aborted, ``BudgetConfig.abort_margin``;
     ``gil_switch_interval_ms``: ``LoopConfig.gil_switch_interval_ms``; ``grid_phases``:
     ``GridConfig.phases``, None = the config's).
-    Runtime -- model: ONNX file (None: the shipped runtime default hit/weights/hit-s-scene-int8.onnx); cv: constant
+    Runtime -- model: ONNX file (None: the shipped runtime default hit/weights/hit-s-scene-strided-int8.onnx); cv: constant
     velocity only; config: an ``edge.config`` JSON file (budget/grid/cv/loop parts).
     """
 

@@ -49,12 +49,49 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from hit.errors import BudgetExceeded, DataFormatError
 
 from .config import GridConfig
 
 _NO_TICK = np.iinfo(np.int64).min
+
+
+@njit(cache=True)
+def write_ticks(ring, ring_tick, last_t, last_state, slots, cont, states, ticks, t, step_s, eps):  # pragma: no cover
+    """The interpolation step of ``TrackBuffers.ingest`` in one pass (numba; one call instead of
+    ~20 numpy calls per frame). For object i in slot ``slots[i]`` with sample ``states[i]``
+    ``(M, 6) float64`` at ``t`` s and each finalised tick ``ticks (K,) int64`` (τ = tick·step_s):
+    a continuation (``cont[i]``) writes ``s_prev + w (s - s_prev)``, ``w = clip((τ - t_prev) /
+    (t - t_prev), 0, 1)``, at every tick with ``t_prev + eps < τ <= t + eps``; a new instance
+    writes ``s_prev + 1·(s - s_prev)`` at a tick within ``eps`` of ``t``. Cells are ``tick %
+    cells``; a later tick of the same cell overwrites an earlier one. Then ``last_t`` and
+    ``last_state`` of the slots take ``t`` and ``states``. The same arithmetic, in the same
+    order, as the numpy form this replaced (kept in tests/test_edge_buffers.py as the reference)."""
+    n_cells = ring.shape[1]
+    for i in range(slots.shape[0]):
+        s = slots[i]
+        t_prev = last_t[s]
+        for j in range(ticks.shape[0]):
+            tau = np.float64(ticks[j]) * step_s
+            if cont[i]:
+                if not (tau > t_prev + eps and tau <= t + eps):
+                    continue
+                w = min(max((tau - t_prev) / (t - t_prev), 0.0), 1.0)
+            else:
+                if not abs(tau - t) <= eps:
+                    continue
+                w = 1.0
+            c = ticks[j] % n_cells
+            for f in range(6):
+                ring[s, c, f] = last_state[s, f] + w * (states[i, f] - last_state[s, f])
+            ring_tick[s, c] = ticks[j]
+    for i in range(slots.shape[0]):
+        s = slots[i]
+        last_t[s] = t
+        for f in range(6):
+            last_state[s, f] = states[i, f]
 
 
 @dataclass
@@ -118,10 +155,11 @@ class TrackBuffers:
 
     # ---- slots ------------------------------------------------------------------------------
     def _forget_stale(self, t: float, keep: set) -> None:
-        stale = [tid for tid, s in self._slot_of_id.items()
-                 if t - self.last_t[s] > self.cfg.max_gap_s and tid not in keep]
-        for tid in stale:
-            self._release(self._slot_of_id.pop(tid))
+        old = np.nonzero((self.key >= 0) & (t - self.last_t > self.cfg.max_gap_s))[0]   # live, unseen too long
+        for s in old.tolist():
+            tid = int(self.track_id[s])
+            if tid not in keep:
+                self._release(self._slot_of_id.pop(tid))
 
     def _release(self, s: int) -> None:
         self._slot_of_key.pop(int(self.key[s]), None)
@@ -190,30 +228,16 @@ class TrackBuffers:
         self._in_frame[prev[prev >= 0]] = True
         slots, cont = self._slots(t, id_list, states, prev)
 
-        # write the finalised ticks
-        if ticks.size and m:
-            tau = ticks.astype(np.float64) * self.step_s          # (K,)
-            t_prev = self.last_t[slots]                            # (M,)
-            s_prev = self.last_state[slots]                        # (M, 6)
-            eps = self.cfg.time_eps_s
-            span = np.where(cont, t - t_prev, 1.0)
-            w = (tau[None, :] - t_prev[:, None]) / span[:, None]  # (M, K)
-            in_cont = cont[:, None] & (tau[None, :] > t_prev[:, None] + eps) & (tau[None, :] <= t + eps)
-            on_new = ~cont[:, None] & (np.abs(tau[None, :] - t) <= eps)
-            write = in_cont | on_new
-            w = np.where(on_new, 1.0, np.clip(w, 0.0, 1.0))
-            oi, ki = np.nonzero(write)
-            if oi.size:
-                vals = s_prev[oi] + w[oi, ki, None] * (states[oi] - s_prev[oi])
-                cells = ticks[ki] % self.cells
-                self.ring[slots[oi], cells] = vals
-                self.ring_tick[slots[oi], cells] = ticks[ki]
-        self.last_t[slots] = t
-        self.last_state[slots] = states
+        self._write(t, slots, cont, states, ticks)
         self.last_frame_t = t
         if ticks.size:
             self.last_tick = int(ticks[-1])
         return IngestResult(ticks=ticks, slots=slots, keys=self.key[slots].copy(), skipped_ticks=skipped)
+
+    def _write(self, t: float, slots: np.ndarray, cont: np.ndarray, states: np.ndarray, ticks: np.ndarray) -> None:
+        """The finalised ticks of the frame's objects, then their newest samples (``write_ticks``)."""
+        write_ticks(self.ring, self.ring_tick, self.last_t, self.last_state, slots, cont,
+                    np.ascontiguousarray(states), ticks, t, self.step_s, float(self.cfg.time_eps_s))
 
     def _slots(self, t: float, id_list: list, states: np.ndarray, prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each object's slot and whether it continues its track (``prev``: its track's slot,

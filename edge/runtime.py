@@ -70,7 +70,8 @@ import numpy as np
 from featurizer.config import FeaturizerConfig
 from featurizer.streaming import StreamFrame, StreamingFeaturizer
 from hit.errors import BudgetExceeded, ConfigError, DataFormatError
-from transports.frames import DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, PredictionFrame, TrackFrame
+from transports.frames import (DT_S, HORIZON, MAX_MODES, N_FIELDS, Diagnostics, PredictionFrame, TrackFrame,
+                              hand_over)
 
 from .assemble import model_inputs_np, nearest_first, translate_to_target
 from .buffers import TrackBuffers
@@ -320,8 +321,9 @@ class EdgeRuntime:
             t_obj[cv_idx] = self.buffers.last_t[slots[cv_idx]]
         self.stats["model predictions"] += int(use_model.sum())
         self.stats["cv predictions"] += int(cv_idx.size)
-        out = PredictionFrame(frame.source, frame.t, frame.seq, track_id=ids[targets], t_obj=t_obj,
-                              cv_fallback=~use_model, n_modes=n_modes, probs=probs, points=points)
+        # the arrays are this frame's own: handed over read-only, the frame keeps them without copies
+        out = PredictionFrame(frame.source, frame.t, frame.seq, n_modes=n_modes, **hand_over(
+            track_id=ids[targets], t_obj=t_obj, cv_fallback=~use_model, probs=probs, points=points))
         stages["output"] = (time.perf_counter() - t_out) * 1e3
         self.cost.observe_output(stages["output"])
         return out

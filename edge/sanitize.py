@@ -63,6 +63,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from hit.errors import ConfigError
 from transports.frames import TrackFrame
@@ -73,6 +74,24 @@ __all__ = ["ACCEPT", "CV_ONLY", "REJECT", "RESET", "FrameSanitizer", "RateLimite
 log = logging.getLogger("hit_edge.sanitize")
 
 _STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
+
+
+@njit(cache=True)
+def stack_within_limits(x, y, vx, vy, ax, ay, max_pos, max_acc, max_speed):  # pragma: no cover
+    """The columns (N,) float64 as states ``(N, 6) float64`` and whether every row passes the
+    object checks as it is (finite, |x|, |y| <= max_pos, |ax|, |ay| <= max_acc, vx² + vy² <=
+    max_speed²): the usual frame in one numba call instead of ~12 numpy calls. False sends the
+    frame through ``FrameSanitizer.check_states``, which says what failed (the reference)."""
+    n = x.shape[0]
+    st = np.empty((n, 6), np.float64)
+    ok = True
+    lim_v2 = max_speed * max_speed
+    for i in range(n):
+        st[i, 0], st[i, 1], st[i, 2], st[i, 3], st[i, 4], st[i, 5] = x[i], y[i], vx[i], vy[i], ax[i], ay[i]
+        if not (abs(x[i]) <= max_pos and abs(y[i]) <= max_pos and abs(ax[i]) <= max_acc
+                and abs(ay[i]) <= max_acc and vx[i] * vx[i] + vy[i] * vy[i] <= lim_v2):
+            ok = False   # NaN and inf fail every comparison
+    return st, ok
 
 #: what ``FrameSanitizer.frame_time`` tells the runtime
 ACCEPT, REJECT, RESET, CV_ONLY = "accept", "reject", "reset", "cv only"
@@ -189,8 +208,11 @@ class FrameSanitizer:
         """The frame's acceptable rows: (row index (M,) int64, track ids (M,) int64, states
         (M, 6) float64 x, y [m], vx, vy [m/s], ax, ay [m/s²], non-finite ax/ay set to 0).
         Rejected rows are counted in ``invalid`` by reason (module docstring)."""
-        tr = frame.tracks
-        st = np.stack([getattr(tr, col) for col in _STATE_COLS], axis=1).astype(np.float64)   # (N, 6)
+        tr, c = frame.tracks, self.cfg
+        st, ok = stack_within_limits(*(np.asarray(getattr(tr, col), np.float64) for col in _STATE_COLS),
+                                     float(c.max_abs_position_m), float(c.max_abs_accel_mps2), float(c.max_speed_mps))
+        if ok:                                                   # the usual frame: every row as it is
+            return np.arange(len(st), dtype=np.int64), np.asarray(tr.track_id, np.int64).copy(), st
         idx = self.check_states(st, invalid, stats, where=f"{frame.source!r} seq {frame.seq}",
                                 ids=tr.track_id)
         if len(tr) and not len(idx):

@@ -116,6 +116,15 @@ Choices where the paper is ambiguous or inconsistent (each is tested or stated):
    evaluation) and ``forward_scene`` (agents + node indices, for the runtime) are the same
    function of the same data (tested).
 
+10. **Strided recurrences** (``enc_stride``, ``dec_stride``; default 1 = the paper's one GRU
+   step per 0.2 s, bit for bit). A runtime speed option, not a paper feature (issue 5): the
+   runtime's model call is bound by its 16 + 25 *sequential* GRU steps, not by arithmetic.
+   With ``enc_stride = s`` the encoder GRU reads s consecutive steps per GRU step (their
+   per-step features concatenated before the embedding; T/s GRU steps). With ``dec_stride = s``
+   the decoder GRU runs F/s steps and its output Linear emits s points (5 numbers each) per
+   step, point f = s·k + j of GRU step k. Same inputs, outputs and loss; a variant with its
+   own rows in every table.
+
 ONNX: ``forward`` has no data-dependent Python control flow; GRUs are single
 ``nn.GRU`` modules (``batch_first``) that issue 4 may unroll into MatMul ops;
 masking uses ``torch.where``/``masked_fill`` with finite constants. Checked once by hand:
@@ -198,6 +207,9 @@ class HiTConfig:
     # initial bias of φ_beh's Linear (its weights scaled by 0.1): with 1.0 the gate φ(O_beh) starts
     # at ~1, so the decoder starts as -BA and learns how far to let behavior scale it; 0 = PyTorch's init
     beh_gate_init: float = 0.0
+    # choice 10: history steps read per encoder GRU step / future points emitted per decoder GRU step
+    enc_stride: int = 1
+    dec_stride: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "enc_channels", tuple(int(c) for c in self.enc_channels))  # lists from checkpoints
@@ -217,9 +229,13 @@ class HiTConfig:
         if self.d_model % self.group_norm_groups:
             raise ConfigError(
                 f"HiTConfig: d_model={self.d_model} is not divisible by group_norm_groups={self.group_norm_groups}")
-        for name in ("hist_steps", "fut_steps", "n_nodes", "d_embed", "enc_layers"):
+        for name in ("hist_steps", "fut_steps", "n_nodes", "d_embed", "enc_layers", "enc_stride", "dec_stride"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"HiTConfig: {name} must be >= 1, got {getattr(self, name)}")
+        for stride, steps in (("enc_stride", "hist_steps"), ("dec_stride", "fut_steps")):
+            if getattr(self, steps) % getattr(self, stride):
+                raise ConfigError(f"HiTConfig: {stride}={getattr(self, stride)} must divide "
+                                  f"{steps}={getattr(self, steps)}")
         for name in ("dt", "pos_scale", "vel_scale", "acc_scale", "out_scale", "sigma_min"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"HiTConfig: {name} must be > 0, got {getattr(self, name)}")
@@ -235,6 +251,11 @@ class HiTConfig:
     def dec_hidden(self) -> int:
         """Hidden size of the decoder GRU."""
         return self.dec_units or self.d_model
+
+    @property
+    def dec_steps(self) -> int:
+        """Decoder GRU steps (choice 10): fut_steps / dec_stride."""
+        return self.fut_steps // self.dec_stride
 
     @property
     def d_k(self) -> int:
@@ -359,7 +380,8 @@ class InteractionModule(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.d, self.h = d, cfg.n_heads
-        self.embed = nn.Linear(OWN_FEATURES if cfg.scene_level else NODE_FEATURES, cfg.d_embed)
+        self.stride = cfg.enc_stride  # choice 10: history steps per GRU step
+        self.embed = nn.Linear((OWN_FEATURES if cfg.scene_level else NODE_FEATURES) * cfg.enc_stride, cfg.d_embed)
         self.W_geo = nn.Linear(GEO_FEATURES, d) if cfg.scene_level else None  # choice 9
         self.act = nn.LeakyReLU(cfg.leaky_slope)
         self.dk, hd = cfg.d_k, cfg.n_heads * cfg.d_k  # hd = d unless pruned (quant.prune)
@@ -382,7 +404,10 @@ class InteractionModule(nn.Module):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """GRU encoder: x (S, T, F) per-step features of S sequences -> tokens (S, d)."""
-        e = self.act(self.embed(x))  # (S,T,E)
+        if self.stride > 1:  # choice 10: s consecutive steps per GRU step, features concatenated
+            S_, T, F = x.shape
+            x = x.reshape(S_, T // self.stride, self.stride * F)
+        e = self.act(self.embed(x))  # (S,T/s,E)
         _, h_n = self.gru(e)  # (layers,S,units)
         return h_n[-1] if self.enc_scatter is None else torch.matmul(h_n[-1], self.enc_scatter)
 
@@ -439,7 +464,7 @@ class MultimodalDecoder(nn.Module):
         self.lat_head = nn.Linear(d, N_LAT)
         self.lon_head = nn.Linear(d, N_LON)
         self.gru = nn.GRU(d + N_LAT + N_LON, cfg.dec_hidden, batch_first=True)
-        self.out = nn.Linear(cfg.dec_hidden, 5)
+        self.out = nn.Linear(cfg.dec_hidden, 5 * cfg.dec_stride)  # choice 10: dec_stride points per step
         # one-hot [lat ; lon] of mode m = 3·lat + lon: (M, 6)
         onehot = torch.zeros(N_MODES, N_LAT + N_LON)
         for m in range(N_MODES):
@@ -459,9 +484,9 @@ class MultimodalDecoder(nn.Module):
                      + Fn.log_softmax(lon_logits, -1)[:, None, :]).reshape(B, N_MODES)  # (B,M)
         zm = torch.cat([z[:, None, :].expand(B, N_MODES, -1),
                         self.mode_onehot[None].expand(B, -1, -1)], dim=-1)  # (B,M,d+6)
-        seq = zm.reshape(B * N_MODES, 1, -1).expand(-1, cfg.fut_steps, -1)  # (B·M,F,d+6)
-        y, _ = self.gru(seq)  # (B·M,F,d)
-        raw = self.out(y).reshape(B, N_MODES, cfg.fut_steps, 5)
+        seq = zm.reshape(B * N_MODES, 1, -1).expand(-1, cfg.dec_steps, -1)  # (B·M,F/s,d+6)
+        y, _ = self.gru(seq)  # (B·M,F/s,d)
+        raw = self.out(y).reshape(B, N_MODES, cfg.fut_steps, 5)  # step k's s points are f = s·k .. s·k+s-1
         traj = gaussian_params(raw, anchor[:, None], cfg)
         return HiTOutput(traj, lat_logits, lon_logits, mode_logp)
 

@@ -197,7 +197,7 @@ class ExportDecoder(nn.Module):
                 bias = bias + gru.bias_ih_l0.detach()
         self.register_buffer("w_z", w_ih[:, :d_z].clone(), persistent=False)  # (3H, d_z)
         self.register_buffer("mode_bias", bias.clone(), persistent=False)  # (M, 3H)
-        self.rnn = ConstantInputGRU(gru, dec.cfg.fut_steps)
+        self.rnn = ConstantInputGRU(gru, dec.cfg.dec_steps)
 
     def forward(self, O_beh, O_int, anchor):
         dec, cfg = self.dec, self.dec.cfg
@@ -216,7 +216,7 @@ class ExportDecoder(nn.Module):
         else:  # only the k most probable modes (TopK + Gather); same per-mode arithmetic
             idx = torch.topk(mode_logp, k, dim=1).indices  # (B,k), most probable first
             gi = (zw + self.mode_bias[idx]).reshape(B * k, -1)
-        y = self.rnn(gi)  # (B·k,F,H)
+        y = self.rnn(gi)  # (B·k,F/s,H)
         raw = dec.out(y).reshape(B, k, cfg.fut_steps, 5)
         traj = gaussian_params(raw, anchor[:, None], cfg)
         return (traj, mode_logp) if k == N_MODES else (traj, mode_logp, idx)

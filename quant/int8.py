@@ -331,15 +331,28 @@ CARD_HEADING = "## int8 runtime model (issue 4)"
 #: why the shipped int8 file is the one it is (its card section says so)
 PROFILE_NOTE = ("Chosen by `hit-edge profile` (docs/quant-profile.md): the most pruned int8 static variant within "
                 "+2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split.")
-#: the same for the scene-level variant's int8 runtime graph (the runtime's default model)
-SCENE_CARD_HEADING = "## int8 runtime model, scene-level (the runtime's default, issue 5)"
-SCENE_PROFILE_NOTE = (
-    "Chosen by `hit-edge profile --cpu-default` (docs/profile-scene/quant-profile.md): among the most pruned int8 "
-    "variants, static or dynamic, within +2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split, the "
-    "fastest at B = 24, 1 thread. Dynamic int8, because ONNX Runtime runs this CPU runtime graph; on this CPU it "
-    "runs a static QDQ graph as DequantizeLinear -> fp32 op -> QuantizeLinear, slower than fp32, while the dynamic "
-    "graph runs integer MatMuls on int8 weights (the MatMuls of two activations -- attention, hypergraph -- stay "
-    "fp32). The static QDQ file for NPU toolchains is `hit-s-int8.onnx` (issue 4).")
+#: the same for the scene-level variant's int8 runtime graph (the runtime's default model until session 8)
+SCENE_CARD_HEADING = "## int8 runtime model, scene-level (issue 5; the runtime's default until session 8)"
+_CPU_DEFAULT_WHY = (
+    "among the most pruned int8 variants, static or dynamic, within +2 % of fp32 RMSE at every horizon 1-5 s on the "
+    "US-101 test split, the fastest at B = 24, 1 thread. Dynamic int8, because ONNX Runtime runs this CPU runtime "
+    "graph; on this CPU it runs a static QDQ graph as DequantizeLinear -> fp32 op -> QuantizeLinear, slower than "
+    "fp32, while the dynamic graph runs integer MatMuls on int8 weights (the MatMuls of two activations -- "
+    "attention, hypergraph -- stay fp32). The static QDQ file for NPU toolchains is `hit-s-int8.onnx` (issue 4).")
+SCENE_PROFILE_NOTE = "Chosen by `hit-edge profile --cpu-default` (docs/profile-scene/quant-profile.md): " + _CPU_DEFAULT_WHY
+#: the strided scene-level variant's (hit.model choice 10): the runtime's default model since session 8
+STRIDED_CARD_HEADING = "## int8 runtime model, strided scene-level (the runtime's default, issue 5)"
+STRIDED_PROFILE_NOTE = ("Chosen by `hit-edge profile --cpu-default` (docs/profile-scene-strided/quant-profile.md): "
+                        + _CPU_DEFAULT_WHY)
+
+
+def card_heading(cfg) -> tuple[str, str]:
+    """(card heading, profile note) of the int8 file made from a checkpoint of ``HiTConfig`` ``cfg``."""
+    if not cfg.scene_level:
+        return CARD_HEADING, PROFILE_NOTE
+    if cfg.enc_stride > 1 or cfg.dec_stride > 1:
+        return STRIDED_CARD_HEADING, STRIDED_PROFILE_NOTE
+    return SCENE_CARD_HEADING, SCENE_PROFILE_NOTE
 
 
 def card_section(int8_path, weights_dir, profile_note: str = "", heading: str = CARD_HEADING) -> str:
@@ -436,8 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.card is not None:
         from hit.model import load_checkpoint
 
-        scene = load_checkpoint(args.checkpoint)[0].cfg.scene_level
-        heading, note = (SCENE_CARD_HEADING, SCENE_PROFILE_NOTE) if scene else (CARD_HEADING, PROFILE_NOTE)
+        heading, note = card_heading(load_checkpoint(args.checkpoint)[0].cfg)
         update_card(args.card, card_section(args.out, Path(args.out).parent, note, heading))
         print(f"updated {args.card}")
     return 0

@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # Regenerate every artifact derived from hit/weights/hit-s.pt (issue 4) and from the scene-level
-# variant hit/weights/hit-s-scene.pt, in order:
+# variants hit/weights/hit-s-scene.pt and hit-s-scene-strided.pt, in order:
 #   1. structured pruning at 25 % and 50 % (quant.prune; fixed 600 fine-tune steps, no wall-time
 #      cap, so the result does not depend on the machine's speed), side by side on one thread each,
-#      and of the scene-level variant at 25 %;
+#      and of the two scene-level variants (hit-s-scene.pt, hit-s-scene-strided.pt) at 25 %;
 #   2. the accuracy/latency profiles (hit-edge profile -> docs/quant-profile.md, docs/profile/; the
-#      scene-level one, decoding 3 modes as the runtime graph does -> docs/profile-scene/);
+#      scene-level ones, decoding 3 modes as the runtime graph does -> docs/profile-scene/ and
+#      docs/profile-scene-strided/);
 #   3. the int8 files the profiles chose (quant.int8 -> hit/weights/hit-s-int8.onnx, static QDQ,
-#      and hit/weights/hit-s-scene-int8.onnx, the runtime's default, chosen with --cpu-default:
-#      dynamic int8 since session 7; their sections in hit/weights/MODEL_CARD.md).
+#      hit/weights/hit-s-scene-int8.onnx and hit/weights/hit-s-scene-strided-int8.onnx, the
+#      runtime's default since session 8, both chosen with --cpu-default: dynamic int8; their
+#      sections in hit/weights/MODEL_CARD.md).
 # Needs the windows files of scripts/train_all.sh in runs/train (PREP_ONLY=1 bash
 # scripts/train_all.sh builds only those, ~2 min). Usage: bash scripts/derive_weights.sh
 set -euo pipefail
@@ -29,16 +31,21 @@ for r in 25 50; do
         > runs/prune/p$r.log 2>&1 &
 done
 wait
-$BIN/python -m quant.prune $W/hit-s-scene.pt --ratio 0.25 --steps 600 --time-limit-min 0 \
-    --out $W/hit-s-scene-p25.pt --save-unfinetuned runs/prune/hit-s-scene-p25-raw.pt --no-progress \
-    > runs/prune/scene-p25.log 2>&1
-tail -n 3 runs/prune/p25.log runs/prune/p50.log runs/prune/scene-p25.log
+for v in scene scene-strided; do
+    $BIN/python -m quant.prune $W/hit-s-$v.pt --ratio 0.25 --steps 600 --time-limit-min 0 \
+        --out $W/hit-s-$v-p25.pt --save-unfinetuned runs/prune/hit-s-$v-p25-raw.pt --no-progress \
+        > runs/prune/$v-p25.log 2>&1 &
+done
+wait
+tail -n 3 runs/prune/p25.log runs/prune/p50.log runs/prune/scene-p25.log runs/prune/scene-strided-p25.log
 
 echo "== profile"
 $BIN/hit-edge profile --no-progress
 
-$BIN/hit-edge profile --checkpoint $W/hit-s-scene.pt --pruned $W/hit-s-scene-p25.pt --methods minmax percentile \
-    --decode-modes 3 --no-extras --cpu-default --work runs/profile-scene --out docs/profile-scene --no-progress
+for v in scene scene-strided; do
+    $BIN/hit-edge profile --checkpoint $W/hit-s-$v.pt --pruned $W/hit-s-$v-p25.pt --methods minmax percentile \
+        --decode-modes 3 --no-extras --cpu-default --work runs/profile-$v --out docs/profile-$v --no-progress
+done
 
 echo "== the int8 files the profiles chose"
 chosen() {  # chosen PROFILE_JSON: "checkpoint method" of its default
@@ -48,7 +55,9 @@ print(d['checkpoint_path'], d['method'])"
 }
 read -r ckpt method < <(chosen docs/profile/profile.json)
 $BIN/python -m quant.int8 "$ckpt" $W/hit-s-int8.onnx --method "$method" --card $W/MODEL_CARD.md
-read -r ckpt method < <(chosen docs/profile-scene/profile/profile.json)
-$BIN/python -m quant.int8 "$ckpt" $W/hit-s-scene-int8.onnx --method "$method" --decode-modes 3 --card $W/MODEL_CARD.md
+for v in scene scene-strided; do
+    read -r ckpt method < <(chosen docs/profile-$v/profile/profile.json)
+    $BIN/python -m quant.int8 "$ckpt" $W/hit-s-$v-int8.onnx --method "$method" --decode-modes 3 --card $W/MODEL_CARD.md
+done
 echo "wall time: $(( $(date +%s) - start )) s"
 $BIN/python scripts/model_card.py --derived

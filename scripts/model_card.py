@@ -20,7 +20,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ARTIFACTS = {"hit": "hit-s.pt", "hit-ba": "hit-s-ba.pt", "vlstm": "vlstm.pt", "hit-scene": "hit-s-scene.pt"}
+ARTIFACTS = {"hit": "hit-s.pt", "hit-ba": "hit-s-ba.pt", "vlstm": "vlstm.pt", "hit-scene": "hit-s-scene.pt",
+             "hit-scene-strided": "hit-s-scene-strided.pt"}
+EXTRA_VARIANTS = {"hit-scene": "Scene-level variant", "hit-scene-strided": "Strided scene-level variant"}  # own rows
 SCENE_ONNX = "hit-s-scene.onnx"  # the scene-level variant's runtime graph (each agent encoded once per frame)
 SCENE_DECODE_MODES = 3  # its decoder runs the 3 most probable of the 9 modes (quant.export decode_modes)
 
@@ -49,13 +51,15 @@ def acceptance(sim: dict, us: dict) -> str:
     red_u = 1 - hu["rmse_5s"] / cu["rmse_5s"]
     lines.append(f"- US-101 test split, HiT (S) below CV at 2-5 s {_mark(below)}; at 5 s {hu['rmse_5s']:.2f} vs "
                  f"{cu['rmse_5s']:.2f} m ({100 * red_u:.1f} % below, need >= 5 %) {_mark(red_u >= 0.05)}.")
-    if "hit-scene" in sim and "hit-scene" in us:  # the extra variant, its own rows (issue 8 item 7)
-        s_, su = sim["hit-scene"], us["hit-scene"]
+    for name, label in EXTRA_VARIANTS.items():  # the extra variants, their own rows (issue 8 item 7)
+        if name not in sim or name not in us:
+            continue
+        s_, su = sim[name], us[name]
         red_s = 1 - s_["rmse_5s"] / cv["rmse_5s"]
         both = all(s_[f"rmse_{t}s"] < vl[f"rmse_{t}s"] and s_[f"rmse_{t}s"] < ba[f"rmse_{t}s"] for t in (3, 4, 5))
         below_s = all(su[f"rmse_{t}s"] < cu[f"rmse_{t}s"] for t in (2, 3, 4, 5))
         red_su = 1 - su["rmse_5s"] / cu["rmse_5s"]
-        lines.append(f"- Scene-level variant, the same checks: SUMO 5 s {s_['rmse_5s']:.2f} m ({100 * red_s:.1f} % below "
+        lines.append(f"- {label}, the same checks: SUMO 5 s {s_['rmse_5s']:.2f} m ({100 * red_s:.1f} % below "
                      f"CV) {_mark(red_s >= 0.40)}; below V-LSTM and -BA at 3, 4, 5 s {_mark(both)}; US-101 below CV "
                      f"at 2-5 s {_mark(below_s)}, {100 * red_su:.1f} % below at 5 s {_mark(red_su >= 0.05)}.")
     return "\n".join(lines)
@@ -63,15 +67,15 @@ def acceptance(sim: dict, us: dict) -> str:
 
 def module_gains(sim: dict, us: dict) -> str:
     """Behavior module = HiT vs -BA; interaction module + multimodal decoder = -BA vs V-LSTM."""
-    scene = "hit-scene" in sim and "hit-scene" in us
+    extra = [(n, label) for n, label in EXTRA_VARIANTS.items() if n in sim and n in us]
     rows = ["| test set | V-LSTM | -BA | HiT (S) | interaction + decoder (-BA vs V-LSTM) | behavior (HiT vs -BA) |"
-            + (" scene-level | scene-level vs HiT (S) |" if scene else ""),
-            "|---|---|---|---|---|---|" + ("---|---|" if scene else "")]
+            + "".join(f" {label.lower()} | vs HiT (S) |" for _, label in extra),
+            "|---|---|---|---|---|---|" + "---|---|" * len(extra)]
     for name, r in (("SUMO seed 101", sim), ("US-101 test", us)):
         v, b, h = r["vlstm"]["rmse_5s"], r["hit-ba"]["rmse_5s"], r["hit"]["rmse_5s"]
         row = f"| {name} | {v:.2f} | {b:.2f} | {h:.2f} | {100 * (b / v - 1):+.1f} % | {100 * (h / b - 1):+.1f} % |"
-        if scene:
-            sc = r["hit-scene"]["rmse_5s"]
+        for n, _ in extra:
+            sc = r[n]["rmse_5s"]
             row += f" {sc:.2f} | {100 * (sc / h - 1):+.1f} % |"
         rows.append(row)
     return "\n".join(rows) + "\n\n(negative = the module lowers the error)"
@@ -81,9 +85,13 @@ _DERIVED_ROW = re.compile(r"^\| `(?P<name>[^`]+)` \| derived by .*$", re.M)
 
 
 def derived_source(name: str) -> str:
-    """The shipped checkpoint a derived artifact is made from: ``hit-s-scene*`` from the
-    scene-level variant, every other one from ``hit-s.pt``."""
-    return ARTIFACTS["hit-scene"] if name.startswith("hit-s-scene") else ARTIFACTS["hit"]
+    """The shipped checkpoint a derived artifact is made from: ``hit-s-scene-strided*`` from the
+    strided scene-level variant, other ``hit-s-scene*`` from the scene-level variant, every other
+    one from ``hit-s.pt``."""
+    for prefix, name_ in (("hit-s-scene-strided", "hit-scene-strided"), ("hit-s-scene", "hit-scene")):
+        if name.startswith(prefix):
+            return ARTIFACTS[name_]
+    return ARTIFACTS["hit"]
 
 
 def refresh_derived(out: Path = ROOT / "hit" / "weights") -> int:
@@ -104,14 +112,29 @@ def refresh_derived(out: Path = ROOT / "hit" / "weights") -> int:
     return 0
 
 
+def strided_section(run_dir: Path, note: str) -> str:
+    """The card's paragraph on the strided scene-level variant, if the run has it."""
+    if not (run_dir / "hit-scene-strided" / "best.pt").exists():
+        return ""
+    return f"""
+## The strided scene-level variant (`hit-s-scene-strided.pt`, the runtime's source since session 8)
+
+`HiTConfig(scene_level=True, enc_stride=2, dec_stride=5)` (`hit.model`, choice 10): the scene-level
+variant whose encoder GRU reads 2 history steps per step and whose decoder GRU emits 5 points per
+step, 8 + 5 sequential GRU steps instead of 16 + 25. The runtime's model call is bound by those
+sequential steps, not by arithmetic (issue 5). Trained and evaluated like the others
+(`--model hit-scene-strided`), an extra variant with its own rows. {note}
+"""
+
+
 def main(run_dir: Path) -> int:
     out = ROOT / "hit" / "weights"
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for name, fname in ARTIFACTS.items():
         src = run_dir / name / "best.pt"
-        if name == "hit-scene" and not src.exists():
-            continue  # a run without the scene-level variant
+        if name in EXTRA_VARIANTS and not src.exists():
+            continue  # a run without this extra variant
         dst = out / fname
         shutil.copyfile(src, dst)
         hist = json.loads((run_dir / name / "history.json").read_text())
@@ -135,7 +158,9 @@ def main(run_dir: Path) -> int:
     derived_rows = "\n".join(f"| `{p.name}` | derived by `quant.*` from the hit-s weights present before this card: STALE, regenerate | "
                               f"{p.stat().st_size / 1024:.0f} KiB | - | `{sha256(p)}` |" for p in derived)
     budget = (run_dir / "budget.txt").read_text().strip() if (run_dir / "budget.txt").exists() else ""
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    commit_file = run_dir / "commit.txt"  # written by scripts/train_all.sh when it starts
+    commit = (commit_file.read_text().strip() if commit_file.exists() else
+              subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip())
     train_min = (run_dir / "train_min.txt").read_text().strip() if (run_dir / "train_min.txt").exists() else "?"
     wall = (run_dir / "wall_time.txt").read_text().strip() if (run_dir / "wall_time.txt").exists() else "?"
     tcfg = json.loads((run_dir / "hit" / "history.json").read_text())["train_config"]
@@ -144,9 +169,10 @@ def main(run_dir: Path) -> int:
     repro_file = run_dir / "REPRODUCTION.md"  # a second run compared by scripts/compare_runs.py
     reproduction = (f"## Reproduction (within ±3 %)\n\n{repro_file.read_text().strip()}\n\n"
                     if repro_file.exists() else "")
-    note_file = run_dir / "hit-scene" / "NOTE.md"  # e.g. trained later than the others, by the same command
-    scene_note = (note_file.read_text().strip() + " ") if note_file.exists() else ""
-    card = f"""# Model card: HiT (S), -BA, V-LSTM and the scene-level variant
+    notes = {n: (run_dir / n / "NOTE.md") for n in EXTRA_VARIANTS}  # e.g. trained later, by the same command
+    notes = {n: (f.read_text().strip() + " ") if f.exists() else "" for n, f in notes.items()}
+    scene_note = notes["hit-scene"]
+    card = f"""# Model card: HiT (S), -BA, V-LSTM and the scene-level variants
 
 Trained by `{budget + " " if budget else ""}bash scripts/train_all.sh` ({wall}; 2-core CPU, shared with other work while it ran),
 code at commit `{commit}` plus the working-tree changes of the commit that adds these weights.
@@ -201,7 +227,7 @@ module and decoder as in HiT (S). Trained and evaluated like the others (`--mode
 an extra variant with its own rows, not a replacement. {scene_note}Its runtime graph
 `{SCENE_ONNX}` encodes each agent once (`HiT.forward_scene`) and decodes only the
 {SCENE_DECODE_MODES} most probable of the 9 modes (the RMSE of the most likely mode is unchanged).
-
+{strided_section(run_dir, notes["hit-scene-strided"])}
 {reproduction}## Against the acceptance criteria of the model issue (#8)
 
 {acceptance(sim, us)}
@@ -219,14 +245,14 @@ an extra variant with its own rows, not a replacement. {scene_note}Its runtime g
   which carry little driver signal on SUMO (`docs/behavior-check.md`, AUC 0.54).
 """
     (out / "MODEL_CARD.md").write_text(card)
-    from quant.int8 import (  # noqa: PLC0415
-        CARD_HEADING, PROFILE_NOTE, SCENE_CARD_HEADING, SCENE_PROFILE_NOTE, card_section, update_card,
-    )
+    from hit.model import load_checkpoint  # noqa: PLC0415
+    from quant.int8 import card_heading, card_section, metadata, update_card  # noqa: PLC0415
 
     # the int8 runtime graphs (python -m quant.int8 ... --card) keep their sections
-    for name, heading, note in (("hit-s-int8.onnx", CARD_HEADING, PROFILE_NOTE),
-                                ("hit-s-scene-int8.onnx", SCENE_CARD_HEADING, SCENE_PROFILE_NOTE)):
+    for name in ("hit-s-int8.onnx", "hit-s-scene-int8.onnx", "hit-s-scene-strided-int8.onnx"):
         if (out / name).exists():
+            src = out / metadata(out / name).get("hit_edge.source_checkpoint", "?")
+            heading, note = card_heading(load_checkpoint(src)[0].cfg)
             update_card(out / "MODEL_CARD.md", card_section(out / name, out, note, heading))
     print(f"wrote {out / 'MODEL_CARD.md'}")
     return 0

@@ -9,10 +9,11 @@
 # do not depend on the machine's speed: EPOCHS epochs (CAWR cycles of 4) of EPOCH_WINDOWS windows
 # each, a fresh seeded draw per epoch. Default 8 x 56,000 = 3,504 steps of 128 (about 2 passes
 # over the 96,406 training windows; ~0.29 s of one core per HiT step, so ~17 min for the two
-# HiT variants side by side on an idle 2-core machine, then the scene-level variant beside V-LSTM). On a loaded machine use a smaller budget,
+# HiT variants side by side on an idle 2-core machine, then the scene-level variant beside V-LSTM and
+# its strided form, ~7 min). On a loaded machine use a smaller budget,
 # e.g. EPOCHS=4 EPOCH_WINDOWS=40000 (one cycle, 1,252 steps). TRAIN_MIN (minutes per model,
 # default 44) is only a safety net: an epoch cut by it is never kept as best.pt. HiT (S) and -BA
-# train side by side, then the scene-level variant (hit-scene) beside V-LSTM.
+# train side by side, then the scene-level variant (hit-scene) beside V-LSTM, then hit-scene-strided.
 # Then ship: .venv/bin/python scripts/model_card.py OUT_DIR, and regenerate the derived (pruned,
 # int8) artifacts and the profile: bash scripts/derive_weights.sh. PREP_ONLY=1 stops after the
 # scenes and windows.
@@ -28,6 +29,7 @@ US101=../shared/data/ngsim-us101/us101-0750-extract.csv
 export OMP_NUM_THREADS=1 NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}
 mkdir -p "$OUT"
 echo "$TRAIN_MIN" > "$OUT/train_min.txt"
+git rev-parse HEAD > "$OUT/commit.txt"  # the code the models are trained with (scripts/model_card.py)
 start=$(date +%s)
 
 need() {  # need FILE: true if FILE must be (re)built
@@ -64,22 +66,23 @@ echo "EPOCHS=$EPOCHS EPOCH_WINDOWS=$EPOCH_WINDOWS TRAIN_MIN=$TRAIN_MIN" > "$OUT/
 TRAIN="$BIN/hit-edge train $OUT/w-sim-train.npz $OUT/w-us101.npz --threads 1 --epochs $EPOCHS \
        --epoch-windows $EPOCH_WINDOWS \
        --restart-epochs 4 --patience 4 --selected-weight 1 --time-limit-min $TRAIN_MIN --seed 0 --no-progress"
-rm -f "$OUT"/{hit,hit-ba,hit-scene,vlstm}/{last,best}.pt  # never resume or keep a stale best by accident
+rm -f "$OUT"/{hit,hit-ba,hit-scene,hit-scene-strided,vlstm}/{last,best}.pt  # never resume or keep a stale best by accident
 $TRAIN --model hit    --out "$OUT/hit"    > "$OUT/train-hit.log" 2>&1 &
 p1=$!
 $TRAIN --model hit-ba --out "$OUT/hit-ba" > "$OUT/train-hit-ba.log" 2>&1 &
 p2=$!
 wait $p1 $p2
-# the scene-level variant (issue 8 item 7) beside V-LSTM
+# the scene-level variant (issue 8 item 7) beside V-LSTM, then its strided form (choice 10, the runtime's)
 $TRAIN --model hit-scene --out "$OUT/hit-scene" > "$OUT/train-hit-scene.log" 2>&1 &
 p3=$!
 $TRAIN --model vlstm --out "$OUT/vlstm" > "$OUT/train-vlstm.log" 2>&1
+$TRAIN --model hit-scene-strided --out "$OUT/hit-scene-strided" > "$OUT/train-hit-scene-strided.log" 2>&1
 wait $p3
 tail -n 2 "$OUT"/train-*.log
 
 echo "== evaluate"
 CK="--checkpoint hit=$OUT/hit/best.pt --checkpoint hit-ba=$OUT/hit-ba/best.pt --checkpoint vlstm=$OUT/vlstm/best.pt
-    --checkpoint hit-scene=$OUT/hit-scene/best.pt"
+    --checkpoint hit-scene=$OUT/hit-scene/best.pt --checkpoint hit-scene-strided=$OUT/hit-scene-strided/best.pt"
 $BIN/hit-edge eval "$OUT/w-us101.npz" --split test $CK --threads 1 --out "$OUT/eval-us101" --no-progress
 $BIN/hit-edge eval "$OUT/w-sim-test.npz" --split all $CK --threads 1 --out "$OUT/eval-sim" --no-progress
 total=$(( $(date +%s) - start ))

@@ -150,13 +150,38 @@ class OneByOne(TrackBuffers):
         return slots, cont
 
 
+class NumpyWrite(OneByOne):
+    """... and whose tick write is the numpy form ``edge.buffers.write_ticks`` replaced: the
+    reference of that kernel."""
+
+    def _write(self, t, slots, cont, states, ticks):
+        if ticks.size and len(slots):
+            tau = ticks.astype(np.float64) * self.step_s          # (K,)
+            t_prev = self.last_t[slots]                            # (M,)
+            s_prev = self.last_state[slots]                        # (M, 6)
+            eps = self.cfg.time_eps_s
+            span = np.where(cont, t - t_prev, 1.0)
+            w = (tau[None, :] - t_prev[:, None]) / span[:, None]  # (M, K)
+            in_cont = cont[:, None] & (tau[None, :] > t_prev[:, None] + eps) & (tau[None, :] <= t + eps)
+            on_new = ~cont[:, None] & (np.abs(tau[None, :] - t) <= eps)
+            w = np.where(on_new, 1.0, np.clip(w, 0.0, 1.0))
+            oi, ki = np.nonzero(in_cont | on_new)
+            if oi.size:
+                vals = s_prev[oi] + w[oi, ki, None] * (states[oi] - s_prev[oi])
+                cells = ticks[ki] % self.cells
+                self.ring[slots[oi], cells] = vals
+                self.ring_tick[slots[oi], cells] = ticks[ki]
+        self.last_t[slots] = t
+        self.last_state[slots] = states
+
+
 def test_vectorized_ingest_equals_one_by_one_under_churn():
     """Id reuse (jumps), gaps, dropouts and a buffer small enough to evict: the vectorized
     continuation checks give the same keys, slots, restarts and ring as the one-by-one loop,
     and eviction takes only tracks missing from the frame (before session 7 a new object could
     evict a track seen earlier in the same frame: two objects on one slot)."""
     rng = np.random.default_rng(11)
-    fast, slow = TrackBuffers(GridConfig(), capacity=24), OneByOne(GridConfig(), capacity=24)
+    fast, slow = TrackBuffers(GridConfig(), capacity=24), NumpyWrite(GridConfig(), capacity=24)
     pos = rng.uniform(0, 200, (40, 2))
     for j in range(300):
         t = 50.0 + 0.1 * j + (0.7 if j > 150 else 0.0)           # one gap of 0.8 s
@@ -174,3 +199,28 @@ def test_vectorized_ingest_equals_one_by_one_under_churn():
     assert fast.restarts["jump"] > 10 and fast.restarts["gap"] > 0 and fast.restarts["evicted: buffer full"] > 0
     np.testing.assert_array_equal(fast.ring_tick, slow.ring_tick)
     np.testing.assert_array_equal(fast.ring, slow.ring)
+
+
+@pytest.mark.parametrize("phases", [1, 2, 3])
+def test_tick_write_kernel_equals_numpy_at_jittered_rates(phases):
+    """``write_ticks`` (numba) against the numpy form, bit for bit: ~13 Hz input with jitter,
+    dropouts, one long silence (more ticks than ring cells finalised by one frame), all six
+    columns moving, so interpolation weights strictly between 0 and 1 occur."""
+    rng = np.random.default_rng(5 + phases)
+    cfg = GridConfig(phases=phases)
+    fast, slow = TrackBuffers(cfg, capacity=32), NumpyWrite(cfg, capacity=32)
+    t, fractional = 100.0, 0
+    for j in range(260):
+        t += 0.077 + rng.uniform(-0.01, 0.01) + (4.0 if j == 130 else 0.0)
+        ids = np.sort(rng.choice(30, size=int(rng.integers(8, 25)), replace=False)).astype(np.int64)
+        st = np.column_stack([ids * 4.0 + 25.0 * t, ids * 0.5 + np.sin(t), rng.normal(25, 2, (len(ids), 4))])
+        a, b = fast.ingest(t, ids, st), slow.ingest(t, ids, st)
+        np.testing.assert_array_equal(a.slots, b.slots)
+        np.testing.assert_array_equal(a.ticks, b.ticks)
+        tau = a.ticks * fast.step_s
+        fractional += int(((tau > t - 0.077) & (np.abs(tau - t) > 1e-3)).sum())
+    assert fractional > 50
+    np.testing.assert_array_equal(fast.ring_tick, slow.ring_tick)
+    np.testing.assert_array_equal(fast.ring, slow.ring)
+    np.testing.assert_array_equal(fast.last_state, slow.last_state)
+    np.testing.assert_array_equal(fast.last_t, slow.last_t)

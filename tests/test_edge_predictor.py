@@ -168,7 +168,7 @@ def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us1
     assert np.median(d) == 0 and d.max() < 1.0
 
 
-@pytest.mark.parametrize("model", ["hit-s-scene.onnx", "hit-s-scene-int8.onnx"])
+@pytest.mark.parametrize("model", ["hit-s-scene.onnx", "hit-s-scene-strided-int8.onnx"])
 def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
     """OnnxPredictor(batch_parts=2) runs a batch as two concurrent calls on halves of it; each
     half keeps only the agents its windows name. fp32: the same numbers up to summation order.

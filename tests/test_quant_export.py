@@ -4,7 +4,8 @@
 - the exported graph contains only allow-listed operators (no GRU, LSTM, RNN, Loop, Scan, If);
 - ONNX Runtime reproduces PyTorch to <= 1e-5 at batch 1, 24 and 64 (exported with batch 4),
   with fewer nodes than traced (dynamic node axis), for the shipped checkpoint, a random
-  model and a pruned-shape model (smaller GRUs, 3 heads), and a 2-layer encoder.
+  model and a pruned-shape model (smaller GRUs, 3 heads), a 2-layer encoder, and strided
+  recurrences (choice 10), windowed and scene-level.
 """
 import numpy as np
 import pytest
@@ -66,7 +67,8 @@ def _model(cfg: HiTConfig, seed: int) -> HiT:
 def _check(model, path):
     counts = check_ops(path)  # raises on a forbidden / unknown op
     assert not set(counts) & FORBIDDEN_OPS
-    assert counts.get("MatMul", 0) + counts.get("Gemm", 0) >= 2 * model.cfg.hist_steps  # the unrolled steps
+    cfg = model.cfg  # the unrolled steps: one MatMul/Gemm per GRU step of each recurrence, at least
+    assert counts.get("MatMul", 0) + counts.get("Gemm", 0) >= cfg.hist_steps // cfg.enc_stride + cfg.dec_steps
     for b, seed in ((1, 11), (24, 12), (64, 13)):
         err = parity_errors(model, path, batch=b, seed=seed)
         assert err["scaled"] <= TOL, (b, err)
@@ -79,6 +81,8 @@ def _check(model, path):
     ("pruned-shape", HiTConfig(enc_units=40, enc_channels=tuple(sorted({*range(0, 64, 2), *range(1, 17, 2)})), dec_units=48, n_heads=3,
                                head_dim=16)),
     ("two-layer-encoder", HiTConfig(enc_layers=2, d_model=32, n_heads=2, use_behavior=False)),
+    ("strided", HiTConfig(enc_stride=2, dec_stride=5)),  # choice 10
+    ("strided-scene", HiTConfig(scene_level=True, enc_stride=4, dec_stride=5, enc_units=48, dec_units=40)),
 ])
 def test_export_allow_list_and_parity(tmp_path, name, cfg):
     model = _model(cfg, seed=len(name))

@@ -216,10 +216,10 @@ def test_card_section_records_provenance_and_replaces_itself(models, tmp_path):
     assert "stale" in card_section(art, wdir)
 
 
-@pytest.mark.parametrize("name", ["hit-s-int8.onnx", "hit-s-scene-int8.onnx"])
+@pytest.mark.parametrize("name", ["hit-s-int8.onnx", "hit-s-scene-int8.onnx", "hit-s-scene-strided-int8.onnx"])
 def test_shipped_int8_artifact_if_present(name):
-    """hit/weights/hit-s-int8.onnx (static QDQ) and hit-s-scene-int8.onnx (the runtime default,
-    dynamic int8; when shipped): all MatMul/Gemm int8 (the dynamic graph: all with a constant
+    """hit/weights/hit-s-int8.onnx (static QDQ), hit-s-scene-int8.onnx and
+    hit-s-scene-strided-int8.onnx (the runtime default since session 8; both dynamic int8): all MatMul/Gemm int8 (the dynamic graph: all with a constant
     weight), allow-listed ops, provenance matching a shipped checkpoint, predictions close to that
     checkpoint in PyTorch (on the modes the graph decoded)."""
     from hit.model import load_checkpoint
@@ -231,7 +231,7 @@ def test_shipped_int8_artifact_if_present(name):
         pytest.skip("no int8 artifact shipped yet")
     meta = metadata(art)
     dynamic = meta["hit_edge.quantization"].startswith("int8 dynamic")
-    assert dynamic == (name == "hit-s-scene-int8.onnx")
+    assert dynamic == name.startswith("hit-s-scene")
     require_int8_matmuls(art, weights_only=dynamic)
     check_ops(art)
     src = WEIGHTS / meta["hit_edge.source_checkpoint"]

@@ -76,9 +76,10 @@ def _params_by_hand(enc: int, dec: int, heads: int, dk: int = 16, d: int = 64, e
 # ---------------------------------------------------------------- exactness of slicing
 
 
-@pytest.mark.parametrize("use_behavior", [True, False])
-def test_sliced_model_equals_zeroed_full_model(use_behavior):
-    model = _model(1, use_behavior=use_behavior)
+@pytest.mark.parametrize("extra", [dict(use_behavior=True), dict(use_behavior=False),
+                                   dict(scene_level=True, enc_stride=2, dec_stride=5)])  # choice 10
+def test_sliced_model_equals_zeroed_full_model(extra):
+    model = _model(1, **extra)
     keep = _random_keep(model, 3, n_enc=40, n_dec=33, n_heads=2)
     small, zeroed = prune_model(model, keep), zeroed_copy(model, keep)
     for seed, n_nodes in ((0, None), (1, 7)):

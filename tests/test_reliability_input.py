@@ -370,3 +370,32 @@ def test_sanitizer_bounds_come_from_the_edge_config(tmp_path):
     _, d_default = default.process(frame)
     assert d_default.predicted == 2 and sum(d_default.invalid.values()) == 0
     assert d_strict.predicted == 1 and sum(d_strict.invalid.values()) == 1
+
+
+def test_stack_within_limits_agrees_with_check_states():
+    """The one-call fast path (``edge.sanitize.stack_within_limits``) against the numpy checks
+    (``FrameSanitizer.check_states``, the reference): the same states, and "every row passes as
+    it is" exactly when the checks keep every row and change nothing (no missing acceleration)."""
+    from edge.sanitize import stack_within_limits
+
+    c = SanitizeConfig()
+    san = FrameSanitizer(c)
+    rng = np.random.default_rng(8)
+    seen = Counter()
+    for _ in range(400):
+        n = int(rng.integers(0, 12))
+        st = np.column_stack([rng.uniform(-1, 1, (n, 2)) * c.max_abs_position_m * 1.02,
+                              rng.uniform(-1, 1, (n, 2)) * c.max_speed_mps * 0.75,
+                              rng.uniform(-1, 1, (n, 2)) * c.max_abs_accel_mps2 * 1.02])
+        if n and rng.random() < 0.3:
+            st[rng.integers(n), rng.integers(6)] = rng.choice([np.nan, np.inf, -np.inf])
+        got, ok = stack_within_limits(*st.T.copy(), float(c.max_abs_position_m), float(c.max_abs_accel_mps2),
+                                      float(c.max_speed_mps))
+        np.testing.assert_array_equal(got, st)
+        ref = st.copy()
+        stats = Counter()
+        kept = san.check_states(ref, Counter(), stats)
+        expect = len(kept) == n and not stats["acceleration missing"]
+        assert ok == expect
+        seen[ok] += 1
+    assert seen[True] > 40 and seen[False] > 40
