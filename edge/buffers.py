@@ -109,6 +109,30 @@ class IngestResult:
     skipped_ticks: int = 0
 
 
+@njit(cache=True)
+def gather_agents(ring, ring_tick, slots, ticks, ox, oy):  # pragma: no cover
+    """Histories of agents ``slots (A,) int64`` at ``ticks (T,) int64`` in one numba pass:
+    ``(A, T, 6) float32`` (x - ox, y - oy in float64, then rounded to float32; 0 where absent)
+    and ``(A, T) bool`` present (``TrackBuffers.agent_history``)."""
+    n_cells = ring.shape[1]
+    hist = np.zeros((slots.shape[0], ticks.shape[0], 6), np.float32)
+    mask = np.zeros((slots.shape[0], ticks.shape[0]), np.bool_)
+    for a in range(slots.shape[0]):
+        s = slots[a]
+        if s < 0:
+            continue
+        for j in range(ticks.shape[0]):
+            c = ticks[j] % n_cells
+            if ring_tick[s, c] != ticks[j]:
+                continue
+            mask[a, j] = True
+            hist[a, j, 0] = ring[s, c, 0] - ox
+            hist[a, j, 1] = ring[s, c, 1] - oy
+            for f in range(2, 6):
+                hist[a, j, f] = ring[s, c, f]
+    return hist, mask
+
+
 class TrackBuffers:
     """Ring buffers of ``capacity`` track instances on the grid of ``cfg.phases`` interleaved
     ``cfg.dt`` grids (see module doc)."""
@@ -193,6 +217,11 @@ class TrackBuffers:
     def slot_of_key(self, key: int) -> int:
         """Slot of a live track instance key (-1 if it is gone)."""
         return self._slot_of_key.get(int(key), -1)
+
+    def slots_of_keys(self, keys) -> np.ndarray:
+        """``slot_of_key`` of each of ``keys`` (iterable of int): (len,) int64."""
+        get = self._slot_of_key.get
+        return np.array([get(k, -1) for k in keys], np.int64)
 
     # ---- ingest -----------------------------------------------------------------------------
     def ingest(self, t: float, ids: np.ndarray, states: np.ndarray) -> IngestResult:
@@ -290,6 +319,14 @@ class TrackBuffers:
         hist = self.ring[safe[:, None, :], cells[None, :, None]]                                 # (B,T,N,6)
         hist = np.where(mask[..., None], hist, 0.0)
         return hist, mask
+
+    def agent_history(self, slots: np.ndarray, k: int, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Each agent's window ending at tick ``k`` for slots ``(A,) int64`` (-1 absent), translated
+        by ``origin`` (x, y metres, float64 subtraction): ``(A, T, 6) float32`` (0 where absent)
+        and ``(A, T) bool`` -- ``history`` of one row, transposed, translated and cast in one call
+        (the scene-level model's ``agent_hist``, ``agent_mask``)."""
+        return gather_agents(self.ring, self.ring_tick, np.asarray(slots, np.int64), self.window_ticks(k),
+                             float(origin[0]), float(origin[1]))
 
     def __len__(self) -> int:
         return len(self._slot_of_id)

@@ -441,17 +441,15 @@ class EdgeRuntime:
         uniq, inv = np.unique(node_keys[present], return_inverse=True)
         node_agent = np.zeros(node_keys.shape, np.int64)
         node_agent[present] = inv
-        slots = np.array([self.buffers.slot_of_key(k) for k in uniq.tolist()], np.int64)
-        hist, mask = self.buffers.history(slots[None, :], ph.tick)              # (1,T,A,6), (1,T,A)
-        hist, mask = hist[0].transpose(1, 0, 2), mask[0].T                      # (A,T,6), (A,T)
-        if not mask[node_agent[:, 0], -1].all():
+        slots = self.buffers.slots_of_keys(uniq.tolist())
+        buf, cell = self.buffers, ph.tick % self.buffers.cells
+        tslots = slots[node_agent[:, 0]]                                        # (B,) the targets' slots
+        if not (buf.ring_tick[tslots, cell] == ph.tick).all():
             raise ConfigError("scene_inputs: every target must be present at t0")
-        origin = hist[node_agent[:, 0], -1, 0:2].copy()                         # (B,2)
-        agent_hist = hist.copy()
-        agent_hist[..., 0:2] -= origin[0]
-        agent_hist *= mask[..., None]
+        origin = buf.ring[tslots, cell, 0:2]                                    # (B,2) float64, a copy
+        agent_hist, mask = buf.agent_history(slots, ph.tick, origin[0])         # (A,T,6) f32, (A,T)
         node_mask = present & mask[node_agent, -1]
-        inputs = {"agent_hist": agent_hist.astype(np.float32), "agent_mask": np.ascontiguousarray(mask),
+        inputs = {"agent_hist": agent_hist, "agent_mask": mask,
                   "node_agent": node_agent, "node_mask": node_mask,
                   **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in feats.items()}}
         return inputs, origin

@@ -224,3 +224,29 @@ def test_tick_write_kernel_equals_numpy_at_jittered_rates(phases):
     np.testing.assert_array_equal(fast.ring, slow.ring)
     np.testing.assert_array_equal(fast.last_state, slow.last_state)
     np.testing.assert_array_equal(fast.last_t, slow.last_t)
+
+
+def test_agent_history_equals_history_translated_and_cast():
+    """``agent_history`` (one numba pass) against ``history`` of one row, transposed, translated
+    in float64 and cast to float32 (the reference): the same mask, the same present values,
+    0 where absent; slot -1 is an absent agent."""
+    rng = np.random.default_rng(3)
+    buf = TrackBuffers(GridConfig(phases=2), capacity=16)
+    t = 10.0
+    for j in range(60):
+        t += 0.1
+        ids = np.sort(rng.choice(12, size=int(rng.integers(4, 12)), replace=False)).astype(np.int64)
+        st = np.column_stack([1.0e5 + ids * 7.0 + 30.0 * t, 2.0e4 + np.cos(t + ids), rng.normal(0, 3, (len(ids), 4))])
+        buf.ingest(t, ids, st)
+    k = buf.last_tick
+    slots = np.array([*range(12), -1], np.int64)
+    origin = (100_123.456, 20_001.5)
+    got, gmask = buf.agent_history(slots, k, origin)
+    hist, mask = buf.history(slots[None, :], k)
+    ref = hist[0].transpose(1, 0, 2).copy()
+    ref[..., 0] -= origin[0]
+    ref[..., 1] -= origin[1]
+    ref = np.where(mask[0].T[..., None], ref, 0.0).astype(np.float32)
+    np.testing.assert_array_equal(gmask, mask[0].T)
+    np.testing.assert_array_equal(got, ref)
+    assert got.dtype == np.float32 and gmask[:-1].any() and not gmask[-1].any() and not gmask.all()
