@@ -78,7 +78,7 @@ from .buffers import TrackBuffers
 from .config import EdgeConfig
 from .overload import ABORT_REASON, OVERLOAD_REASON, CostModel, plan
 from .predictor import CVPredictor, ModelCallAborted, Predictor, cv_points, make_predictor, note_inference_failure
-from .sanitize import CV_ONLY, REJECT, RESET, FrameSanitizer
+from .sanitize import CV_ONLY, REJECT, RESET, FrameSanitizer, stack_within_limits
 
 _STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
 
@@ -139,6 +139,13 @@ class EdgeRuntime:
         for k in range(3):
             st[:, 1] += 2.0
             f.step(np.array([1, 2]), st)
+        # the buffers' and the object checks' numba kernels: a first call loads each from the numba
+        # cache (~10 ms: the budget harness saw it as frame 0's buffering stage)
+        buf = TrackBuffers(self.cfg.grid, capacity=4)
+        for k in range(3):
+            buf.ingest(1.0 + k * buf.step_s, np.array([1, 2]), st)
+        buf.agent_history(np.array([0, -1]), buf.last_tick, (0.0, 0.0))
+        stack_within_limits(*np.zeros((6, 2)), 1.0, 1.0, 1.0)
         self.predictor.warmup(self.cfg.budget.n_nodes, self.cfg.grid.hist_steps)
         if self.use_model and self.cfg.budget.frame_budget_ms is not None:
             self._calibrate_cost()

@@ -260,3 +260,30 @@ def test_gc_heap_is_frozen_while_the_loop_runs_and_unfrozen_after(us101_frames, 
     else:
         assert seen == [0, 0, 0]
     assert gc.get_freeze_count() == 0
+
+
+def test_warmup_compiles_every_numba_kernel_of_a_frame():
+    """After ``EdgeRuntime.warmup`` in a fresh process, every numba kernel a frame calls has a
+    compiled signature, so no frame pays for loading or compiling one (before session 8 the
+    buffers' and the object checks' kernels were first called by frame 0: 16 ms in the budget
+    harness)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = """
+from edge.config import EdgeConfig
+from edge.runtime import EdgeRuntime
+import edge.buffers, edge.sanitize, featurizer.kernels_window as kw
+rt = EdgeRuntime(EdgeConfig())
+kernels = {"write_ticks": edge.buffers.write_ticks, "gather_agents": edge.buffers.gather_agents,
+           "stack_within_limits": edge.sanitize.stack_within_limits, "stream_frame_serial": kw.stream_frame_serial}
+before = {k: len(f.signatures) for k, f in kernels.items()}
+rt.warmup()
+print({k: (before[k], len(f.signatures)) for k, f in kernels.items()})
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parent.parent)
+    assert out.returncode == 0, out.stderr
+    counts = eval(out.stdout.strip().splitlines()[-1])  # noqa: S307 - our own subprocess's dict
+    assert all(b == 0 and a >= 1 for b, a in counts.values()), counts
