@@ -209,8 +209,12 @@ class FrameSanitizer:
         (M, 6) float64 x, y [m], vx, vy [m/s], ax, ay [m/s²], non-finite ax/ay set to 0).
         Rejected rows are counted in ``invalid`` by reason (module docstring)."""
         tr, c = frame.tracks, self.cfg
-        st, ok = stack_within_limits(*(np.asarray(getattr(tr, col), np.float64) for col in _STATE_COLS),
-                                     float(c.max_abs_position_m), float(c.max_abs_accel_mps2), float(c.max_speed_mps))
+        cols = [np.asarray(getattr(tr, col), np.float64) for col in _STATE_COLS]
+        if all(a.flags.c_contiguous and a.flags.writeable for a in cols):   # the kernel's one compiled type
+            st, ok = stack_within_limits(*cols, float(c.max_abs_position_m), float(c.max_abs_accel_mps2),
+                                         float(c.max_speed_mps))
+        else:                                                    # e.g. read-only views: the numpy checks
+            st, ok = np.stack(cols, axis=1), False
         if ok:                                                   # the usual frame: every row as it is
             return np.arange(len(st), dtype=np.int64), np.asarray(tr.track_id, np.int64).copy(), st
         idx = self.check_states(st, invalid, stats, where=f"{frame.source!r} seq {frame.seq}",

@@ -399,3 +399,25 @@ def test_stack_within_limits_agrees_with_check_states():
         assert ok == expect
         seen[ok] += 1
     assert seen[True] > 40 and seen[False] > 40
+
+
+def test_read_only_columns_take_the_numpy_checks_with_the_same_result():
+    """A frame whose columns are read-only views (any source may hand such arrays over) is
+    checked by the numpy path, not by a second compiled type of the numba kernel, with the same
+    rows and states."""
+    from edge.sanitize import stack_within_limits
+
+    rng = np.random.default_rng(2)
+    cols = {k: rng.normal(0, 5, 6) for k in ("x", "y", "vx", "vy", "ax", "ay")}
+    cols["vx"][2] = 500.0                                       # one extreme speed
+    ro = {k: np.frombuffer(v.tobytes(), np.float64) for k, v in cols.items()}
+    assert not ro["x"].flags.writeable
+    frames = [TrackFrame("s", 1.0, 0, Tracks.from_columns(track_id=np.arange(6), t=np.ones(6), **c))
+              for c in (cols, ro)]
+    assert not frames[1].tracks.x.flags.writeable                # kept as given
+    n_sig = len(stack_within_limits.signatures)
+    got = [FrameSanitizer().objects(f, Counter(), Counter()) for f in frames]
+    for a, b in zip(got[0], got[1]):
+        np.testing.assert_array_equal(a, b)
+    assert list(got[0][0]) == [0, 1, 3, 4, 5]
+    assert len(stack_within_limits.signatures) <= max(n_sig, 1)
