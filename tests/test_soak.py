@@ -1,6 +1,7 @@
 """Soak (issue 7 item 4): the CI-sized run (2,000 frames x 64 objects, the shipped fp32 model,
 1 thread) through EdgeRuntime + StreamingLoop over the in-process transport, plus the pieces it
 relies on (the synthetic traffic, the RSS probe). The hour-long run is `hit-edge soak`."""
+import gc
 import json
 import resource
 
@@ -11,6 +12,7 @@ from reliability.soak import FRAME_DT, MB, SoakConfig, SyntheticTraffic, rss_byt
 
 
 def test_rss_probe_follows_an_allocation():
+    gc.collect()   # garbage of earlier tests freed now, not during the measurement (seen once: growth 0)
     before = rss_bytes()
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss       # Linux: KiB
     assert 0 < before <= peak_kb * 1024 * 1.01 + 4 * MB
