@@ -15,7 +15,7 @@ is answered). Sinks: ``zenoh`` publishes on ``hit/predictions/<source>`` and
 The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.export`` /
 ``python -m quant.int8``), else the config's ``model`` part, else the shipped runtime default
 ``hit/weights/hit-s-scene-strided-int8.onnx`` (the strided scene-level HiT (S) variant: each agent
-encoded once per frame, 8 + 5 sequential GRU steps, ``hit.model`` choices 9 and 10; 25 %-pruned,
+encoded once per frame, 4 + 5 sequential GRU steps, ``hit.model`` choices 9 and 10; 25 %-pruned,
 int8 dynamic, the 3 most probable modes decoded; ``hit/weights/MODEL_CARD.md``)
 if present, else constant velocity for every object (said on stderr). A summary goes to stderr at the end.
 """
@@ -33,7 +33,7 @@ from hit.errors import ConfigError
 from .config import EdgeConfig, ModelConfig, load_config
 
 #: the runtime's default model: the strided scene-level HiT (S) variant (each agent encoded once per
-#: frame, 2 history steps per encoder GRU step, 5 points per decoder GRU step), 25 %-pruned, int8
+#: frame, 4 history steps per encoder GRU step, 5 points per decoder GRU step), 25 %-pruned, int8
 #: dynamic, decoding its 3 most probable modes (hit/weights/MODEL_CARD.md)
 DEFAULT_ONNX = Path(__file__).resolve().parent.parent / "hit" / "weights" / "hit-s-scene-strided-int8.onnx"
 

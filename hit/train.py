@@ -73,7 +73,7 @@ MODEL_CHOICES = {
     "hit-ba": ("hit", {"use_behavior": False}),
     "hit-gate1": ("hit", {"beh_gate_init": 1.0}),
     "hit-scene": ("hit", {"scene_level": True}),
-    "hit-scene-strided": ("hit", {"scene_level": True, "enc_stride": 2, "dec_stride": 5}),
+    "hit-scene-strided": ("hit", {"scene_level": True, "enc_stride": 4, "dec_stride": 5}),
     "vlstm": ("vlstm", {}),
 }
 SPLIT_NAMES = {"train": 0, "val": 1, "test": 2}
@@ -403,8 +403,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", choices=sorted(MODEL_CHOICES), default=d.model,
                         help="hit = HiT (S); hit-ba = without the behavior module; hit-scene = the scene-level "
                              "variant (each agent encoded once per frame, hit.model choice 9); hit-scene-strided = the scene-level "
-                             "variant with 2 history steps per encoder GRU step and 5 points per decoder GRU step "
-                             "(choice 10: 8 + 5 sequential steps instead of 16 + 25, for the runtime); vlstm = target-only LSTM; "
+                             "variant with 4 history steps per encoder GRU step and 5 points per decoder GRU step "
+                             "(choice 10: 4 + 5 sequential steps instead of 16 + 25, for the runtime); vlstm = target-only LSTM; "
                              "hit-gate1 = HiT (S) with its behavior gate started at 1 (HiTConfig.beh_gate_init; an "
                              "experiment, docs/behavior-check.md)")
     parser.add_argument("--epochs", type=int, default=d.epochs)

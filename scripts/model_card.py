@@ -119,9 +119,9 @@ def strided_section(run_dir: Path, note: str) -> str:
     return f"""
 ## The strided scene-level variant (`hit-s-scene-strided.pt`, the runtime's source since session 8)
 
-`HiTConfig(scene_level=True, enc_stride=2, dec_stride=5)` (`hit.model`, choice 10): the scene-level
-variant whose encoder GRU reads 2 history steps per step and whose decoder GRU emits 5 points per
-step, 8 + 5 sequential GRU steps instead of 16 + 25. The runtime's model call is bound by those
+`HiTConfig(scene_level=True, enc_stride=4, dec_stride=5)` (`hit.model`, choice 10): the scene-level
+variant whose encoder GRU reads 4 history steps per step and whose decoder GRU emits 5 points per
+step, 4 + 5 sequential GRU steps instead of 16 + 25. The runtime's model call is bound by those
 sequential steps, not by arithmetic (issue 5). Trained and evaluated like the others
 (`--model hit-scene-strided`), an extra variant with its own rows. {note}
 """

@@ -1,6 +1,7 @@
 """The runtime's overload policy (edge.overload): the cost model, the plan, and that the farthest
 targets go to constant velocity first, counted in diagnostics, with the invariant intact."""
 import math
+import time
 
 import numpy as np
 import pytest
@@ -229,7 +230,9 @@ def test_chunks_are_as_large_as_half_the_time_left_allows(per_target_ms, expect)
 
 def test_a_model_call_past_its_abort_deadline_is_stopped_and_its_targets_get_cv():
     """abort_margin (edge.watchdog): the plan lets every target in (TokenCost), but the frame's
-    abort deadline (0.5 x 2 ms after receipt) has passed by the time the call runs."""
+    abort deadline (0.5 x 2 ms after receipt) has passed by the time the call runs: the frame
+    was received 5 ms before ``process`` starts (a fixed ``t_start``, so the outcome does not
+    depend on how fast the steps before the call run: they take under 1 ms since session 8)."""
     from edge.overload import ABORT_REASON
 
     ld = make_load(LoadConfig(n_objects=24))
@@ -244,7 +247,7 @@ def test_a_model_call_past_its_abort_deadline_is_stopped_and_its_targets_get_cv(
         free.process(f)
     p_free, _ = free.process(frames[40])
     eligible = int((~p_free.cv_fallback).sum())
-    p, d = rt.process(frames[40])
+    p, d = rt.process(frames[40], t_start=time.perf_counter() - 0.005)
     assert eligible > 8
     assert d.shed[ABORT_REASON] == eligible and p.cv_fallback.all()
     assert rt.stats["model calls aborted"] >= 1 and rt.stats[ABORT_REASON] >= eligible
@@ -254,8 +257,6 @@ def test_a_model_call_past_its_abort_deadline_is_stopped_and_its_targets_get_cv(
 
 @pytest.mark.parametrize("parts", [1, 2])
 def test_watchdog_aborts_a_late_call_and_leaves_the_next_one_alone(parts):
-    import time
-
     from edge.predictor import ModelCallAborted, OnnxPredictor
 
     pr = OnnxPredictor(DEFAULT_ONNX, batch_parts=parts)     # 2: both batch parts see the abort

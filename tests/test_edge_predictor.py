@@ -174,7 +174,9 @@ def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
     half keeps only the agents its windows name. fp32: the same numbers up to summation order.
     Dynamic int8 (the runtime default) quantizes each call's activations with that call's own
     per-tensor scale, so a target's numbers depend a little on its batch: mode probabilities
-    within 0.05 and, where the same modes are decoded, μ within centimetres for most targets."""
+    within 0.08 (measured over these 163 targets: median 0.002, max 0.061 for the strided default,
+    0.040 for the session-7 default) and, where the same modes are decoded, μ within centimetres
+    for most targets."""
     from edge.cli import DEFAULT_ONNX
 
     path = DEFAULT_ONNX.parent / model
@@ -189,7 +191,7 @@ def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
         np.testing.assert_array_equal(named[half["node_agent"]], inputs["node_agent"][b // 2:])
         (ta, pa), (tb, pb) = whole.predict(inputs), split.predict(inputs)
         assert ta.shape == tb.shape and pa.shape == pb.shape
-        np.testing.assert_allclose(pb, pa, atol=1e-5 if model == "hit-s-scene.onnx" else 0.05)
+        np.testing.assert_allclose(pb, pa, atol=1e-5 if model == "hit-s-scene.onnx" else 0.08)
         same = (np.argsort(-pa, axis=1, kind="stable") == np.argsort(-pb, axis=1, kind="stable")).all(axis=1)
         diffs.append(np.abs(ta - tb)[same, ..., :2].reshape(int(same.sum()), -1).max(axis=1))
         n_calls += 1

@@ -110,4 +110,4 @@ def test_stride_defaults_and_validation():
             replace(cfg, **bad)
     kind, extra = MODEL_CHOICES["hit-scene-strided"]
     m = build_model(kind, extra)
-    assert (m.cfg.scene_level, m.cfg.enc_stride, m.cfg.dec_stride) == (True, 2, 5)
+    assert (m.cfg.scene_level, m.cfg.enc_stride, m.cfg.dec_stride) == (True, 4, 5)
