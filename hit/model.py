@@ -123,7 +123,11 @@ Choices where the paper is ambiguous or inconsistent (each is tested or stated):
    per-step features concatenated before the embedding; T/s GRU steps). With ``dec_stride = s``
    the decoder GRU runs F/s steps and its output Linear emits s points (5 numbers each) per
    step, point f = s·k + j of GRU step k. Same inputs, outputs and loss; a variant with its
-   own rows in every table.
+   own rows in every table. The runtime's (``--model hit-scene-strided``): scene-level,
+   enc_stride 4, dec_stride 5, so 4 + 5 steps -- as accurate as the scene-level variant on
+   both test sets and ~0.6x its model call (hit/weights/MODEL_CARD.md, README "Runtime
+   speed"); enc_stride 2 was worse on SUMO (3.84 against 3.75 m at 5 s). Why 5 points per
+   step and not 25: the decoder stays a recurrence over the horizon, as in the paper.
 
 ONNX: ``forward`` has no data-dependent Python control flow; GRUs are single
 ``nn.GRU`` modules (``batch_first``) that issue 4 may unroll into MatMul ops;
