@@ -88,9 +88,9 @@ def derived_source(name: str) -> str:
     """The shipped checkpoint a derived artifact is made from: ``hit-s-scene-strided*`` from the
     strided scene-level variant, other ``hit-s-scene*`` from the scene-level variant, every other
     one from ``hit-s.pt``."""
-    for prefix, name_ in (("hit-s-scene-strided", "hit-scene-strided"), ("hit-s-scene", "hit-scene")):
+    for prefix, variant in (("hit-s-scene-strided", "hit-scene-strided"), ("hit-s-scene", "hit-scene")):
         if name.startswith(prefix):
-            return ARTIFACTS[name_]
+            return ARTIFACTS[variant]
     return ARTIFACTS["hit"]
 
 
