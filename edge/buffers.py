@@ -219,7 +219,7 @@ class TrackBuffers:
         return self._slot_of_key.get(int(key), -1)
 
     def slots_of_keys(self, keys) -> np.ndarray:
-        """``slot_of_key`` of each of ``keys`` (iterable of int): (len,) int64."""
+        """``slot_of_key`` of each of ``keys`` (iterable of int; -1, an absent node, gives -1): (len,) int64."""
         get = self._slot_of_key.get
         return np.array([get(k, -1) for k in keys], np.int64)
 
@@ -319,6 +319,12 @@ class TrackBuffers:
         hist = self.ring[safe[:, None, :], cells[None, :, None]]                                 # (B,T,N,6)
         hist = np.where(mask[..., None], hist, 0.0)
         return hist, mask
+
+    def positions_at(self, slots: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Grid positions of slots ``(S,) int64`` at tick ``k``: ``(S, 2) float64`` x, y metres
+        (source frame; meaningless where absent) and ``(S,) bool`` present."""
+        cell = k % self.cells
+        return self.ring[slots, cell, 0:2], self.ring_tick[slots, cell] == k
 
     def agent_history(self, slots: np.ndarray, k: int, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
         """Each agent's window ending at tick ``k`` for slots ``(A,) int64`` (-1 absent), translated

@@ -80,8 +80,6 @@ from .overload import ABORT_REASON, OVERLOAD_REASON, CostModel, plan
 from .predictor import CVPredictor, ModelCallAborted, Predictor, cv_points, make_predictor, note_inference_failure
 from .sanitize import CV_ONLY, REJECT, RESET, FrameSanitizer, stack_within_limits
 
-_STATE_COLS = ("x", "y", "vx", "vy", "ax", "ay")
-
 
 @dataclass
 class Phase:
@@ -429,8 +427,7 @@ class EdgeRuntime:
         at t0, source frame). trim: see ``_node_keys``."""
         ph = self.phase_of_keys(keys)
         node_keys, feats = self._node_keys(keys, trim, ph)
-        node_slots = np.array([[self.buffers.slot_of_key(k) if k >= 0 else -1 for k in row]
-                               for row in node_keys.tolist()], np.int64)
+        node_slots = self.buffers.slots_of_keys(node_keys.ravel().tolist()).reshape(node_keys.shape)   # -1 absent
         hist, mask = self.buffers.history(node_slots, ph.tick)
         hist, origin = translate_to_target(hist, mask)
         return model_inputs_np({"hist": hist, "hist_mask": mask}, feats), origin
@@ -449,12 +446,10 @@ class EdgeRuntime:
         node_agent = np.zeros(node_keys.shape, np.int64)
         node_agent[present] = inv
         slots = self.buffers.slots_of_keys(uniq.tolist())
-        buf, cell = self.buffers, ph.tick % self.buffers.cells
-        tslots = slots[node_agent[:, 0]]                                        # (B,) the targets' slots
-        if not (buf.ring_tick[tslots, cell] == ph.tick).all():
+        origin, at_t0 = self.buffers.positions_at(slots[node_agent[:, 0]], ph.tick)   # (B,2) float64, (B,)
+        if not at_t0.all():
             raise ConfigError("scene_inputs: every target must be present at t0")
-        origin = buf.ring[tslots, cell, 0:2]                                    # (B,2) float64, a copy
-        agent_hist, mask = buf.agent_history(slots, ph.tick, origin[0])         # (A,T,6) f32, (A,T)
+        agent_hist, mask = self.buffers.agent_history(slots, ph.tick, origin[0])      # (A,T,6) f32, (A,T)
         node_mask = present & mask[node_agent, -1]
         inputs = {"agent_hist": agent_hist, "agent_mask": mask,
                   "node_agent": node_agent, "node_mask": node_mask,

@@ -88,8 +88,8 @@ def derived_source(name: str) -> str:
     """The shipped checkpoint a derived artifact is made from: ``hit-s-scene-strided*`` from the
     strided scene-level variant, other ``hit-s-scene*`` from the scene-level variant, every other
     one from ``hit-s.pt``."""
-    for prefix, variant in (("hit-s-scene-strided", "hit-scene-strided"), ("hit-s-scene", "hit-scene")):
-        if name.startswith(prefix):
+    for variant in sorted(EXTRA_VARIANTS, key=len, reverse=True):  # the longest stem first
+        if name.startswith(Path(ARTIFACTS[variant]).stem):
             return ARTIFACTS[variant]
     return ARTIFACTS["hit"]
 
@@ -114,14 +114,18 @@ def refresh_derived(out: Path = ROOT / "hit" / "weights") -> int:
 
 def strided_section(run_dir: Path, note: str) -> str:
     """The card's paragraph on the strided scene-level variant, if the run has it."""
-    if not (run_dir / "hit-scene-strided" / "best.pt").exists():
+    ckpt = run_dir / "hit-scene-strided" / "best.pt"
+    if not ckpt.exists():
         return ""
+    from hit.model import load_checkpoint  # noqa: PLC0415 (torch only here)
+
+    c = load_checkpoint(ckpt)[0].cfg
     return f"""
 ## The strided scene-level variant (`hit-s-scene-strided.pt`, the runtime's source since session 8)
 
-`HiTConfig(scene_level=True, enc_stride=4, dec_stride=5)` (`hit.model`, choice 10): the scene-level
-variant whose encoder GRU reads 4 history steps per step and whose decoder GRU emits 5 points per
-step, 4 + 5 sequential GRU steps instead of 16 + 25. The runtime's model call is bound by those
+`HiTConfig(scene_level=True, enc_stride={c.enc_stride}, dec_stride={c.dec_stride})` (`hit.model`, choice 10): the scene-level
+variant whose encoder GRU reads {c.enc_stride} history steps per step and whose decoder GRU emits {c.dec_stride} points per
+step, {c.hist_steps // c.enc_stride} + {c.dec_steps} sequential GRU steps instead of {c.hist_steps} + {c.fut_steps}. The runtime's model call is bound by those
 sequential steps, not by arithmetic (issue 5). Trained and evaluated like the others
 (`--model hit-scene-strided`), an extra variant with its own rows. {note}
 """
