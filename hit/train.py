@@ -68,10 +68,13 @@ from hit.model import (
     save_checkpoint,
 )
 
+# HiT (S) starts its behavior gate at 1 (HiTConfig.beh_gate_init, session 9: 2-3 % better on SUMO than
+# PyTorch's default init, which "hit-init0" keeps for reproducing the weights shipped before);
+# the scene-level variants keep the default init their shipped weights were trained with.
 MODEL_CHOICES = {
-    "hit": ("hit", {}),
+    "hit": ("hit", {"beh_gate_init": 1.0}),
+    "hit-init0": ("hit", {}),
     "hit-ba": ("hit", {"use_behavior": False}),
-    "hit-gate1": ("hit", {"beh_gate_init": 1.0}),
     "hit-scene": ("hit", {"scene_level": True}),
     "hit-scene-strided": ("hit", {"scene_level": True, "enc_stride": 4, "dec_stride": 5}),
     "vlstm": ("vlstm", {}),
@@ -405,8 +408,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "variant (each agent encoded once per frame, hit.model choice 9); hit-scene-strided = the scene-level "
                              "variant with 4 history steps per encoder GRU step and 5 points per decoder GRU step "
                              "(choice 10: 4 + 5 sequential steps instead of 16 + 25, for the runtime); vlstm = target-only LSTM; "
-                             "hit-gate1 = HiT (S) with its behavior gate started at 1 (HiTConfig.beh_gate_init; an "
-                             "experiment, docs/behavior-check.md)")
+                             "hit's behavior gate starts at 1 (HiTConfig.beh_gate_init: the decoder starts as -BA's); "
+                             "hit-init0 = HiT (S) with PyTorch's default init of that gate (the weights shipped before "
+                             "session 9)")
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--batch-size", type=int, default=d.batch_size)
     parser.add_argument("--lr", type=float, default=d.lr, help="initial learning rate (default %(default)s)")
