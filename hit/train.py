@@ -136,7 +136,8 @@ class WindowData:
 
     hist (W,T,N,6) float32, hist_mask (W,T,N) bool, fut (W,F,2) float32 m, lat/lon (W,) int64,
     features: dict polar/bie/bfe/H (float32) or None (models that ignore them),
-    source (W,) str: the source file and recording of each window.
+    source (W,) str: the source file and recording of each window; node_ids (W,N) int64: track id
+    of each node (-1 absent; ``hit.data.windows``), None when not loaded from windows files.
     """
 
     hist: np.ndarray
@@ -146,6 +147,7 @@ class WindowData:
     lon: np.ndarray
     features: dict[str, np.ndarray] | None
     source: np.ndarray
+    node_ids: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.hist.shape[0])
@@ -200,18 +202,19 @@ def load_window_data(paths, split: int | None, max_windows: int = 0, seed: int =
         w = load_windows(p)
         sel = np.flatnonzero(w.split == split) if split is not None else np.arange(len(w))
         names = np.array([f"{Path(p).name}:{s}" for s in w.sources])
-        parts.append((w.hist[sel], w.hist_mask[sel], w.fut[sel], w.lat[sel], w.lon[sel], names[w.source[sel]]))
+        parts.append((w.hist[sel], w.hist_mask[sel], w.fut[sel], w.lat[sel], w.lon[sel], names[w.source[sel]],
+                      w.node_ids[sel]))
     if not parts:
         raise ConfigError("no windows files given")
-    cols = [np.concatenate([p[i] for p in parts]) for i in range(6)]
+    cols = [np.concatenate([p[i] for p in parts]) for i in range(len(parts[0]))]
     if len(cols[0]) == 0:
         raise DataFormatError(", ".join(map(str, paths)), f"no windows of split {split}")
     if max_windows and len(cols[0]) > max_windows:
         keep = np.sort(np.random.default_rng(seed).choice(len(cols[0]), max_windows, replace=False))
         cols = [c[keep] for c in cols]
-    hist, mask, fut, lat, lon, source = cols
+    hist, mask, fut, lat, lon, source, node_ids = cols
     feats = featurize(hist, mask, threads, progress=progress, criteria=criteria) if with_features else None
-    return WindowData(hist, mask, fut, lat.astype(np.int64), lon.astype(np.int64), feats, source)
+    return WindowData(hist, mask, fut, lat.astype(np.int64), lon.astype(np.int64), feats, source, node_ids)
 
 
 # ------------------------------------------------------------------------------ scoring
@@ -270,8 +273,11 @@ def _schedule(opt, cfg: TrainConfig):
 
 
 def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress: bool = True,
-               log=print) -> dict[str, Any]:
+               log=print, data_hook=None) -> dict[str, Any]:
     """Train on split 0 of ``paths``, validate on split 1; write DIR/{last,best}.pt and history.json.
+
+    ``data_hook``: optional ``WindowData -> WindowData`` applied to the training and validation data
+    after featurizing (studies that swap an input, e.g. ``calibration.behavior_oracle``); None = as loaded.
 
     Returns ``{"history": [...per epoch...], "best": {...}, "wall_s": float, "stopped": str}``.
     """
@@ -285,6 +291,8 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
                              cfg.threads, progress, cfg.criteria)
     val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, needs_features,
                            cfg.threads, progress, cfg.criteria)
+    if data_hook is not None:
+        train, val = data_hook(train), data_hook(val)
     log(f"train: {len(train):,} windows ({cfg.epoch_windows or len(train):,} per epoch), val: {len(val):,} windows, "
         f"model {cfg.model}, {sum(p.numel() for p in model.parameters()):,} parameters, criteria {cfg.criteria}")
     if needs_features:

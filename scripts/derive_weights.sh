@@ -13,36 +13,45 @@
 #      sections in hit/weights/MODEL_CARD.md).
 # Needs the windows files of scripts/train_all.sh in runs/train (PREP_ONLY=1 bash
 # scripts/train_all.sh builds only those, ~2 min). Usage: bash scripts/derive_weights.sh
+# VARIANTS (default "hit scene scene-strided") limits the work to the sources that changed, e.g.
+# VARIANTS=hit after retraining only HiT (S): the others' files stay byte for byte as they are
+# (their profiles time the CPU, so re-running them could pick another, equally good file).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
 W=hit/weights
 export OMP_NUM_THREADS=1 NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}
 mkdir -p runs/prune
+VARIANTS=${VARIANTS:-hit scene scene-strided}
+has() { [[ " $VARIANTS " == *" $1 "* ]]; }
+SCENE_VARIANTS=$(for v in scene scene-strided; do has $v && echo $v; done; true)
 start=$(date +%s)
 for f in runs/train/w-sim-train.npz runs/train/w-us101.npz runs/train/w-sim-test.npz; do
     [[ -s $f ]] || PREP_ONLY=1 bash scripts/train_all.sh runs/train
 done
 
-echo "== prune 25 % and 50 %"
-for r in 25 50; do
-    $BIN/python -m quant.prune $W/hit-s.pt --ratio 0.$r --steps 600 --time-limit-min 0 \
-        --out $W/hit-s-p$r.pt --save-unfinetuned runs/prune/hit-s-p$r-raw.pt --no-progress \
-        > runs/prune/p$r.log 2>&1 &
-done
-wait
-for v in scene scene-strided; do
+echo "== prune 25 % and 50 % (variants: $VARIANTS)"
+if has hit; then
+    for r in 25 50; do
+        $BIN/python -m quant.prune $W/hit-s.pt --ratio 0.$r --steps 600 --time-limit-min 0 \
+            --out $W/hit-s-p$r.pt --save-unfinetuned runs/prune/hit-s-p$r-raw.pt --no-progress \
+            > runs/prune/p$r.log 2>&1 &
+    done
+    wait
+    tail -n 3 runs/prune/p25.log runs/prune/p50.log
+fi
+for v in $SCENE_VARIANTS; do
     $BIN/python -m quant.prune $W/hit-s-$v.pt --ratio 0.25 --steps 600 --time-limit-min 0 \
         --out $W/hit-s-$v-p25.pt --save-unfinetuned runs/prune/hit-s-$v-p25-raw.pt --no-progress \
         > runs/prune/$v-p25.log 2>&1 &
 done
 wait
-tail -n 3 runs/prune/p25.log runs/prune/p50.log runs/prune/scene-p25.log runs/prune/scene-strided-p25.log
+for v in $SCENE_VARIANTS; do tail -n 3 runs/prune/$v-p25.log; done
 
 echo "== profile"
-$BIN/hit-edge profile --no-progress
+if has hit; then $BIN/hit-edge profile --no-progress; fi
 
-for v in scene scene-strided; do
+for v in $SCENE_VARIANTS; do
     $BIN/hit-edge profile --checkpoint $W/hit-s-$v.pt --pruned $W/hit-s-$v-p25.pt --methods minmax percentile \
         --decode-modes 3 --no-extras --cpu-default --work runs/profile-$v --out docs/profile-$v --no-progress
 done
@@ -53,9 +62,11 @@ chosen() {  # chosen PROFILE_JSON: "checkpoint method" of its default
 import json; d = json.load(open('$1'))['default']
 print(d['checkpoint_path'], d['method'])"
 }
-read -r ckpt method < <(chosen docs/profile/profile.json)
-$BIN/python -m quant.int8 "$ckpt" $W/hit-s-int8.onnx --method "$method" --card $W/MODEL_CARD.md
-for v in scene scene-strided; do
+if has hit; then
+    read -r ckpt method < <(chosen docs/profile/profile.json)
+    $BIN/python -m quant.int8 "$ckpt" $W/hit-s-int8.onnx --method "$method" --card $W/MODEL_CARD.md
+fi
+for v in $SCENE_VARIANTS; do
     read -r ckpt method < <(chosen docs/profile-$v/profile/profile.json)
     $BIN/python -m quant.int8 "$ckpt" $W/hit-s-$v-int8.onnx --method "$method" --decode-modes 3 --card $W/MODEL_CARD.md
 done

@@ -17,6 +17,7 @@ import re
 import shutil
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -29,6 +30,21 @@ SCENE_DECODE_MODES = 3  # its decoder runs the 3 most probable of the 9 modes (q
 
 def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+ORACLE_TEXT = """`python -m calibration.behavior_oracle --run-dir RUN --out RUN/oracle` trains HiT (S) exactly like
+`hit` (same windows, seed, options and step budget) but with one behavior channel (closeness, of BIE
+and BFE) replaced by the answer the behavior module is meant to estimate: the SUMO generator's
+aggressiveness of every node. Its gain over -BA is what knowing the driver types is worth on this test
+set; a gain within the spread between training runs (~1 %) means "HiT (S) below -BA" there measures
+run-to-run noise, not the behavior module (`docs/behavior-check.md`)."""
+
+
+def load_checkpoint_cfg(path: Path) -> dict:
+    """The model config stored in a checkpoint (``hit.model.save_checkpoint``)."""
+    from hit.model import load_checkpoint  # noqa: PLC0415
+
+    return asdict(load_checkpoint(path)[0].cfg)
 
 
 def _mark(ok: bool) -> str:
@@ -173,6 +189,13 @@ def main(run_dir: Path) -> int:
     repro_file = run_dir / "REPRODUCTION.md"  # a second run compared by scripts/compare_runs.py
     reproduction = (f"## Reproduction (within ±3 %)\n\n{repro_file.read_text().strip()}\n\n"
                     if repro_file.exists() else "")
+    oracle_file = run_dir / "oracle" / "oracle.md"  # python -m calibration.behavior_oracle --out RUN/oracle
+    oracle = (f"## How much knowing every driver could add on SUMO (an oracle bound)\n\n{ORACLE_TEXT}\n\n"
+              f"{oracle_file.read_text().strip()}\n\n" if oracle_file.exists() else "")
+    gate = float(load_checkpoint_cfg(run_dir / "hit" / "best.pt").get("beh_gate_init", 0.0))
+    gate_note = (f"HiT (S) starts its behavior gate at {gate:g} (`HiTConfig.beh_gate_init`: φ_beh's weights x 0.1, bias "
+                 f"{gate:g}, so φ(O_beh) ⊙ φ(O_int) starts as -BA's φ(O_int)); the scene-level variants keep PyTorch's "
+                 f"default init." if gate else "")
     notes = {n: (run_dir / n / "NOTE.md") for n in EXTRA_VARIANTS}  # e.g. trained later, by the same command
     notes = {n: (f.read_text().strip() + " ") if f.exists() else "" for n, f in notes.items()}
     scene_note = notes["hit-scene"]
@@ -207,12 +230,12 @@ normalisation statistics; load with `hit.model.load_checkpoint`.
 Adam {tcfg['lr']:g} -> {tcfg['lr_min']:g} (CosineAnnealingWarmRestarts, T_0 = {tcfg['restart_epochs']} epochs, stepped
 per batch), batch {tcfg['batch_size']}, gradient clipping {tcfg['grad_clip']:g}, seed {tcfg['seed']}, one thread;
 {tcfg['epochs']} epochs of {tcfg.get('epoch_windows') or 'all'} windows each (a fresh seeded draw per epoch,
-`--epoch-windows`), the same for all three models; early stopping checked only at cycle ends
+`--epoch-windows`), the same for every model; early stopping checked only at cycle ends
 (patience {tcfg['patience']} epochs); wall-time safety net {train_min} min per model (an epoch it cuts is never kept).
 Loss = Kendall-weighted bivariate NLL + MSE + maneuver CE (paper §5.1, App. F), the trajectory
 terms on the ground-truth maneuver mode plus, with weight {tcfg.get('selected_weight', 0):g}, on the model's own most
 likely mode (`hit.losses`, "selected-mode term"). The decoder only ever sees predicted
-maneuvers at test time; every RMSE below is of the most likely predicted mode.
+maneuvers at test time; every RMSE below is of the most likely predicted mode. {gate_note}
 
 ## Metrics: US-101 extract, test split
 
@@ -232,7 +255,7 @@ an extra variant with its own rows, not a replacement. {scene_note}Its runtime g
 `{SCENE_ONNX}` encodes each agent once (`HiT.forward_scene`) and decodes only the
 {SCENE_DECODE_MODES} most probable of the 9 modes (the RMSE of the most likely mode is unchanged).
 {strided_section(run_dir, notes["hit-scene-strided"])}
-{reproduction}## Against the acceptance criteria of the model issue (#8)
+{reproduction}{oracle}## Against the acceptance criteria of the model issue (#8)
 
 {acceptance(sim, us)}
 
@@ -247,6 +270,10 @@ an extra variant with its own rows, not a replacement. {scene_note}Its runtime g
   missing there; interaction and behavior effects show on the SUMO scenes.
 - The behavior module reads the paper's centrality-based BIE/BFE and aggressiveness hyperedges,
   which carry little driver signal on SUMO (`docs/behavior-check.md`, AUC 0.54).
+- On SUMO, HiT (S) and -BA are within about 1 % of each other at 3-5 s, which is the spread between
+  training runs of one model (seeds, or float rounding after a code change). The oracle bound above
+  shows why: even the true driver types add no more than that there. "HiT (S) below -BA" on SUMO
+  is a property of this run, not a gain the behavior module is shown to bring.
 """
     (out / "MODEL_CARD.md").write_text(card)
     from hit.model import load_checkpoint  # noqa: PLC0415
