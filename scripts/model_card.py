@@ -270,10 +270,11 @@ an extra variant with its own rows, not a replacement. {scene_note}Its runtime g
   missing there; interaction and behavior effects show on the SUMO scenes.
 - The behavior module reads the paper's centrality-based BIE/BFE and aggressiveness hyperedges,
   which carry little driver signal on SUMO (`docs/behavior-check.md`, AUC 0.54).
-- On SUMO, HiT (S) and -BA are within about 1 % of each other at 3-5 s, which is the spread between
-  training runs of one model (seeds, or float rounding after a code change). The oracle bound above
-  shows why: even the true driver types add no more than that there. "HiT (S) below -BA" on SUMO
-  is a property of this run, not a gain the behavior module is shown to bring.
+- On SUMO, HiT (S) is below -BA by less than 1 % at 3-5 s (seed 1 of both models: 1.0 / 0.6 / 0.5 %),
+  about the spread between training runs of one model (seeds, or float rounding after a code change).
+  The oracle bound above shows that this edge is not driver knowledge: the true driver types add
+  nothing measurable there, so the SUMO test cannot show whether the behavior module reads drivers
+  (`docs/behavior-check.md`).
 """
     (out / "MODEL_CARD.md").write_text(card)
     from hit.model import load_checkpoint  # noqa: PLC0415
