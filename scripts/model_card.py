@@ -17,7 +17,6 @@ import re
 import shutil
 import subprocess
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -40,11 +39,11 @@ set; a gain within the spread between training runs (~1 %) means "HiT (S) below 
 run-to-run noise, not the behavior module (`docs/behavior-check.md`)."""
 
 
-def load_checkpoint_cfg(path: Path) -> dict:
-    """The model config stored in a checkpoint (``hit.model.save_checkpoint``)."""
-    from hit.model import load_checkpoint  # noqa: PLC0415
+def checkpoint_cfg(path: Path):
+    """The model config (``HiTConfig`` / ``VLSTMConfig``) stored in a checkpoint."""
+    from hit.model import load_checkpoint  # noqa: PLC0415 (torch only here)
 
-    return asdict(load_checkpoint(path)[0].cfg)
+    return load_checkpoint(path)[0].cfg
 
 
 def _mark(ok: bool) -> str:
@@ -133,9 +132,7 @@ def strided_section(run_dir: Path, note: str) -> str:
     ckpt = run_dir / "hit-scene-strided" / "best.pt"
     if not ckpt.exists():
         return ""
-    from hit.model import load_checkpoint  # noqa: PLC0415 (torch only here)
-
-    c = load_checkpoint(ckpt)[0].cfg
+    c = checkpoint_cfg(ckpt)
     return f"""
 ## The strided scene-level variant (`hit-s-scene-strided.pt`, the runtime's source since session 8)
 
@@ -192,7 +189,7 @@ def main(run_dir: Path) -> int:
     oracle_file = run_dir / "oracle" / "oracle.md"  # python -m calibration.behavior_oracle --out RUN/oracle
     oracle = (f"## How much knowing every driver could add on SUMO (an oracle bound)\n\n{ORACLE_TEXT}\n\n"
               f"{oracle_file.read_text().strip()}\n\n" if oracle_file.exists() else "")
-    gate = float(load_checkpoint_cfg(run_dir / "hit" / "best.pt").get("beh_gate_init", 0.0))
+    gate = float(checkpoint_cfg(run_dir / "hit" / "best.pt").beh_gate_init)
     gate_note = (f"HiT (S) starts its behavior gate at {gate:g} (`HiTConfig.beh_gate_init`: φ_beh's weights x 0.1, bias "
                  f"{gate:g}, so φ(O_beh) ⊙ φ(O_int) starts as -BA's φ(O_int)); the scene-level variants keep PyTorch's "
                  f"default init." if gate else "")
@@ -277,14 +274,13 @@ an extra variant with its own rows, not a replacement. {scene_note}Its runtime g
   (`docs/behavior-check.md`).
 """
     (out / "MODEL_CARD.md").write_text(card)
-    from hit.model import load_checkpoint  # noqa: PLC0415
     from quant.int8 import card_heading, card_section, metadata, update_card  # noqa: PLC0415
 
     # the int8 runtime graphs (python -m quant.int8 ... --card) keep their sections
     for name in ("hit-s-int8.onnx", "hit-s-scene-int8.onnx", "hit-s-scene-strided-int8.onnx"):
         if (out / name).exists():
             src = out / metadata(out / name).get("hit_edge.source_checkpoint", "?")
-            heading, note = card_heading(load_checkpoint(src)[0].cfg)
+            heading, note = card_heading(checkpoint_cfg(src))
             update_card(out / "MODEL_CARD.md", card_section(out / name, out, note, heading))
     print(f"wrote {out / 'MODEL_CARD.md'}")
     return 0
