@@ -18,12 +18,16 @@ Variants (each an ONNX file built in ``--work``, default ``runs/profile``):
   static with each method and int8 dynamic; skipped with a note when a checkpoint does not exist.
 
 For each: parameters, file size, RMSE at 1-5 s / ADE / FDE / minADE / NLL / maneuver accuracy
-(most likely *predicted* mode, ``hit.eval``'s definitions) on the US-101 test split
-(``--us101``, split 2) and the SUMO test seed (``--sim``, every window), and latency median /
-p99 per ``session.run`` at batch 1, 24, 64 (x 25 nodes, random inputs) with 1 and 2 intra-op
-threads. The shipped int8 file is chosen as the most pruned int8 static variant whose
-RMSE stays within +2 % of ``fp32`` at every horizon on the US-101 test split (static QDQ: what
-an NPU toolchain takes). With ``--cpu-default`` (the scene-level runtime graph, which ONNX
+(most likely *predicted* mode, ``hit.eval``'s definitions) on two **validation** sets
+(``VALIDATION``, split 1 of each file): the US-101 extract's validation period (``--us101``,
+its time split's middle 15 %) and the SUMO validation scenes (``--sim``, default
+``w-sim-val.npz``, whose every window is split 1), and latency median / p99 per ``session.run``
+at batch 1, 24, 64 (x 25 nodes, random inputs) with 1 and 2 intra-op threads. The shipped int8
+file is chosen as the most pruned int8 static variant whose RMSE stays within +2 % of ``fp32``
+at every horizon on the US-101 validation period (static QDQ: what an NPU toolchain takes).
+Choices are made on validation only: no test split (split 2) is read here; the test sets
+(``w-us101.npz`` split 2, ``w-sim-test.npz``) are scored once, by the model card
+(``scripts/model_card.py``). With ``--cpu-default`` (the scene-level runtime graph, which ONNX
 Runtime runs on the CPU) dynamic int8 variants compete too, and among the most pruned
 qualifying ones the fastest at B = 24, 1 thread is chosen: on this CPU ONNX Runtime runs a
 static QDQ graph as DequantizeLinear -> fp32 op -> QuantizeLinear (slower than fp32), while a
@@ -34,8 +38,8 @@ Outputs in ``--out`` (default ``docs``): ``quant-profile.md`` and ``profile/prof
 ``profile/qdq_error.csv`` (per-tensor SQNR of the chosen int8 variant, ``qdq_loss_debug``).
 
 The windows files are not in git: ``scripts/train_all.sh`` builds them (its "scenes" and
-"windows" steps: ``hit-edge sim`` for SUMO seeds 1, 2, 3 and 101, then ``hit-edge data windows``
-for ``w-sim-train.npz``, ``w-sim-test.npz`` and ``w-us101.npz`` in ``runs/train``). When the
+"windows" steps: ``hit-edge sim``, then ``hit-edge data windows`` for ``w-sim-train.npz``,
+``w-sim-val.npz``, ``w-sim-test.npz`` and ``w-us101.npz`` in ``runs/train``). When the
 default files are missing (a clean checkout) the command builds them first with
 ``PREP_ONLY=1 bash scripts/train_all.sh runs/train`` (~2 min, deterministic by seed).
 """
@@ -61,7 +65,9 @@ from calibration.profile_eval import (
     prediction_metrics,
 )
 from calibration.profile_report import (
+    DATASETS,
     RMSE_KEYS,
+    SELECT_ON,
     accuracy_table,
     latency_table,
     plot_accuracy_latency,
@@ -69,7 +75,8 @@ from calibration.profile_report import (
     write_csv,
 )
 from hit.config_checks import bad, check_fields
-from hit.errors import ConfigError
+from hit.data.split import VAL
+from hit.errors import ConfigError, DataFormatError
 from hit.protocol import PAPER
 from quant.calib_data import (
     REGENERATE_HINT,
@@ -83,6 +90,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs" / "train"
 WEIGHTS = ROOT / "hit" / "weights"
 RMSE_TOL = 0.02  # the int8 accuracy bar: within +2 % of fp32 at every horizon
+VALIDATION = VAL  # the split the profile scores and chooses on (1); never TEST (2)
 
 
 @dataclass(frozen=True)
@@ -92,12 +100,12 @@ class ProfileConfig:
     checkpoint: str = str(WEIGHTS / "hit-s.pt")
     pruned: tuple[str, ...] = (str(WEIGHTS / "hit-s-p25.pt"), str(WEIGHTS / "hit-s-p50.pt"))
     us101: str = str(RUNS / "w-us101.npz")
-    sim: str = str(RUNS / "w-sim-test.npz")
+    sim: str = str(RUNS / "w-sim-val.npz")
     methods: tuple[str, ...] = CALIB_METHODS
     extras: bool = True  # fp32-gru and int8-allops rows
     calib: CalibConfig = field(default_factory=CalibConfig)
     latency: LatencyConfig = field(default_factory=LatencyConfig)
-    max_windows: int = 0  # per test set, 0 = all
+    max_windows: int = 0  # per validation set, 0 = all
     decode_modes: int = PAPER.n_modes  # modes the exported decoders run (quant.export; < 9: NLL/minADE not computable)
     eval_threads: int = 2
     eval_batch: int = 256
@@ -113,7 +121,7 @@ class ProfileConfig:
 
 
 def quick_config(**kw) -> ProfileConfig:
-    """The CI size: 64 windows per test set, 300 calibration windows, MinMax only, short latency."""
+    """The CI size: 64 windows per validation set, 300 calibration windows, MinMax only, short latency."""
     base = dict(methods=("minmax",), extras=False, calib=CalibConfig(samples=300),
                 latency=LatencyConfig(batches=(1, 24), threads=(1,), warmup=1, reps=3, reps_b1=5),
                 max_windows=64, qdq_debug=False)
@@ -187,38 +195,55 @@ def _parameters(checkpoint: str) -> int:
 
 def choose_default(rows: list[dict], tol: float = RMSE_TOL, cpu: bool = False,
                    latency_key: str = "lat_b24_t1_median_ms") -> tuple[dict | None, str]:
-    """Item 5: the most pruned int8 static variant within ``tol`` of fp32 at every horizon on
-    US-101 test (ties: the lower mean RMSE). ``cpu``: int8 static and dynamic variants compete,
-    and among the most pruned qualifying ones the one with the lowest ``latency_key`` wins.
-    Returns (row or None, the reason in words)."""
+    """The most pruned int8 static variant within ``tol`` of fp32 at every horizon on the US-101
+    validation period (row keys ``SELECT_ON``_rmse_*; ties: the lower mean RMSE). ``cpu``: int8
+    static and dynamic variants compete, and among the most pruned qualifying ones the one with
+    the lowest ``latency_key`` wins. Returns (row or None, the reason in words)."""
     ref = next(r for r in rows if r["variant"] == "fp32")
     kinds = ("int8 static", "int8 dynamic") if cpu else ("int8 static",)
     what = "int8 (static or dynamic)" if cpu else "int8 static"
 
     def ok(r):
-        return all(r[f"us101_{k}"] <= (1.0 + tol) * ref[f"us101_{k}"] for k in RMSE_KEYS)
+        return all(r[f"{SELECT_ON}_{k}"] <= (1.0 + tol) * ref[f"{SELECT_ON}_{k}"] for k in RMSE_KEYS)
 
     def ratio(r):
         return 0 if r["prune"] == "-" else int("".join(c for c in r["prune"] if c.isdigit()) or 0)
 
     cand = [r for r in rows if r["precision"] in kinds and ok(r)]
     if not cand:
-        return None, f"no {what} variant stays within +{100 * tol:.0f} % of fp32 at every horizon"
+        return None, (f"no {what} variant stays within +{100 * tol:.0f} % of fp32 at every horizon on the "
+                      f"{DATASETS[SELECT_ON]}")
     if cpu:
         most = max(ratio(r) for r in cand)
         best = min((r for r in cand if ratio(r) == most), key=lambda r: float(r[latency_key]))
         return best, (f"`{best['variant']}`: among the most pruned {what} variants within +{100 * tol:.0f} % of "
-                      f"fp32 at every horizon on the US-101 test split ({len(cand)} qualify), the fastest at "
+                      f"fp32 at every horizon on the {DATASETS[SELECT_ON]} ({len(cand)} qualify), the fastest at "
                       f"B = 24, 1 thread (the CPU runtime's rule, `--cpu-default`)")
-    best = max(cand, key=lambda r: (ratio(r), -float(np.mean([r[f"us101_{k}"] for k in RMSE_KEYS]))))
+    best = max(cand, key=lambda r: (ratio(r), -float(np.mean([r[f"{SELECT_ON}_{k}"] for k in RMSE_KEYS]))))
     return best, (f"`{best['variant']}`: the most pruned {what} variant within +{100 * tol:.0f} % of fp32 "
-                  f"at every horizon on the US-101 test split ({len(cand)} qualify)")
+                  f"at every horizon on the {DATASETS[SELECT_ON]} ({len(cand)} qualify)")
+
+
+def validation_data(path, cfg: ProfileConfig, criteria: str, progress: bool = True):
+    """The validation windows (split ``VALIDATION``) of ``path`` (a seeded subset of
+    ``cfg.max_windows``, 0 = all), featurized with ``criteria``: ``hit.train.WindowData``.
+    DataFormatError naming the file when it has none (e.g. a held-out test-scene file)."""
+    from hit.train import load_window_data
+
+    try:
+        return load_window_data([path], VALIDATION, cfg.max_windows, 0, True, cfg.eval_threads, progress, criteria)
+    except DataFormatError as exc:
+        if not exc.reason.startswith("no windows of split"):
+            raise
+        raise DataFormatError(path, "no validation windows (split 1): the profile chooses on validation only; "
+                                    "give a time-split file (hit-edge data windows, default --split-by time) or "
+                                    "scenes windowed with --split-by val") from exc
 
 
 def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
     """Build, evaluate and time every variant; returns {"rows", "notes", "meta", "default", ...}."""
     from hit.checkpoint import load_checkpoint
-    from hit.train import checkpoint_criteria, load_window_data
+    from hit.train import checkpoint_criteria
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
@@ -228,8 +253,8 @@ def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
     vs, notes = variants(cfg)
     crit = checkpoint_criteria(load_checkpoint(cfg.checkpoint)[1])  # the variants share the source's features
     calib_inputs = calibration_inputs(replace(cfg.calib, criteria=crit), progress=progress)
-    tests = {"us101": load_window_data([cfg.us101], 2, cfg.max_windows, 0, True, cfg.eval_threads, progress, crit),
-             "sim": load_window_data([cfg.sim], None, cfg.max_windows, 0, True, cfg.eval_threads, progress, crit)}
+    files = {"us101_val": cfg.us101, "sim_val": cfg.sim}  # DATASETS keys
+    val_sets = {ds: validation_data(path, cfg, crit, progress) for ds, path in files.items()}
     rows, cache, paths = [], {}, {}
     params: dict[str, int] = {}
     for v in tqdm(vs, desc="profile", unit="variant", disable=not progress):
@@ -241,7 +266,7 @@ def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
         row = {"variant": v.name, "prune": v.prune, "precision": v.precision, "method": v.method,
                "checkpoint": Path(v.checkpoint).name, "checkpoint_path": v.checkpoint, "parameters": params[v.checkpoint],
                "size_kib": path.stat().st_size / 1024, "int8_matmul": f"{len(mm['int8'])}/{mm['total']}"}
-        for ds, data in tests.items():
+        for ds, data in val_sets.items():
             traj, logp = onnx_predict(path, data, cfg.eval_batch, cfg.eval_threads, progress, desc=f"{v.name} {ds}")
             row.update({f"{ds}_{k}": val for k, val in prediction_metrics(traj, logp, data).items()})
         rows.append(row)
@@ -259,7 +284,8 @@ def profile(cfg: ProfileConfig, progress: bool = True) -> dict:
 
         qdq = qdq_error_report(cache[default["checkpoint_path"]], paths[default["variant"]], calib_inputs)
     meta = {"wall_s": time.perf_counter() - t_start, "loadavg_start": load0, "loadavg_end": os.getloadavg(),
-            "windows": {ds: len(d) for ds, d in tests.items()}, "calib_windows": len(calib_inputs["hist"]),
+            "windows": {ds: len(d) for ds, d in val_sets.items()}, "split": VALIDATION,
+            "calib_windows": len(calib_inputs["hist"]),
             "python": platform.python_version(), "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                                               time.gmtime())}
     try:
@@ -316,7 +342,7 @@ def markdown(res: dict, command: str) -> str:
     if res["notes"]:
         parts += ["Skipped:", "", *(f"- {n}" for n in res["notes"]), ""]
     parts += ["## Findings (computed from the tables below)", "", *findings(rows, lat), ""]
-    for ds, title in (("us101", "US-101 extract, test split"), ("sim", "SUMO us101 seed 101 (never trained on)")):
+    for ds, title in DATASETS.items():
         parts += [f"## Accuracy: {title} ({meta['windows'][ds]:,} windows)", "",
                   "Most likely predicted mode; metres. ΔRMSE = the worst horizon's change vs `fp32` "
                   f"(✓ = within +{100 * RMSE_TOL:.0f} % at every horizon).", "",
@@ -366,14 +392,16 @@ def markdown(res: dict, command: str) -> str:
               + f" (evenly, seed {cfg.calib.seed}), featurized by `featurizer.api`, batches of {cfg.calib.batch} "
               "windows x all 25 node slots (`quant/calib_data.py`); Entropy: 2048-bin histograms, 128 quantized "
               "bins; Percentile: 99.999 % of |x|.",
-              f"- Test: `{Path(cfg.us101).name}` split 2 (test) and `{Path(cfg.sim).name}` (every window)"
-              + (f", seeded subsets of {cfg.max_windows}" if cfg.max_windows else "") + ".",
+              f"- Scored and chosen on validation only: `{Path(cfg.us101).name}` split 1 (the US-101 extract's "
+              f"validation period) and `{Path(cfg.sim).name}` split 1 (the SUMO validation scenes: every window)"
+              + (f", seeded subsets of {cfg.max_windows}" if cfg.max_windows else "")
+              + ". No test split is read here: the test sets are scored once, in `hit/weights/MODEL_CARD.md`.",
               f"- Missing windows files: {REGENERATE_HINT}.", ""]
     return "\n".join(parts)
 
 
 def findings(rows: list[dict], lat: LatencyConfig) -> list[str]:
-    """Bullet points: worst-horizon ΔRMSE per int8 method (US-101 and SUMO) and latency ratios at 1 thread."""
+    """Bullet points: worst-horizon ΔRMSE per int8 method (US-101 and SUMO validation) and latency ratios at 1 thread."""
     by = {r["variant"]: r for r in rows}
     ref = by["fp32"]
 
@@ -383,8 +411,8 @@ def findings(rows: list[dict], lat: LatencyConfig) -> list[str]:
     out = []
     for r in rows:
         if r["precision"].startswith("int8") and r["prune"] == "-":
-            out.append(f"- `{r['variant']}`: worst-horizon RMSE change vs fp32 {worst(r, 'us101'):+.1f} % on US-101 "
-                       f"test, {worst(r, 'sim'):+.1f} % on the SUMO test seed.")
+            out.append(f"- `{r['variant']}`: worst-horizon RMSE change vs fp32 {worst(r, 'us101_val'):+.1f} % on the "
+                       f"US-101 validation period, {worst(r, 'sim_val'):+.1f} % on the SUMO validation scenes.")
     t = 1 if 1 in lat.threads else lat.threads[0]
 
     def ratio(a, b):
@@ -434,16 +462,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=d.checkpoint, help="the unpruned HiT checkpoint (default %(default)s)")
     parser.add_argument("--pruned", nargs="*", default=list(d.pruned), metavar="CKPT",
                         help="pruned checkpoints (quant.prune), skipped with a note if missing (default %(default)s)")
-    parser.add_argument("--us101", default=d.us101, help="US-101 windows file; its test split is used (default %(default)s)")
-    parser.add_argument("--sim", default=d.sim, help="SUMO test-seed windows file; every window (default %(default)s)")
+    parser.add_argument("--us101", default=d.us101,
+                        help="US-101 windows file; its validation split (1) is scored and chooses the shipped file "
+                             "(default %(default)s)")
+    parser.add_argument("--sim", default=d.sim,
+                        help="SUMO validation-scene windows file; its split 1, i.e. every window of scenes windowed "
+                             "with --split-by val (default %(default)s)")
     parser.add_argument("--calib-windows", nargs="+", default=list(d.calib.paths), metavar="W.npz",
                         help="calibration windows files; only their train split (default %(default)s)")
     parser.add_argument("--calib-samples", type=int, default=None, help="calibration windows (>= 300; default 512, quick 300)")
     parser.add_argument("--methods", nargs="+", default=None, choices=CALIB_METHODS, help="calibration methods")
-    parser.add_argument("--max-windows", type=int, default=None, help="seeded subset per test set (0 = all)")
+    parser.add_argument("--max-windows", type=int, default=None, help="seeded subset per validation set (0 = all)")
     parser.add_argument("--threads", type=int, default=d.eval_threads, help="threads for featurizing and accuracy runs")
     parser.add_argument("--quick", action="store_true",
-                        help="CI size: 64 windows per test set, 300 calibration windows, MinMax only, short latency")
+                        help="CI size: 64 windows per validation set, 300 calibration windows, MinMax only, short latency")
     parser.add_argument("--work", default=d.work, help="where the ONNX variants are built (default %(default)s)")
     parser.add_argument("--out", default=d.out, help="output directory: quant-profile.md and profile/ (default %(default)s)")
     from quant.export import add_decode_modes_argument

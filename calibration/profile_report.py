@@ -1,7 +1,8 @@
 """Write the ``hit-edge profile`` results: CSV, Markdown tables and PNG plots.
 
 Rows are flat dicts (one per variant) with keys ``variant, prune, precision, method,
-parameters, size_kib, int8_matmul, {ds}_{metric}`` (ds = ``us101``/``sim``; metrics
+parameters, size_kib, int8_matmul, {ds}_{metric}`` (ds a ``DATASETS`` key: ``us101_val``, the US-101
+extract's validation period, or ``sim_val``, the SUMO validation scenes; metrics
 ``rmse_1s..rmse_5s, ade, fde, min_ade, nll, maneuver_acc``; metres, nats/point, fraction)
 and ``lat_b{B}_t{T}_{median,p99}_ms``.
 """
@@ -15,7 +16,10 @@ import numpy as np
 from hit.metrics import HORIZONS_S
 
 RMSE_KEYS = tuple(f"rmse_{int(h)}s" for h in HORIZONS_S)
-DATASETS = {"us101": "US-101 extract, test split", "sim": "SUMO us101 seed 101 (never trained on)"}
+#: the profile's validation sets (split 1 of each file; the profile never reads a test split)
+DATASETS = {"us101_val": "US-101 extract, validation period (split 1)",
+            "sim_val": "SUMO validation scenes (split 1)"}
+SELECT_ON = "us101_val"  # the set the shipped int8 file is chosen on (calibration.profile.choose_default)
 
 
 def write_csv(rows: list[dict], path) -> Path:
@@ -97,7 +101,8 @@ def plot_rmse(rows: list[dict], path) -> Path:
 
 
 def plot_accuracy_latency(rows: list[dict], path, batch: int, threads) -> Path:
-    """RMSE at 5 s on US-101 test vs median latency at ``batch`` (one marker per thread count)."""
+    """RMSE at 5 s on the ``SELECT_ON`` set (US-101 validation) vs median latency at ``batch`` (one marker per
+    thread count)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,15 +114,15 @@ def plot_accuracy_latency(rows: list[dict], path, batch: int, threads) -> Path:
         xs, ys, names = [], [], []
         for r in rows:
             m = r.get(f"lat_b{batch}_t{t}_median_ms")
-            if m is not None and "us101_rmse_5s" in r:
+            if m is not None and f"{SELECT_ON}_rmse_5s" in r:
                 xs.append(m)
-                ys.append(r["us101_rmse_5s"])
+                ys.append(r[f"{SELECT_ON}_rmse_5s"])
                 names.append(r["variant"])
         ax.scatter(xs, ys, marker=markers.get(t, "^"), label=f"{t} thread(s)")
         for x, y, n in zip(xs, ys, names):
             ax.annotate(n, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
     ax.set_xlabel(f"median latency per call, batch {batch} x 25 nodes [ms]")
-    ax.set_ylabel("RMSE at 5 s, US-101 test [m]")
+    ax.set_ylabel(f"RMSE at 5 s, {DATASETS[SELECT_ON]} [m]")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

@@ -17,7 +17,7 @@ The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.e
 ``python -m quant.int8``), else the config's ``model`` part, else the shipped runtime default
 ``hit/weights/hit-s-scene-strided-int8.onnx`` (the strided scene-level HiT (S) variant: each agent
 encoded once per frame, 4 history steps per encoder GRU step and 5 points per decoder GRU step, see
-``hit.model``; 25 %-pruned, int8 dynamic, the 3 most probable modes decoded; ``hit/weights/MODEL_CARD.md``)
+``hit.model``; 25 %-pruned, int8 (the method `hit-edge profile` chose on validation, static Percentile), the 3 most probable modes decoded; ``hit/weights/MODEL_CARD.md``)
 if present, else constant velocity for every object (said on stderr). A summary goes to stderr at the end.
 """
 from __future__ import annotations

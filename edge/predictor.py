@@ -44,7 +44,6 @@ and future step ``t0 + dt·(1..F)``, same frame; probs ``(B, M) float32`` summin
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import re
 import time
@@ -58,6 +57,7 @@ import numpy as np
 from featurizer.config import CRITERIA, CRITERIA_METADATA_KEY
 from hit.protocol import PAPER, PROTOCOL_METADATA_KEY, Protocol, check_protocol
 from hit.errors import ConfigError, HitEdgeError, ModelLoadError
+from hit.paths import file_sha256
 
 from hit.inputs import SCENE_INPUT_NAMES, scene_from_windows, scene_of_targets
 
@@ -95,14 +95,6 @@ def note_inference_failure(exc: BaseException, n_targets: int, shed, stats) -> N
     _failure_log.warn(INFERENCE_FALLBACK, n_targets, f"{type(exc).__name__}: {exc}")
 _CARD_ROW = re.compile(r"^\| `([^`]+)` \|.*\| `([0-9a-f]{64})` \|\s*$", re.M)
 
-
-def file_sha256(path) -> str:
-    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def card_sha256(path) -> tuple[str | None, Path | None]:

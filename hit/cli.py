@@ -29,12 +29,12 @@ EXTRA_OF: dict[str, str] = {
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("hit.sim.cli", "generate SUMO highway scenes with heterogeneous, labelled drivers"),
+    "sim": ("hit.sim.cli", "generate SUMO highway scenes (fixed or randomized layouts) with labelled drivers"),
     "data": ("hit.data.cli", "inspect datasets: `hit-edge data stats PATH...`"),
     "demo": ("edge.demo.cli", "the main job: US-101 replay -> runtime -> subscriber over loopback Zenoh, summary + PNG"),
     "demo-offline": ("hit.demo", "offline: SUMO scene + US-101 windows, CV/CA vs the shipped HiT (S) RMSE table"),
-    "train": ("hit.train", "train HiT (S), its -BA ablation or V-LSTM on windows files"),
-    "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE/minADE, NLL, maneuver accuracy of checkpoints and CV/CA"),
+    "train": ("hit.train", "train HiT (S), its -BA ablation or V-LSTM on windows files, or fine-tune a checkpoint (--init)"),
+    "eval": ("hit.eval", "RMSE 1-5 s, ADE/FDE, minADE/minFDE and miss rate over 3 and 9 modes, NLL, mode calibration (ECE, Brier) of checkpoints and CV/CA"),
     "calibrate": ("calibration.featurizer_calib", "fit featurizer constants: `hit-edge calibrate featurizer --data W.npz --out calib-vN.json`"),
     "behavior": ("calibration.behavior_check", "does the aggressiveness score mean anything? AUC / Spearman vs SUMO driver labels"),
     "run": ("edge.cli", "the streaming runtime: `hit-edge run --source zenoh|can|replay:PATH --sink zenoh|stdout|file:PATH`"),

@@ -8,7 +8,9 @@ over Zenoh; this command is the offline evaluation beside it:
    (3 s history, 5 s horizon, 5 Hz) and print their statistics;
 3. evaluate the shipped HiT (S) (fp32 ONNX, ``hit/weights/hit-s.onnx``, through the
    torch-free runtime path) and the constant-velocity / constant-acceleration baselines
-   on the test split of both (RMSE at 1-5 s, ADE, FDE).
+   on the test split of both (RMSE at 1-5 s, ADE, FDE): ``WindowConfig``'s default time split,
+   i.e. the last 25 % of each recording's time range after an 8 s guard (``hit.data.split``),
+   the period training on these recordings' windows never reads.
 
 Everything stays on this machine; nothing is downloaded.
 """
@@ -34,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-minutes", type=float, default=2.0,
                         help="simulated minutes of the SUMO scene (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=7,
-                        help="SUMO and driver seed (default: %(default)s; the shipped weights were trained "
-                             "on seeds 1, 2, 3 and tested on 101, see hit/weights/MODEL_CARD.md)")
+                        help="SUMO and driver seed (default: %(default)s; hit/weights/MODEL_CARD.md lists the "
+                             "scenes the shipped weights were trained, validated and tested on)")
     parser.add_argument("--data", type=Path, default=None,
                         help="real recording to evaluate on (default: the shipped NGSIM US-101 extract, data/)")
 
@@ -100,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
         if paths.FP32_ONNX.is_file():
             table += onnx_rows(path.name, w, paths.FP32_ONNX, cfg.dt)
 
-    print("[3/3] the shipped HiT (S) and the kinematic baselines on the test split (RMSE in m):")
+    print("[3/3] the shipped HiT (S) and the kinematic baselines on the test split (the last 25 % of each "
+          "recording's time; RMSE in m):")
     print("| data | model | windows | 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(table))

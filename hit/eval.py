@@ -10,11 +10,26 @@ unless stated:
   squared displacement over windows, of the **most likely predicted** mode (the
   decoder never sees the ground-truth maneuver at test time).
 * ADE, FDE (most likely mode); minADE over all modes (= ADE for one-mode predictors).
+* planner metrics over the K most probable decoded modes (K = 3 and 9, ``hit.metrics.TOP_K_MODES``;
+  ranked by the model's mode log-probabilities; one-mode predictors (CV, CA, V-LSTM) keep their one
+  mode, so these equal their ADE / FDE): ``min_ade_K``, ``min_fde_K`` (each minimised on its own
+  over the K modes, mean over windows) and ``miss_rate_K``, the share of windows whose minFDE over
+  the K modes exceeds ``hit.metrics.MISS_THRESHOLD_M`` = 2.0 m (the Argoverse convention).
 * NLL [nats per future point]: −log Σ_m P(m)·N(y_t | μ_m,t, Σ_m,t), per step (the
   CS-LSTM test NLL with maneuvers), averaged over steps and windows; for 2-D points in
   metres. Not defined for CV/CA.
 * maneuver accuracy: argmax of the predicted 9-class distribution = 3·lat + lon label;
   also lateral and longitudinal accuracy separately.
+* calibration of the mode probabilities (multimodal predictors only; a one-mode predictor's one
+  mode is always "correct", so its perfect score would say nothing and the keys are left out):
+  the correct mode of a window is the one with the smallest final displacement error
+  (``hit.metrics.closest_final_mode`` says why, and why not the ground-truth maneuver label).
+  ``ece``: expected calibration error of the top mode's probability against whether the top mode
+  is the correct one, 10 equal-width bins (``hit.metrics.CALIBRATION_BINS``); ``brier``: the
+  multiclass Brier score over all M modes against the one-hot correct mode (0..2);
+  ``top_mode_acc``: share of windows whose top mode is the correct one; ``calibration_bins``:
+  the reliability-diagram table. With ``--out`` and matplotlib (the ``[plots]`` extra) a
+  reliability diagram ``DIR/mode_calibration.png`` with one line per multimodal predictor.
 
 Diagnostics (``--mode-diagnostics``; never the reported metric, kept apart in the JSON under
 ``"diagnostics"``): RMSE at 1-5 s of multimodal predictors with the ground-truth maneuver mode
@@ -29,7 +44,8 @@ checkpoints without the key: "centrality"); the windows are featurized once per 
 
 Constant velocity and constant acceleration (``hit.baselines_kinematic``) are always
 added unless ``--no-baselines``. Output: ``DIR/metrics.json`` and ``DIR/metrics.md``
-(a Markdown table), and the table on stdout.
+(Markdown tables: RMSE and the rest, then the planner and calibration metrics), the tables on
+stdout, and ``DIR/mode_calibration.png`` (above).
 """
 from __future__ import annotations
 
@@ -47,7 +63,19 @@ import torch
 from hit.baselines_kinematic import KINEMATIC_BASELINES, KinematicConfig
 from hit.errors import ConfigError
 from hit.losses import bivariate_nll
-from hit.metrics import HORIZONS_S, ade, fde, min_ade, rmse_at
+from hit.metrics import (
+    HORIZONS_S,
+    MISS_THRESHOLD_M,
+    TOP_K_MODES,
+    ade,
+    fde,
+    min_ade,
+    min_ade_k,
+    min_fde_k,
+    miss_rate,
+    mode_calibration,
+    rmse_at,
+)
 from hit.checkpoint import load_checkpoint
 from hit.model import HiT
 from hit.train import (
@@ -69,14 +97,45 @@ def mixture_nll(traj: np.ndarray, mode_logp: np.ndarray, fut: np.ndarray) -> flo
     return float(-ll.mean())
 
 
-def trajectory_metrics(pred: np.ndarray, fut: np.ndarray, dt: float, modes: np.ndarray | None = None) -> dict:
-    """RMSE at 1..5 s, ADE, FDE, minADE for pred (W,F,2) [and all modes (W,M,F,2)] against fut (W,F,2)."""
+def planner_metrics(modes: np.ndarray, fut: np.ndarray, mode_logp: np.ndarray) -> dict:
+    """``min_ade_K``, ``min_fde_K`` [m] and ``miss_rate_K`` [share of windows, minFDE_K > 2.0 m]
+    for every K of ``TOP_K_MODES``: modes (W,M,F,2) m, fut (W,F,2) m, mode_logp (W,M) nats (ranks
+    the modes). K > M keeps all M modes (a one-mode predictor: its ADE / FDE)."""
+    out: dict[str, float] = {}
+    for k in TOP_K_MODES:
+        out[f"min_ade_{k}"] = min_ade_k(modes, fut, mode_logp, k)
+        out[f"min_fde_{k}"] = min_fde_k(modes, fut, mode_logp, k)
+        out[f"miss_rate_{k}"] = miss_rate(modes, fut, mode_logp, k, MISS_THRESHOLD_M)
+    return out
+
+
+def trajectory_metrics(pred: np.ndarray, fut: np.ndarray, dt: float, modes: np.ndarray | None = None,
+                       mode_logp: np.ndarray | None = None) -> dict:
+    """RMSE at 1..5 s, ADE, FDE, minADE for pred (W,F,2) [and all modes (W,M,F,2)] against fut (W,F,2), metres.
+
+    Plus ``planner_metrics`` when the modes can be ranked: for a one-mode prediction (``modes``
+    None: ``pred`` is the only mode) or with ``mode_logp`` (W,M) nats; all modes without their
+    log-probabilities get no planner keys."""
     rm = rmse_at(pred, fut, dt, HORIZONS_S)
     out: dict[str, Any] = {f"rmse_{int(h)}s": v for h, v in rm.items()}
     out["ade"] = ade(pred, fut)
     out["fde"] = fde(pred, fut)
     out["min_ade"] = min_ade(modes if modes is not None else pred[:, None], fut)
+    if modes is None:
+        out.update(planner_metrics(pred[:, None], fut, np.zeros((len(pred), 1))))
+    elif mode_logp is not None:
+        out.update(planner_metrics(modes, fut, mode_logp))
     return out
+
+
+def calibration_metrics(modes: np.ndarray, fut: np.ndarray, mode_logp: np.ndarray) -> dict:
+    """``ece``, ``brier``, ``top_mode_acc`` and ``calibration_bins`` (``hit.metrics.mode_calibration``)
+    of modes (W,M,F,2) m with mode_logp (W,M) nats against fut (W,F,2) m; {} for one mode (M = 1)."""
+    if modes.shape[1] < 2:
+        return {}
+    cal = mode_calibration(modes, fut, mode_logp)
+    return {"ece": cal["ece"], "brier": cal["brier"], "top_mode_acc": cal["top_mode_acc"],
+            "calibration_bins": cal["bins"]}
 
 
 def mode_diagnostics(traj: np.ndarray, mode_logp: np.ndarray, fut: np.ndarray, label: np.ndarray,
@@ -115,8 +174,9 @@ def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool
     traj, logp, lat_logits, lon_logits = predict(model, data, batch_size, progress, desc=f"eval {name}")
     best = logp.argmax(axis=1)  # predicted probabilities only
     ml = traj[np.arange(len(traj)), best, :, :2]
-    out = trajectory_metrics(ml, data.fut, model.cfg.dt, traj[..., :2])
+    out = trajectory_metrics(ml, data.fut, model.cfg.dt, traj[..., :2], logp)
     out["nll"] = mixture_nll(traj, logp, data.fut)
+    out.update(calibration_metrics(traj[..., :2], data.fut, logp))
     if lat_logits is not None:
         out["maneuver_acc"] = float((best == 3 * data.lat + data.lon).mean())
         out["lat_acc"] = float((lat_logits.argmax(1) == data.lat).mean())
@@ -166,19 +226,40 @@ def eval_criteria(models: dict) -> dict[str, str]:
     return {name: checkpoint_criteria(payload) for name, (model, payload) in models.items() if isinstance(model, HiT)}
 
 
+PLANNER_COLUMNS = (*(c for k in TOP_K_MODES for c in (f"min_ade_{k}", f"min_fde_{k}", f"miss_rate_{k}")),
+                   "top_mode_acc", "ece", "brier")
+PLANNER_HEADS = (*(c for k in TOP_K_MODES for c in (f"minADE K={k}", f"minFDE K={k}", f"miss K={k}")),
+                 "top mode correct", "ECE", "Brier")
+CALIBRATION_PLOT = "mode_calibration.png"  # the reliability diagram, in --out
+_PERCENT = {"maneuver_acc", "top_mode_acc", *(f"miss_rate_{k}" for k in TOP_K_MODES)}
+
+
+def _cell(report_row: dict, key: str) -> str:
+    v = report_row.get(key)
+    if v is None:
+        return "-"
+    return f"{100 * v:.1f} %" if key in _PERCENT else (f"{v:.3f}" if key in ("ece", "brier") else f"{v:.2f}")
+
+
 def markdown(report: dict) -> str:
-    """The report as a Markdown table (RMSE 1-5 s, ADE, FDE, minADE, NLL, maneuver accuracy)."""
+    """The report as Markdown: a table of RMSE 1-5 s, ADE, FDE, minADE, NLL, maneuver accuracy,
+    then (for reports that have them) the planner metrics over the K most probable modes and the
+    calibration of the mode probabilities; "-" where a metric is not defined for a predictor."""
     cols = [*(f"rmse_{int(h)}s" for h in HORIZONS_S), "ade", "fde", "min_ade", "nll", "maneuver_acc"]
     heads = [*(f"RMSE {int(h)} s" for h in HORIZONS_S), "ADE", "FDE", "minADE", "NLL", "man. acc."]
     lines = [f"{report['windows']:,} windows, split `{report['split']}` of "
              + ", ".join(f"`{Path(p).name}`" for p in report["paths"]) + " (metres; NLL nats/point)", "",
              "| predictor | " + " | ".join(heads) + " |", "|---" * (len(heads) + 1) + "|"]
     for name, r in report["results"].items():
-        cells = []
-        for c in cols:
-            v = r.get(c)
-            cells.append("-" if v is None else (f"{100 * v:.1f} %" if c == "maneuver_acc" else f"{v:.2f}"))
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(_cell(r, c) for c in cols) + " |")
+    if any(PLANNER_COLUMNS[0] in r for r in report["results"].values()):
+        lines += ["", f"Over the K most probable modes (metres; miss = minFDE > {MISS_THRESHOLD_M:.1f} m, share of "
+                  "windows; one-mode predictors: their one mode). Calibration of the mode probabilities: the correct "
+                  "mode is the one with the smallest final error, ECE of the top mode's probability over 10 bins, "
+                  "Brier over all modes (0..2); \"-\" for one-mode predictors", "",
+                  "| predictor | " + " | ".join(PLANNER_HEADS) + " |", "|---" * (len(PLANNER_HEADS) + 1) + "|"]
+        for name, r in report["results"].items():
+            lines.append(f"| {name} | " + " | ".join(_cell(r, c) for c in PLANNER_COLUMNS) + " |")
     diag = {n: r["diagnostics"] for n, r in report["results"].items() if "diagnostics" in r}
     if diag:
         lines += ["", "Diagnostics only (not the metric): RMSE 1-5 s by how the mode is chosen", "",
@@ -220,7 +301,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-windows", type=int, default=0, help="seeded random subset, 0 = all")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subset")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=None, help="write metrics.json and metrics.md here")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write metrics.json, metrics.md and (with matplotlib) mode_calibration.png here")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -234,4 +316,17 @@ def run(args: argparse.Namespace) -> int:
         (args.out / "metrics.json").write_text(json.dumps(report, indent=1) + "\n")
         (args.out / "metrics.md").write_text(md)
         print(f"wrote {args.out / 'metrics.json'} and {args.out / 'metrics.md'}")
+        print(write_calibration_plot(report, args.out / CALIBRATION_PLOT))
     return 0
+
+
+def write_calibration_plot(report: dict, path: Path) -> str:
+    """Write the reliability diagram of ``report``'s multimodal predictors to ``path`` (PNG) when
+    there is one and matplotlib is installed; returns the line that says what happened."""
+    from hit.eval_plots import calibrated_rows, matplotlib_available, plot_mode_calibration
+
+    if not calibrated_rows(report):
+        return f"no multimodal predictor: {path.name} not written"
+    if not matplotlib_available():
+        return f"matplotlib is not installed (the [plots] extra): {path.name} skipped"
+    return f"wrote {plot_mode_calibration(report, path)}"

@@ -8,6 +8,7 @@ checkout, and nothing is ever downloaded.
 """
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
 from pathlib import Path
@@ -20,7 +21,8 @@ WEIGHTS_DIR = REPO_ROOT / "hit" / "weights"
 
 #: the runtime's default model (``hit-edge run``, the demo, the budget harness): the strided
 #: scene-level HiT (S) variant (each agent encoded once per frame, 4 history steps per encoder
-#: GRU step, 5 points per decoder GRU step), 25 %-pruned, int8 dynamic, decoding its 3 most
+#: GRU step, 5 points per decoder GRU step), 25 %-pruned, static int8 (QDQ, Percentile calibration:
+#: the method `hit-edge profile` chose on validation), decoding its 3 most
 #: probable modes (``hit/weights/MODEL_CARD.md``)
 RUNTIME_ONNX = WEIGHTS_DIR / "hit-s-scene-strided-int8.onnx"
 
@@ -93,3 +95,12 @@ def use_user_numba_cache() -> Path:
     cache when that is not writable)."""
     os.environ.setdefault("NUMBA_CACHE_DIR", str(user_cache_dir() / "numba"))
     return Path(os.environ["NUMBA_CACHE_DIR"])
+
+
+def file_sha256(path) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -1,6 +1,7 @@
 """Train HiT (S), its -BA ablation or V-LSTM on paper-protocol windows (paper §5.1).
 
   hit-edge train WINDOWS.npz... --out DIR [--model hit|hit-ba|vlstm] [--epochs 12] ...
+  hit-edge train --init CHECKPOINT.pt WINDOWS.npz... --out DIR [--lr 1e-4] [--epochs 4] ...   (fine-tune)
 
 WINDOWS.npz are files written by ``hit-edge data windows`` (``hit.data.windows``).
 From every file the windows of split 0 train and split 1 validate; split 2 (test) is
@@ -39,6 +40,31 @@ most likely mode, the one evaluation reports; see ``hit.losses``).
 Batches are trimmed to the largest number of nodes present in them (absent slots are
 trailing); the model's output does not depend on absent slots (tests/test_model.py),
 so this is exact and saves most of the cost on sparse data (US-101: ~2 nodes of 25).
+
+Fine-tuning (``--init CHECKPOINT``, docs/finetune.md): training starts from a trained checkpoint's
+weights instead of a seeded initialisation. The model is the checkpoint's own (kind and config,
+pruned sizes included; ``--model``, if given, must name the same architecture, else ConfigError),
+and so are its featurizer criteria (``--criteria`` must agree). Kept from the checkpoint as well:
+
+* its behavior-input statistics (``HiT.beh_mean``/``beh_std``, the log1p(BIE|BFE) standardisation),
+  not refitted on the new windows: every layer after the standardisation was fit to them, so
+  refitting would move every behavior input before the first step and fine-tuning would not
+  start from the checkpoint's function; a user's few recordings also give noisier statistics
+  than the training corpus. The export bakes whatever the checkpoint holds into the ONNX graph
+  (``quant.export.ExportBehavior``), so the deployed graph matches the fine-tuned checkpoint;
+* its loss weights (``loss_state``, the Kendall log-variances): the first steps balance NLL and
+  MSE as the checkpoint converged to, instead of restarting both weights at 1.
+
+The optimiser and the CAWR schedule start fresh, with fine-tuning defaults ``FINETUNE_DEFAULTS``
+(learning rate 1e-4, 4 epochs = one CAWR cycle) unless ``--lr``/``--epochs`` are given. Before the
+first step the checkpoint is scored on the new validation split (``init_val`` in history.json and
+the log), so a run shows whether fine-tuning helped at all.
+
+What trained a checkpoint: ``extra.train_config`` holds ``TrainConfig`` as a dict plus
+``TRAIN_RECORD_KEYS``: ``init`` (None, or ``{"path", "sha256"}`` of the ``--init`` checkpoint) and
+``train_sources`` (source name -> number of training windows (split 0) of that recording, sorted by
+name: the scenes and recordings a model saw; every other source it never trained on). history.json
+has both beside its ``train_config`` (which stays a pure ``TrainConfig`` dict).
 """
 from __future__ import annotations
 
@@ -58,8 +84,9 @@ from featurizer.config import (
 )
 from hit.config_checks import bad, check_fields, checked
 from hit.errors import ConfigError, DataFormatError, ModelLoadError
+from hit.paths import file_sha256
 from hit.losses import HiTLoss, LossTerms, loss_config_for
-from hit.checkpoint import build_model, load_checkpoint, save_checkpoint
+from hit.checkpoint import MODELS, build_model, load_checkpoint, save_checkpoint
 from hit.model import (
     HiT,
     behavior_stats,
@@ -80,6 +107,13 @@ MODEL_CHOICES = {
 }
 SPLIT_NAMES = {"train": 0, "val": 1, "test": 2}
 CRITERIA_CHOICES = tuple(FEATURIZER_CRITERIA)  # FeaturizerConfig.criteria values
+#: ``--init`` runs: the defaults of the options the user did not give (a 10x lower rate than from
+#: scratch, one CAWR cycle); the floor ``lr_min`` is min(1e-5, lr) unless given
+FINETUNE_DEFAULTS = {"lr": 1e-4, "epochs": 4}
+#: model config fields that only shape the initial weights: irrelevant once weights are loaded
+INIT_ONLY_FIELDS = ("beh_gate_init",)
+#: keys of a checkpoint's ``extra.train_config`` beyond the ``TrainConfig`` fields (module docstring)
+TRAIN_RECORD_KEYS = ("init", "train_sources")
 
 
 @dataclass(frozen=True)
@@ -116,6 +150,74 @@ def checkpoint_criteria(payload: dict) -> str:
     if crit not in CRITERIA_CHOICES:
         raise ModelLoadError(f"checkpoint train_config.criteria={crit!r}: choose from {list(CRITERIA_CHOICES)}")
     return crit
+
+
+
+def _architecture_fields(kind: str) -> tuple[str, ...]:
+    """The model config fields that tell the ``MODEL_CHOICES`` of ``kind`` apart, init-only ones excluded."""
+    keys = {k for kd, over in MODEL_CHOICES.values() if kd == kind for k in over}
+    return tuple(sorted(keys - set(INIT_ONLY_FIELDS)))
+
+
+def model_choice_differences(choice: str, kind: str, config: dict) -> list[str]:
+    """How the architecture ``MODEL_CHOICES[choice]`` differs from a checkpoint's (``kind``, model
+    ``config`` dict): ``"field=choice value vs the checkpoint's value"`` lines, [] when it is the same
+    architecture. Pruned sizes and init-only fields (``INIT_ONLY_FIELDS``) are not compared."""
+    want_kind, over = MODEL_CHOICES[choice]
+    if want_kind != kind:
+        return [f"kind={want_kind!r} vs the checkpoint's {kind!r}"]
+    default = asdict(MODELS[kind][0]())
+    out = []
+    for k in _architecture_fields(kind):
+        want, have = over.get(k, default[k]), config.get(k, default[k])
+        if want != have:
+            out.append(f"{k}={want!r} vs the checkpoint's {have!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class InitCheckpoint:
+    """What fine-tuning takes from ``path`` (``read_init``): model = its ``MODEL_CHOICES`` key,
+    criteria = its featurizer criteria, sha256 of the file (recorded in ``train_config.init``)."""
+
+    path: str
+    sha256: str
+    model: str
+    criteria: str
+
+    def record(self) -> dict[str, str]:
+        return {"path": self.path, "sha256": self.sha256}
+
+
+def read_init(path, model: str | None = None, criteria: str | None = None) -> InitCheckpoint:
+    """The checkpoint ``path`` as a fine-tuning start (``hit-edge train --init``).
+
+    ``model`` / ``criteria``: what the user asked for (None = take the checkpoint's). The model
+    label is the checkpoint's ``train_config.model`` (else the ``MODEL_CHOICES`` key whose
+    architecture it has). ConfigError when ``model`` names another architecture
+    (``model_choice_differences``) or ``criteria`` differs from the checkpoint's; ModelLoadError
+    for an unreadable checkpoint or one made for another protocol (``load_checkpoint``)."""
+    _, payload = load_checkpoint(path)
+    kind, config = payload["kind"], payload["config"]
+    label = payload.get("extra", {}).get("train_config", {}).get("model")
+    if label not in MODEL_CHOICES or model_choice_differences(label, kind, config):
+        fits = sorted((c for c in MODEL_CHOICES if not model_choice_differences(c, kind, config)),
+                      key=lambda c: -len(MODEL_CHOICES[c][1]))
+        if not fits:
+            raise ModelLoadError(f"{path}: its {kind} architecture matches no --model choice "
+                                 f"({', '.join(MODEL_CHOICES)})")
+        label = fits[0]
+    if model is not None:
+        diff = model_choice_differences(model, kind, config)
+        if diff:
+            raise ConfigError(f"--model {model} disagrees with --init {path}, a {label} checkpoint ("
+                              + "; ".join(diff) + "): fine-tuning keeps the checkpoint's model; "
+                              f"leave --model out or pass --model {label}")
+    crit = checkpoint_criteria(payload)
+    if criteria is not None and criteria != crit:
+        raise ConfigError(f"--criteria {criteria} disagrees with --init {path}, trained with criteria {crit}: "
+                          "its behavior inputs mean what that criteria computes; leave --criteria out")
+    return InitCheckpoint(str(path), file_sha256(path), model if model is not None else label, crit)
 
 
 # ------------------------------------------------------------------------------ data
@@ -205,6 +307,18 @@ def load_window_data(paths, split: int | None, max_windows: int = 0, seed: int =
     hist, mask, fut, lat, lon, source, node_ids = cols
     feats = featurize(hist, mask, threads, progress=progress, criteria=criteria) if with_features else None
     return WindowData(hist, mask, fut, lat.astype(np.int64), lon.astype(np.int64), feats, source, node_ids)
+
+
+def train_sources(data: WindowData, paths) -> dict[str, int]:
+    """Windows of ``data`` per recording, sorted by name: the source names the windows files carry
+    (``Windows.sources``, without the ``FILE:`` prefix of ``WindowData.source``), summed over files."""
+    prefixes = sorted({f"{Path(p).name}:" for p in paths}, key=len, reverse=True)
+    out: dict[str, int] = {}
+    labels, counts = np.unique(data.source, return_counts=True)
+    for label, n in zip(labels.tolist(), counts.tolist()):
+        pre = next((p for p in prefixes if label.startswith(p)), "")
+        out[label[len(pre):]] = out.get(label[len(pre):], 0) + int(n)
+    return dict(sorted(out.items()))
 
 
 # ------------------------------------------------------------------------------ scoring
@@ -299,43 +413,85 @@ def _train_epoch(model, loss_fn: HiTLoss, opt, sched, train: WindowData, epoch: 
     return sums, seen, i + 1, cut
 
 
+def _start_model(cfg: TrainConfig, init: InitCheckpoint | None):
+    """(model, loss_state or None): the checkpoint's for a fine-tune, else a seeded fresh model.
+    ConfigError when ``cfg.model`` / ``cfg.criteria`` disagree with the checkpoint."""
+    if init is None:
+        return _make_model(cfg), None
+    model, payload = load_checkpoint(init.path)
+    diff = model_choice_differences(cfg.model, payload["kind"], payload["config"])
+    if diff:
+        raise ConfigError(f"model {cfg.model} disagrees with the init checkpoint {init.path}: " + "; ".join(diff))
+    if cfg.criteria != init.criteria:
+        raise ConfigError(f"criteria {cfg.criteria} disagrees with the init checkpoint {init.path} "
+                          f"(trained with {init.criteria})")
+    if file_sha256(init.path) != init.sha256:
+        raise ModelLoadError(f"{init.path}: changed since it was read (sha256 differs)")
+    torch.manual_seed(cfg.seed)
+    return model, payload.get("extra", {}).get("loss_state")
+
+
+def _rmse_text(row: dict) -> str:
+    return " ".join(f"{row[f'val_rmse_{h}s']:.2f}" for h in range(1, 6))
+
+
 def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress: bool = True,
-               log=print, data_hook=None) -> dict[str, Any]:
+               log=print, data_hook=None, init=None) -> dict[str, Any]:
     """Train on split 0 of ``paths``, validate on split 1; write DIR/{last,best}.pt and history.json.
 
     ``data_hook``: optional ``WindowData -> WindowData`` applied to the training and validation data
     after featurizing (studies that swap an input, e.g. ``calibration.behavior_oracle``); None = as loaded.
+    ``init``: a checkpoint path (or ``read_init``'s result) to fine-tune from (module docstring);
+    ``cfg.model`` and ``cfg.criteria`` must agree with it (``read_init`` makes a matching ``cfg``
+    easy: ``TrainConfig(model=i.model, criteria=i.criteria, ...)``).
 
-    Returns ``{"history": [...per epoch...], "best": {...}, "wall_s": float, "stopped": str}``.
+    Returns ``{"history": [...per epoch...], "best": {...}, "wall_s": float, "stopped": str,
+    "init": None | {"path", "sha256"}, "init_val": None | {val_*}, "train_sources": {name: windows}, ...}``.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
-    model = _make_model(cfg)
+    if init is not None and not isinstance(init, InitCheckpoint):
+        init = read_init(init, cfg.model, cfg.criteria)
+    model, init_loss_state = _start_model(cfg, init)
     needs_features = isinstance(model, HiT)  # polar comes from the featurizer too
     train = load_window_data(paths, SPLIT_NAMES["train"], cfg.max_train_windows, cfg.seed, needs_features,
                              cfg.threads, progress, cfg.criteria)
     val = load_window_data(paths, SPLIT_NAMES["val"], cfg.max_val_windows, cfg.seed + 1, needs_features,
                            cfg.threads, progress, cfg.criteria)
+    sources = train_sources(train, paths)
     if data_hook is not None:
         train, val = data_hook(train), data_hook(val)
-    log(f"train: {len(train):,} windows ({cfg.epoch_windows or len(train):,} per epoch), val: {len(val):,} windows, "
-        f"model {cfg.model}, {sum(p.numel() for p in model.parameters()):,} parameters, criteria {cfg.criteria}")
-    if needs_features:
+    log(f"train: {len(train):,} windows ({cfg.epoch_windows or len(train):,} per epoch) of {len(sources)} "
+        f"recording(s), val: {len(val):,} windows, model {cfg.model}, "
+        f"{sum(p.numel() for p in model.parameters()):,} parameters, criteria {cfg.criteria}")
+    if needs_features and init is None:  # a fine-tune keeps the checkpoint's statistics (module docstring)
         model.set_behavior_stats(*behavior_stats(train.features["bie"], train.features["bfe"], train.hist_mask))
     loss_fn = HiTLoss(replace(loss_config_for(model.cfg), selected_weight=cfg.selected_weight))
+    if init_loss_state is not None:
+        loss_fn.load_state_dict(init_loss_state)
+    record = {**asdict(cfg), "init": init.record() if init is not None else None, "train_sources": sources}
     opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=cfg.lr)
     per_epoch = min(cfg.epoch_windows, len(train)) if cfg.epoch_windows else len(train)
     steps_per_epoch = (per_epoch + cfg.batch_size - 1) // cfg.batch_size
     sched = _schedule(opt, cfg)
     history: list[dict] = []
     best = {"val_rmse_mean": float("inf"), "epoch": -1}
-    start_epoch, bad_epochs = 0, 0
+    start_epoch, bad_epochs, init_val = 0, 0, None
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if resume and last_path.exists():
-        start_epoch, history, best, bad_epochs = _restore(last_path, cfg, model, loss_fn, opt, sched)
+        start_epoch, history, best, bad_epochs, init_val = _restore(last_path, record, model, loss_fn, opt, sched)
         log(f"resumed from {last_path} after epoch {start_epoch}")
+    elif init is not None:
+        init_val = validate(model, loss_fn, val)
+        log(f"fine-tuning from {init.path} (sha256 {init.sha256[:12]}..., {init.model}): its weights, behavior "
+            f"statistics and loss weights; fresh Adam + CAWR from lr {cfg.lr:g}. The init model on this "
+            f"validation split: RMSE 1-5 s {_rmse_text(init_val)} m, NLL {init_val['val_nll']:.2f}")
+
+    def extra(**kw):
+        return {"train_config": record, "init_val": init_val, "loss_state": loss_fn.state_dict(), **kw}
+
     stopped = "epochs"
     for epoch in range(start_epoch, cfg.epochs):
         if _should_stop(epoch, bad_epochs, cfg):  # after a resume
@@ -353,17 +509,14 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
         if improved:
             best = {"epoch": epoch + 1, **{k: v for k, v in row.items() if k.startswith("val_")}}
             bad_epochs = 0
-            save_checkpoint(best_path, model, extra={"train_config": asdict(cfg), "best": best,
-                                                     "loss_state": loss_fn.state_dict()})
+            save_checkpoint(best_path, model, extra=extra(best=best))
         else:
             bad_epochs += 1
-        save_checkpoint(last_path, model, extra={
-            "train_config": asdict(cfg), "epoch": epoch + 1, "history": history, "best": best,
-            "bad_epochs": bad_epochs, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "loss_state": loss_fn.state_dict()})
-        log(f"epoch {epoch + 1}: train loss {row['train_total']:.3f} | val RMSE 1-5 s "
-            + " ".join(f"{row[f'val_rmse_{h}s']:.2f}" for h in range(1, 6))
-            + f" m, val NLL {row['val_nll']:.2f}{' (best)' if improved else ''}")
+        save_checkpoint(last_path, model, extra=extra(
+            epoch=epoch + 1, history=history, best=best, bad_epochs=bad_epochs, optimizer=opt.state_dict(),
+            scheduler=sched.state_dict()))
+        log(f"epoch {epoch + 1}: train loss {row['train_total']:.3f} | val RMSE 1-5 s {_rmse_text(row)}"
+            f" m, val NLL {row['val_nll']:.2f}{' (best)' if improved else ''}")
         if cut:
             stopped = "time limit"
             break
@@ -373,14 +526,18 @@ def train_main(cfg: TrainConfig, paths, out_dir, resume: bool = False, progress:
     if best["epoch"] < 0 and history:  # only a cut epoch ran: keep it rather than nothing, and say so
         best = {"epoch": history[-1]["epoch"], "cut": True,
                 **{k: v for k, v in history[-1].items() if k.startswith("val_")}}
-        save_checkpoint(best_path, model, extra={"train_config": asdict(cfg), "best": best,
-                                                 "loss_state": loss_fn.state_dict()})
+        save_checkpoint(best_path, model, extra=extra(best=best))
     wall = time.perf_counter() - t_start
     result = {"history": history, "best": best, "wall_s": wall, "stopped": stopped, "train_config": asdict(cfg),
+              "init": record["init"], "init_val": init_val, "train_sources": sources,
               "train_windows": len(train), "val_windows": len(val), "paths": [str(p) for p in paths]}
     (out_dir / "history.json").write_text(json.dumps(result, indent=1) + "\n")
     log(f"done ({stopped}) in {wall / 60:.1f} min; best epoch {best['epoch']} "
         f"val RMSE mean {best['val_rmse_mean']:.3f} m -> {best_path}")
+    if init_val is not None and best["val_rmse_mean"] >= init_val["val_rmse_mean"]:
+        log(f"note: no fine-tuned epoch beat the init checkpoint on validation (mean RMSE "
+            f"{best['val_rmse_mean']:.3f} vs {init_val['val_rmse_mean']:.3f} m): keep {init.path}, "
+            "or try a lower --lr")
     return result
 
 
@@ -390,20 +547,36 @@ def _should_stop(epochs_done: int, bad_epochs: int, cfg: TrainConfig) -> bool:
     return epochs_done > 0 and epochs_done % cfg.restart_epochs == 0 and bad_epochs >= cfg.patience
 
 
-def _restore(path, cfg: TrainConfig, model, loss_fn, opt, sched):
+#: train_config keys a resume may change (budgets, not the run's identity)
+RESUMABLE_CHANGES = ("epochs", "time_limit_min", "patience", "threads")
+
+
+def _restore(path, record: dict, model, loss_fn, opt, sched):
+    """Load ``path`` (last.pt) into the live objects; ModelLoadError when its ``train_config``
+    differs from ``record`` (this run's ``train_config``) other than in ``RESUMABLE_CHANGES``: the
+    init checkpoint compared by sha256, the training sources only if the old run recorded them.
+    Returns (epochs done, history, best, bad epochs, init_val)."""
     loaded, payload = load_checkpoint(path)
     extra = payload["extra"]
-    old = {"criteria": "centrality", **extra.get("train_config", {})}  # older checkpoints: centrality
-    same = {k: v for k, v in old.items() if k not in ("epochs", "time_limit_min", "patience", "threads")}
-    now = {k: v for k, v in asdict(cfg).items() if k in same}
-    if same != now:
+    old = {"criteria": "centrality", "init": None, **extra.get("train_config", {})}  # older checkpoints
+
+    def comparable(d):
+        out = {k: v for k, v in d.items() if k not in RESUMABLE_CHANGES and (k != "train_sources" or k in old)}
+        out["init"] = (d.get("init") or {}).get("sha256")
+        return out
+
+    same, now = comparable(old), comparable(record)
+    keys = sorted(set(same) | set(now))
+    diff = [k for k in keys if same.get(k) != now.get(k)]
+    if diff:
         raise ModelLoadError(f"{path}: cannot resume, training config differs: "
-                             + ", ".join(f"{k} {same[k]!r} -> {now[k]!r}" for k in same if same[k] != now[k]))
+                             + ", ".join(f"{k} {same.get(k)!r} -> {now.get(k)!r}" for k in diff))
     model.load_state_dict(loaded.state_dict())
     loss_fn.load_state_dict(extra["loss_state"])
     opt.load_state_dict(extra["optimizer"])
     sched.load_state_dict(extra["scheduler"])
-    return int(extra["epoch"]), list(extra["history"]), dict(extra["best"]), int(extra["bad_epochs"])
+    return (int(extra["epoch"]), list(extra["history"]), dict(extra["best"]), int(extra["bad_epochs"]),
+            extra.get("init_val"))
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -413,17 +586,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("paths", nargs="+", type=Path, metavar="WINDOWS.npz",
                         help="windows files (hit-edge data windows); split 0 trains, split 1 validates")
     parser.add_argument("--out", type=Path, required=True, help="output directory (last.pt, best.pt, history.json)")
-    parser.add_argument("--model", choices=sorted(MODEL_CHOICES), default=d.model,
-                        help="hit = HiT (S); hit-ba = without the behavior module; hit-scene = the scene-level "
+    parser.add_argument("--init", type=Path, default=None, metavar="CHECKPOINT.pt",
+                        help="fine-tune: start from this trained checkpoint's weights, model, behavior statistics, "
+                             "loss weights and featurizer criteria, with a fresh optimiser and schedule and the "
+                             f"fine-tuning defaults lr {FINETUNE_DEFAULTS['lr']:g}, {FINETUNE_DEFAULTS['epochs']} "
+                             "epochs (docs/finetune.md), e.g. hit/weights/hit-s-scene-strided.pt")
+    parser.add_argument("--model", choices=sorted(MODEL_CHOICES), default=None,
+                        help=f"(default {d.model}; with --init: the checkpoint's, and a different architecture is an "
+                             "error) hit = HiT (S); hit-ba = without the behavior module; hit-scene = the scene-level "
                              "variant (each agent encoded once per frame); hit-scene-strided = the scene-level "
                              "variant with 4 history steps per encoder GRU step and 5 points per decoder GRU step "
                              "(4 + 5 sequential steps instead of 16 + 25, for the runtime); vlstm = target-only LSTM; "
                              "hit's behavior gate starts at 1 (HiTConfig.beh_gate_init: the decoder starts as -BA's); "
                              "hit-init0 = HiT (S) with PyTorch's default init of that gate")
-    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--epochs", type=int, default=None,
+                        help=f"(default {d.epochs}; with --init {FINETUNE_DEFAULTS['epochs']})")
     parser.add_argument("--batch-size", type=int, default=d.batch_size)
-    parser.add_argument("--lr", type=float, default=d.lr, help="initial learning rate (default %(default)s)")
-    parser.add_argument("--lr-min", type=float, default=d.lr_min, help="CAWR floor (default %(default)s)")
+    parser.add_argument("--lr", type=float, default=None,
+                        help=f"initial learning rate (default {d.lr:g}; with --init {FINETUNE_DEFAULTS['lr']:g})")
+    parser.add_argument("--lr-min", type=float, default=None,
+                        help=f"CAWR floor (default min({d.lr_min:g}, --lr))")
     parser.add_argument("--restart-epochs", type=int, default=d.restart_epochs, help="CAWR period in epochs")
     parser.add_argument("--clip", type=float, default=d.grad_clip, help="max gradient norm (default %(default)s)")
     parser.add_argument("--seed", type=int, default=d.seed)
@@ -439,23 +621,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(a fixed step budget that still sees all data); 0 = all (default)")
     parser.add_argument("--max-val-windows", type=int, default=d.max_val_windows)
     parser.add_argument("--threads", type=int, default=d.threads, help="torch + numba threads")
-    parser.add_argument("--criteria", choices=CRITERIA_CHOICES, default=d.criteria,
+    parser.add_argument("--criteria", choices=CRITERIA_CHOICES, default=None,
                         help="criteria of the featurizer's aggressiveness score (BIE/BFE inputs): centrality = the "
                              "paper's centrality derivatives; kinematic = level and rate of inverse time headway, "
                              "speed above the neighbours and |lateral speed| (featurizer.kernels_kinematic). Stored "
-                             "in the checkpoint; hit-edge eval featurizes with it (default %(default)s)")
+                             "in the checkpoint; hit-edge eval featurizes with it (default centrality; with --init the "
+                             "checkpoint's, and another one is an error)")
     parser.add_argument("--time-limit-min", type=float, default=d.time_limit_min, help="wall-time budget, 0 = none")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      lr_min=args.lr_min, restart_epochs=args.restart_epochs, grad_clip=args.clip, seed=args.seed,
+def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, InitCheckpoint | None]:
+    """The run's TrainConfig and, with ``--init``, the checkpoint it starts from (``read_init``:
+    model and criteria from the checkpoint, ConfigError if ``--model``/``--criteria`` disagree)."""
+    d = TrainConfig()
+    init = read_init(args.init, args.model, args.criteria) if args.init is not None else None
+    base = FINETUNE_DEFAULTS if init is not None else {"lr": d.lr, "epochs": d.epochs}
+    lr = args.lr if args.lr is not None else base["lr"]
+    cfg = TrainConfig(model=init.model if init else (args.model or d.model),
+                      epochs=args.epochs if args.epochs is not None else base["epochs"], batch_size=args.batch_size,
+                      lr=lr, lr_min=args.lr_min if args.lr_min is not None else min(d.lr_min, lr),
+                      restart_epochs=args.restart_epochs, grad_clip=args.clip, seed=args.seed,
                       patience=args.patience, max_train_windows=args.max_train_windows,
                       selected_weight=args.selected_weight, epoch_windows=args.epoch_windows,
                       max_val_windows=args.max_val_windows, threads=args.threads, time_limit_min=args.time_limit_min,
-                      criteria=args.criteria)
-    train_main(cfg, args.paths, args.out, resume=args.resume, progress=not args.no_progress)
-    return 0
+                      criteria=init.criteria if init else (args.criteria or d.criteria))
+    return cfg, init
 
+
+def run(args: argparse.Namespace) -> int:
+    cfg, init = config_from_args(args)
+    train_main(cfg, args.paths, args.out, resume=args.resume, progress=not args.no_progress, init=init)
+    return 0

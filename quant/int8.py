@@ -332,15 +332,16 @@ def quantize_checkpoint(checkpoint, out, cfg: Int8Config = Int8Config(), inputs:
 CARD_HEADING = "## int8 runtime model, per target (static QDQ)"
 #: why the shipped int8 file is the one it is (its card section says so)
 PROFILE_NOTE = ("Chosen by `hit-edge profile` (docs/quant-profile.md): the most pruned int8 static variant within "
-                "+2 % of fp32 RMSE at every horizon 1-5 s on the US-101 test split.")
+                "+2 % of fp32 RMSE at every horizon 1-5 s on the US-101 validation period.")
 #: the same for the scene-level variant's int8 runtime graph
 SCENE_CARD_HEADING = "## int8 runtime model, scene-level"
 _CPU_DEFAULT_WHY = (
     "among the most pruned int8 variants, static or dynamic, within +2 % of fp32 RMSE at every horizon 1-5 s on the "
-    "US-101 test split, the fastest at B = 24, 1 thread. Dynamic int8, because ONNX Runtime runs this CPU runtime "
-    "graph; on this CPU it runs a static QDQ graph as DequantizeLinear -> fp32 op -> QuantizeLinear, slower than "
-    "fp32, while the dynamic graph runs integer MatMuls on int8 weights (the MatMuls of two activations -- "
-    "attention, hypergraph -- stay fp32). The static QDQ file for NPU toolchains is `hit-s-int8.onnx`.")
+    "US-101 validation period, the fastest at B = 24, 1 thread (ONNX Runtime on the CPU, the runtime's session). "
+    "Dynamic int8 computes activation scales per call and runs integer MatMuls on int8 weights; a static QDQ "
+    "graph runs on this CPU as DequantizeLinear -> fp32 op -> QuantizeLinear, which is not faster than fp32, "
+    "but has fixed scales, the form NPU toolchains take. The profile's tables (validation) say which one "
+    "qualified and by how much.")
 SCENE_PROFILE_NOTE = "Chosen by `hit-edge profile --cpu-default` (docs/profile-scene/quant-profile.md): " + _CPU_DEFAULT_WHY
 #: the strided scene-level variant's (hit.model "Strided recurrences"): the runtime's default model
 STRIDED_CARD_HEADING = "## int8 runtime model, strided scene-level (the runtime's default)"

@@ -75,7 +75,7 @@ from hit.model import HiT
 
 GROUPS = ("enc", "dec", "heads")  # encoder GRU units, decoder GRU units, attention heads
 CRITERIA = ("ablation", "l2")
-DEFAULT_TRAIN = ("runs/train/w-sim-train.npz", "runs/train/w-us101.npz")
+DEFAULT_TRAIN = ("runs/train/w-sim-train.npz", "runs/train/w-sim-val.npz", "runs/train/w-us101.npz")
 
 
 @dataclass(frozen=True)

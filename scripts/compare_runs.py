@@ -2,8 +2,8 @@
 
     .venv/bin/python scripts/compare_runs.py runs/train-v3 runs/repro [--tol 3] [--md OUT.md]
 
-Reads ``eval-us101/metrics.json`` and ``eval-sim/metrics.json`` of both run directories and, for
-every model present in both, the RMSE at 1-5 s (metres, most likely predicted mode). Prints a
+Reads ``test-report.json`` of both run directories (written by ``scripts/model_card.py card``) and,
+for every model file present in both, on both test sets, the RMSE at 1-5 s (metres, most likely predicted mode). Prints a
 Markdown table of the relative change per model and test set (worst horizon) and exits 0 only if
 every change is within ``--tol`` per cent.
 """
@@ -14,16 +14,17 @@ import json
 import sys
 from pathlib import Path
 
-SETS = {"eval-us101": "US-101 test", "eval-sim": "SUMO seed 101"}
+SETS = {"us101": "US-101 temporal test", "sim": "SUMO held-out family"}
 HORIZONS = (1, 2, 3, 4, 5)
 
 
 def worst_changes(run_a: Path, run_b: Path) -> list[tuple[str, str, float, int]]:
     """[(test set, model, worst relative change in %, at which horizon s)] for models in both runs."""
     out = []
+    rep_a = json.loads((run_a / "test-report.json").read_text())["test_sets"]
+    rep_b = json.loads((run_b / "test-report.json").read_text())["test_sets"]
     for d, name in SETS.items():
-        a = json.loads((run_a / d / "metrics.json").read_text())["results"]
-        b = json.loads((run_b / d / "metrics.json").read_text())["results"]
+        a, b = rep_a[d]["results"], rep_b[d]["results"]
         for model in a:
             if model not in b or f"rmse_{HORIZONS[0]}s" not in a[model]:
                 continue

@@ -4,7 +4,8 @@
 #   1. structured pruning at 25 % and 50 % (quant.prune; fixed 600 fine-tune steps, no wall-time
 #      cap, so the result does not depend on the machine's speed), side by side on one thread each,
 #      and of the two scene-level variants (hit-s-scene.pt, hit-s-scene-strided.pt) at 25 %;
-#   2. the accuracy/latency profiles (hit-edge profile -> docs/quant-profile.md, docs/profile/; the
+#   2. the accuracy/latency profiles on validation windows only (US-101 validation period, SUMO
+#      validation scenes; hit-edge profile -> docs/quant-profile.md, docs/profile/; the
 #      scene-level ones, decoding 3 modes as the runtime graph does -> docs/profile-scene/ and
 #      docs/profile-scene-strided/);
 #   3. the int8 files the profiles chose (quant.int8 -> hit/weights/hit-s-int8.onnx, static QDQ,
@@ -26,7 +27,7 @@ VARIANTS=${VARIANTS:-hit scene scene-strided}
 has() { [[ " $VARIANTS " == *" $1 "* ]]; }
 SCENE_VARIANTS=$(for v in scene scene-strided; do has $v && echo $v; done; true)
 start=$(date +%s)
-for f in runs/train/w-sim-train.npz runs/train/w-us101.npz runs/train/w-sim-test.npz; do
+for f in runs/train/w-sim-train.npz runs/train/w-sim-val.npz runs/train/w-us101.npz; do
     [[ -s $f ]] || PREP_ONLY=1 bash scripts/train_all.sh runs/train
 done
 
@@ -71,4 +72,4 @@ for v in $SCENE_VARIANTS; do
     $BIN/python -m quant.int8 "$ckpt" $W/hit-s-$v-int8.onnx --method "$method" --decode-modes 3 --card $W/MODEL_CARD.md
 done
 echo "wall time: $(( $(date +%s) - start )) s"
-$BIN/python scripts/model_card.py --derived
+echo "next: .venv/bin/python scripts/model_card.py card (the test sets, once)"

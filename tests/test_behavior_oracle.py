@@ -60,7 +60,9 @@ def run_dir(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("run")
     generate_scene(SceneConfig(minutes=1.0, warmup_s=30.0, seed=5), d / "sim" / "us101-s5", progress=False)
-    w = make_windows(load_tracks(d / "sim" / "us101-s5" / "tracks.npz"), WindowConfig(stride=5), progress=False)
+    # a 1-minute scene is too short for a time split with 8 s guards: split by vehicle
+    w = make_windows(load_tracks(d / "sim" / "us101-s5" / "tracks.npz"), WindowConfig(stride=5, split_by="vehicle"),
+                     progress=False)
     for name in ("w-sim-train", "w-us101", "w-sim-test"):
         save_windows(d / f"{name}.npz", w)
     for model in ("hit", "hit-ba"):

@@ -12,10 +12,10 @@ spec.loader.exec_module(compare_runs)
 
 
 def _run(root: Path, rmse: dict[str, list[float]]) -> Path:
-    for d in ("eval-us101", "eval-sim"):
-        (root / d).mkdir(parents=True)
-        res = {m: {f"rmse_{t}s": v for t, v in zip((1, 2, 3, 4, 5), vals)} for m, vals in rmse.items()}
-        (root / d / "metrics.json").write_text(json.dumps({"results": res}))
+    root.mkdir(parents=True)
+    res = {m: {f"rmse_{t}s": v for t, v in zip((1, 2, 3, 4, 5), vals)} for m, vals in rmse.items()}
+    sets = {d: {"results": res} for d in ("us101", "sim")}
+    (root / "test-report.json").write_text(json.dumps({"test_sets": sets}))
     return root
 
 

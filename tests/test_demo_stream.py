@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from edge.demo.cli import DemoConfig, write_clip
+from edge.demo.cli import DemoConfig, ReplayPeriod, default_clip, split_periods, write_clip
 from edge.demo.plot import (
     PAST_S,
     Sample,
@@ -153,18 +153,73 @@ def test_write_clip_cuts_the_recording(tmp_path, us101_path):
         write_clip(tracks, 5000.0, 5.0, tmp_path / "d.npz")
 
 
+@pytest.fixture(scope="module")
+def us101_test_period(us101_path):
+    """(tracks, test period (lo, hi) s into the recording) as `hit-edge data windows` splits the
+    extract by default, read from its windows' ``split_info``; and the windows."""
+    from hit.data.windows import make_windows
+
+    tracks, _ = load(us101_path)
+    w = make_windows(tracks, progress=False)
+    lo, hi = w.split_info[tracks.sources[0]]["periods"][2]
+    t0 = float(tracks.t.min())
+    return tracks, (lo - t0, hi - t0), w
+
+
+def test_default_clip_is_the_temporal_test_period(us101_test_period, tmp_path):
+    """The default replay starts at the test period's first frame (where the first test window's
+    history starts), runs 90 s inside it, never touches the train or validation period, and is
+    clipped to the period's end when longer; a given start is described by what it overlaps."""
+    tracks, (lo, hi), w = us101_test_period
+    t_first = float(tracks.t.min())
+    periods = split_periods(tracks)
+    assert periods["test"] == pytest.approx((lo, hi), abs=1e-6)
+    assert DemoConfig().start_s is None and DemoConfig().duration_s == 90.0
+    start, dur = default_clip(tracks, 90.0, periods)
+    assert lo <= start < lo + 0.1 + 1e-6 and dur == 90.0 and start + dur <= hi
+    first_test_history = float(w.t0[w.split == 2].min()) - 3.0 - t_first  # the first test window's history start
+    assert abs(first_test_history - start) <= 0.2 + 1e-6
+    clip, n, t0 = write_clip(tracks, start, dur, tmp_path / "c.npz")
+    rel = np.unique(clip.t) - t0
+    assert n == 900 and rel.min() >= lo and rel.max() <= hi
+    for name in ("train", "val"):
+        assert rel.min() > periods[name][1] + 8.0 - 1e-6 or rel.max() < periods[name][0]  # a guard away at least
+    replay = ReplayPeriod.of(rel.min(), rel.max(), periods, default=True)
+    assert replay.overlaps == ("test",) and replay.describe() == (
+        f"{rel.min():.0f}-{rel.max():.0f} s: the temporal test period ({lo:.0f}-{hi:.0f} s), never trained on")
+    # longer than what is left of the period: it ends with the period (the recording's end)
+    start, dur = default_clip(tracks, 300.0, periods)
+    long_clip, _, _ = write_clip(tracks, start, dur, tmp_path / "l.npz")
+    assert float(long_clip.t.max()) - t0 == pytest.approx(hi) and float(long_clip.t.min()) - t0 == pytest.approx(start)
+    # a given start that reaches into the training and validation periods says so
+    text = ReplayPeriod.of(400.0, 450.0, periods, default=False).describe()
+    assert ReplayPeriod.of(400.0, 450.0, periods, default=False).overlaps == ("train", "val")
+    assert "overlaps the training period" in text and "the validation period" in text and "never trained on" in text
+    assert ReplayPeriod.of(600.0, 650.0, periods, default=False).describe().startswith(
+        "600-650 s: inside the temporal test period")
+    with pytest.raises(ConfigError):
+        DemoConfig(start_s=-1.0)
+
+
 def test_demo_end_to_end_short(tmp_path, us101_path):
-    """`hit-edge demo` on 15 s of the recording at 5x: router, runtime and publisher processes,
-    the subscriber here; the summary counts what the subscriber saw and the PNG exists."""
+    """`hit-edge demo` on 15 s of the recording at 5x from the default start (the temporal test
+    period): router, runtime and publisher processes, the subscriber here; the summary counts
+    what the subscriber saw, says what was replayed, and the PNG exists."""
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "hit.cli", "demo", "--start", "420", "--duration", "15",
+    proc = subprocess.run([sys.executable, "-m", "hit.cli", "demo", "--duration", "15",
                            "--speed", "5", "--out", str(out)], check=False, capture_output=True, text=True, timeout=240,
                           cwd=paths.REPO_ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     s = json.loads((out / "summary.json").read_text())
     tracks, _ = load(us101_path)
     rel = tracks.t - tracks.t.min()
-    in_clip = (rel >= 420.0) & (rel < 435.0)
+    start, _ = default_clip(tracks, 15.0, split_periods(tracks))
+    lo, hi = split_periods(tracks)["test"]
+    assert lo <= start and start + 15.0 <= hi
+    in_clip = (rel >= start) & (rel < start + 15.0)
+    r = s["replayed"]
+    assert r["default"] and r["overlaps"] == ["test"] and r["start_s"] == pytest.approx(start)
+    assert f"replayed    {start:.0f}-{start + 14.9:.0f} s: the temporal test period" in proc.stdout
     assert s["frames published"] == len(np.unique(tracks.t[in_clip])) == 150
     assert s["frames seen by the subscriber"] == 150
     assert s["objects received"] == int(in_clip.sum())
@@ -181,7 +236,8 @@ def test_demo_end_to_end_short(tmp_path, us101_path):
     assert err["n"] > 0 and 0 < err["min_ade"] <= err["ade"] and err["min_fde"] <= err["fde"]
     assert f"answered {s['frames answered']} of" in s["runtime summary"]
     ids = set(np.unique(tracks.track_id[in_clip]).tolist())
-    assert s["plotted objects"] and all(o["track_id"] in ids and 420 <= o["t_s"] < 435 for o in s["plotted objects"])
+    assert s["plotted objects"] and all(o["track_id"] in ids and start <= o["t_s"] < start + 15.0
+                                        for o in s["plotted objects"])
     assert (out / "predictions.png").stat().st_size > 10_000
     assert "frames      published 150" in proc.stdout
 

@@ -138,8 +138,10 @@ def test_onnx_predictor_equals_pytorch_on_runtime_windows(onnx_model, us101_path
 def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us101_path, tmp_path):
     """edge.ort_session.SessionConfig.qdq_fusion: without QDQ fusion ONNX Runtime folds the constant weight
     DequantizeLinear nodes (fewer DQ nodes left in the optimized graph) and the outputs equal the
-    fused session's except for quantization-step rounding flips of its few integer kernels.
-    On the shipped static QDQ graph, hit-s-int8.onnx (the runtime default is dynamic int8)."""
+    fused session's within quantization noise: the fused session runs integer kernels that
+    requantize between ops, the unfused one computes each op in fp32 between its Q/DQ pairs.
+    On the shipped per-target static QDQ graph, hit-s-int8.onnx, measured over 193 targets: the
+    largest deviation of any mode's point, median 0.58 m, max 2.84 m (the runtime runs unfused)."""
     import onnx
 
     from edge.ort_session import SessionConfig, make_session
@@ -163,19 +165,16 @@ def test_int8_graph_runs_unfused_with_weight_dqs_folded_and_the_same_numbers(us1
         n_targets += a.shape[0]
     d = np.concatenate(diffs)
     assert n_targets >= 100
-    assert (d == 0).mean() > 0.8, f"only {(d == 0).mean():.0%} of targets bit-identical"
-    assert np.median(d) == 0 and d.max() < 1.0
+    assert np.median(d) < 1.0 and d.max() < 5.0, (np.median(d), d.max())
 
 
 @pytest.mark.parametrize("model", ["hit-s-scene.onnx", "hit-s-scene-strided-int8.onnx"])
 def test_batch_parts_give_the_whole_calls_numbers(us101_path, model):
     """OnnxPredictor(batch_parts=2) runs a batch as two concurrent calls on halves of it; each
     half keeps only the agents its windows name. fp32: the same numbers up to summation order.
-    Dynamic int8 (the runtime default) quantizes each call's activations with that call's own
-    per-tensor scale, so a target's numbers depend a little on its batch: mode probabilities
-    within 0.08 (measured over these 163 targets: median 0.002, max 0.061 for the strided default,
-    0.040 for the unstrided scene-level `hit-s-scene-int8.onnx`) and, where the same modes are decoded, μ within centimetres
-    for most targets."""
+    The int8 files (static QDQ: fixed scales) give each half the whole call's numbers up to
+    summation order and rounding at the quantization steps: mode probabilities within 0.08 and,
+    where the same modes are decoded, μ within centimetres for most targets."""
     path = paths.WEIGHTS_DIR / model
     whole = OnnxPredictor(path, intra_op_threads=1)
     split = OnnxPredictor(path, intra_op_threads=1, batch_parts=2)

@@ -30,6 +30,9 @@ def test_train_resume_and_eval(windows_file, tmp_path):
     model, payload = load_checkpoint(tmp_path / "run" / "last.pt")
     assert payload["extra"]["epoch"] == 1 and payload["extra"]["train_config"]["model"] == "hit"
     assert float(model.beh_std.min()) > 0 and not torch.equal(model.beh_mean, torch.zeros(6))  # stats fitted
+    for ck in ("last.pt", "best.pt"):  # what trained it: split 0 of the one synthetic recording, from scratch
+        tc = load_checkpoint(tmp_path / "run" / ck)[1]["extra"]["train_config"]
+        assert tc["train_sources"] == {"synthetic": 32} and tc["init"] is None
     first = dict(model.state_dict())
 
     # resume for one more epoch: continues after epoch 1, weights move on
@@ -197,3 +200,29 @@ def test_eval_cli_mode_diagnostics(windows_file, tmp_path):
     plain = evaluate([windows_file], "test", {"hit": tmp_path / "m" / "best.pt"}, baselines=False, threads=1,
                      progress=False)
     assert "diagnostics" not in plain["results"]["hit"] and "oracle" not in markdown(plain)
+
+
+def test_train_sources_count_the_training_windows_of_each_recording(tmp_path):
+    """Two files, three recordings (one name in both files): counts of split 0 per name, sorted,
+    after the --max-train-windows subset; the val/test windows are not in them."""
+    from hit.data.windows import Windows, load_windows, save_windows
+    from hit.train import TrainConfig, train_main
+
+    def file(name, B, seed, sources, pick):
+        w = load_windows(save_synthetic_windows(tmp_path / f"raw-{name}", B=B, seed=seed))
+        return save_windows(tmp_path / name, Windows(**{**w.arrays(), "source": pick(len(w))}, sources=sources))
+
+    a = file("a.npz", 60, 1, ("sumo-us101-seed1", "shared"), lambda n: np.arange(n) // 3 % 2)  # split = i % 3
+    b = file("b.npz", 30, 2, ("shared",), lambda n: np.zeros(n))
+    res = train_main(TrainConfig(model="vlstm", epochs=1, batch_size=16, threads=1), [b, a], tmp_path / "run",
+                     progress=False, log=lambda *_: None)
+    wa, wb = load_windows(a), load_windows(b)
+    want = {"sumo-us101-seed1": int(((wa.split == 0) & (wa.source == 0)).sum()),
+            "shared": int(((wa.split == 0) & (wa.source == 1)).sum() + (wb.split == 0).sum())}
+    assert res["train_sources"] == want and list(res["train_sources"]) == ["shared", "sumo-us101-seed1"]  # sorted
+    assert sum(want.values()) == res["train_windows"] == 30 and min(want.values()) > 0
+    best_config = load_checkpoint(tmp_path / "run" / "best.pt")[1]["extra"]["train_config"]
+    assert best_config["train_sources"] == res["train_sources"]
+    sub = train_main(TrainConfig(model="vlstm", epochs=1, batch_size=16, threads=1, max_train_windows=7), [b, a],
+                     tmp_path / "sub", progress=False, log=lambda *_: None)
+    assert sum(sub["train_sources"].values()) == 7

@@ -1,6 +1,6 @@
 """hit-edge profile (--quick) on a small real sample: a row per requested variant, fp32 metrics
-equal to hit.eval's on the same windows, skipped pruned checkpoints noted, CSV/PNG/Markdown
-written; and the shipped-default rule on hand-made rows."""
+equal to hit.eval's on the same validation windows (never the test split), skipped pruned
+checkpoints noted, CSV/PNG/Markdown written; and the shipped-default rule on hand-made rows."""
 import csv
 import json
 from pathlib import Path
@@ -8,24 +8,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.profile import choose_default
+from calibration.profile import ProfileConfig, choose_default, validation_data
+from hit.errors import DataFormatError
 from hit.metrics import HORIZONS_S
 
 WEIGHTS = Path(__file__).resolve().parent.parent / "hit" / "weights"
 RMSE = [f"rmse_{int(h)}s" for h in HORIZONS_S]
+SETS = ("us101_val", "sim_val")  # calibration.profile_report.DATASETS
 
 
 @pytest.fixture(scope="module")
 def us101_sample(us101_path, tmp_path_factory):
-    """330 train-split + 48 test-split windows of the real US-101 extract."""
+    """330 train-split + 48 validation-split + 24 test-split windows of the real US-101 extract
+    (time split): the profile must score the 48 (40 with --max-windows 40), never the 24."""
     from hit.data.loaders import load
     from hit.data.windows import make_windows, save_windows
 
     tracks, _ = load(us101_path)
     w = make_windows(tracks, progress=False)
     rng = np.random.default_rng(0)
-    idx = np.sort(np.concatenate([rng.choice(np.flatnonzero(w.split == 0), 330, replace=False),
-                                  rng.choice(np.flatnonzero(w.split == 2), 48, replace=False)]))
+    idx = np.sort(np.concatenate([rng.choice(np.flatnonzero(w.split == s), n, replace=False)
+                                  for s, n in ((0, 330), (1, 48), (2, 24))]))
     return save_windows(tmp_path_factory.mktemp("prof") / "us.npz", w.take(idx))
 
 
@@ -52,7 +55,7 @@ def test_quick_profile_has_a_row_per_variant_with_all_measurements(quick_run):
     rows = _rows(out)
     assert [r["variant"] for r in rows] == ["fp32", "int8-minmax", "int8-dynamic"]
     for r in rows:
-        for ds in ("us101", "sim"):
+        for ds in SETS:
             vals = [float(r[f"{ds}_{k}"]) for k in (*RMSE, "ade", "fde", "maneuver_acc")]
             assert all(np.isfinite(vals)) and vals[0] < vals[4]  # RMSE grows with the horizon
         for b in (1, 24):
@@ -62,17 +65,32 @@ def test_quick_profile_has_a_row_per_variant_with_all_measurements(quick_run):
     assert rows[0]["int8_matmul"].startswith("0/")
 
 
-def test_quick_profile_fp32_equals_hit_eval_on_the_same_windows(quick_run):
+def test_quick_profile_fp32_equals_hit_eval_on_the_validation_windows(quick_run):
+    """Both tables are split 1 of their files: 40 of the 48 validation windows (a test-split read
+    would have only 24), with hit.eval's metrics on those windows."""
     from hit.eval import evaluate
 
     out, sample = quick_run
     fp32 = _rows(out)[0]
-    ref = evaluate([sample], "test", {"hit": WEIGHTS / "hit-s.pt"}, baselines=False, max_windows=40, seed=0,
+    meta = json.loads((out / "profile" / "profile.json").read_text())["meta"]
+    assert meta["split"] == 1 and meta["windows"] == {"us101_val": 40, "sim_val": 40}
+    ref = evaluate([sample], "val", {"hit": WEIGHTS / "hit-s.pt"}, baselines=False, max_windows=40, seed=0,
                    threads=1, progress=False)
-    assert ref["windows"] == json.loads((out / "profile" / "profile.json").read_text())["meta"]["windows"]["us101"]
+    assert ref["windows"] == 40
     r = ref["results"]["hit"]
-    for k in (*RMSE, "ade", "fde", "min_ade", "maneuver_acc"):
-        assert float(fp32[f"us101_{k}"]) == pytest.approx(r[k], abs=2e-4), k
+    for ds in SETS:  # --sim is the same sample here
+        for k in (*RMSE, "ade", "fde", "min_ade", "maneuver_acc"):
+            assert float(fp32[f"{ds}_{k}"]) == pytest.approx(r[k], abs=2e-4), (ds, k)
+
+
+def test_profile_refuses_a_file_without_validation_windows(us101_sample, tmp_path):
+    """A held-out test file (every window split 2) is no set to choose on: a clear error."""
+    from hit.data.windows import load_windows, save_windows
+
+    w = load_windows(us101_sample)
+    only_test = save_windows(tmp_path / "test-only.npz", w.take(np.flatnonzero(w.split == 2)))
+    with pytest.raises(DataFormatError, match="no validation windows"):
+        validation_data(only_test, ProfileConfig(eval_threads=1), "centrality", progress=False)
 
 
 def test_quick_profile_writes_report_plots_and_skip_note(quick_run):
@@ -80,19 +98,27 @@ def test_quick_profile_writes_report_plots_and_skip_note(quick_run):
     md = (out / "quant-profile.md").read_text()
     for v in ("fp32", "int8-minmax", "int8-dynamic"):
         assert f"| {v} |" in md
+    assert "## Accuracy: US-101 extract, validation period (split 1) (40 windows)" in md
+    assert "## Accuracy: SUMO validation scenes (split 1) (40 windows)" in md
+    assert "on the US-101 extract, validation period" in md and "test split" not in md.split("## Data")[0]
     assert "hit-s-p25.pt` not found" in md and "wall time" in md
     for png in ("rmse_horizon.png", "accuracy_latency.png"):
         data = (out / "profile" / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     res = json.loads((out / "profile" / "profile.json").read_text())
-    want, _ = choose_default([{**r, **{k: float(r[k]) for k in r if k.startswith("us101_rmse")}}
+    want, _ = choose_default([{**r, **{k: float(r[k]) for k in r if k.startswith("us101_val_rmse")}}
                               for r in _rows(out)])
     assert (res["default"] or {}).get("variant") == (want or {}).get("variant")
 
 
-def _row(name, prune, precision, rmse):
-    return {"variant": name, "prune": prune, "precision": precision,
-            **{f"us101_{k}": v for k, v in zip(RMSE, rmse)}}
+def _row(name, prune, precision, rmse, test_rmse=None):
+    """A profile row; ``test_rmse`` adds US-101 *test* figures under the key test results would
+    carry (``us101_test_*``), which the choice must never read."""
+    out = {"variant": name, "prune": prune, "precision": precision,
+           **{f"us101_val_{k}": v for k, v in zip(RMSE, rmse)}}
+    if test_rmse is not None:
+        out.update({f"us101_test_{k}": v for k, v in zip(RMSE, test_rmse)})
+    return out
 
 
 def test_choose_default_is_the_most_pruned_int8_within_two_percent():
@@ -110,6 +136,12 @@ def test_choose_default_is_the_most_pruned_int8_within_two_percent():
     assert choose_default(rows)[0]["variant"] == "p50-int8-minmax"
     worse = [rows[0], _row("int8-minmax", "-", "int8 static", [1.1, 2.0, 3.0, 4.0, 5.0])]
     assert choose_default(worse)[0] is None
+    # chosen on validation: test figures that would flip the choice are not read
+    flip = [_row("fp32", "-", "fp32", base, test_rmse=base),
+            _row("int8-minmax", "-", "int8 static", [v * 1.01 for v in base], test_rmse=[v * 1.5 for v in base]),
+            _row("p25-int8-minmax", "p25", "int8 static", [v * 1.05 for v in base], test_rmse=base)]
+    best, why = choose_default(flip)
+    assert best["variant"] == "int8-minmax" and "validation" in why and "test" not in why
 
 
 def test_cpu_default_is_the_fastest_of_the_most_pruned_int8_static_or_dynamic():

@@ -1,6 +1,7 @@
 """quant.calib_data + quant.int8: train-split-only calibration, static QDQ int8 with every
 MatMul/Gemm in int8 (counted on the graph; the count fails when one is left fp32), dynamic
 quantization, and the qdq_loss_debug per-tensor report."""
+import json
 from pathlib import Path
 
 import numpy as np
@@ -216,12 +217,20 @@ def test_card_section_records_provenance_and_replaces_itself(models, tmp_path):
     assert "stale" in card_section(art, wdir)
 
 
-@pytest.mark.parametrize("name", ["hit-s-int8.onnx", "hit-s-scene-int8.onnx", "hit-s-scene-strided-int8.onnx"])
+ROOT = Path(__file__).resolve().parent.parent
+#: the profile whose ``default`` chose each shipped int8 file (scripts/derive_weights.sh)
+PROFILES = {"hit-s-int8.onnx": "docs/profile/profile.json",
+            "hit-s-scene-int8.onnx": "docs/profile-scene/profile/profile.json",
+            "hit-s-scene-strided-int8.onnx": "docs/profile-scene-strided/profile/profile.json"}
+
+
+@pytest.mark.parametrize("name", sorted(PROFILES))
 def test_shipped_int8_artifact_if_present(name):
-    """hit/weights/hit-s-int8.onnx (static QDQ), hit-s-scene-int8.onnx and
-    hit-s-scene-strided-int8.onnx (the runtime default; both dynamic int8): all MatMul/Gemm int8 (the dynamic graph: all with a constant
-    weight), allow-listed ops, provenance matching a shipped checkpoint, predictions close to that
-    checkpoint in PyTorch (on the modes the graph decoded)."""
+    """hit/weights/hit-s-int8.onnx, hit-s-scene-int8.onnx and hit-s-scene-strided-int8.onnx (the
+    runtime default): made with the method and from the checkpoint their profile chose on
+    validation (``default`` of its profile.json), all MatMul/Gemm int8 (a dynamic graph: all with a
+    constant weight), allow-listed ops, provenance matching a shipped checkpoint, predictions close
+    to that checkpoint in PyTorch (on the modes the graph decoded)."""
     from hit.checkpoint import load_checkpoint
     from quant.export import torch_outputs, translate_windows
     from quant.int8 import metadata, sha256
@@ -230,8 +239,11 @@ def test_shipped_int8_artifact_if_present(name):
     if not art.exists():
         pytest.skip("no int8 artifact shipped yet")
     meta = metadata(art)
+    chosen = json.loads((ROOT / PROFILES[name]).read_text())["default"]
     dynamic = meta["hit_edge.quantization"].startswith("int8 dynamic")
-    assert dynamic == name.startswith("hit-s-scene")
+    assert dynamic == (chosen["method"] == "dynamic")
+    assert dynamic or f", {chosen['method']}," in meta["hit_edge.quantization"]
+    assert Path(chosen["checkpoint_path"]).name == meta["hit_edge.source_checkpoint"]
     require_int8_matmuls(art, weights_only=dynamic)
     check_ops(art)
     src = WEIGHTS / meta["hit_edge.source_checkpoint"]

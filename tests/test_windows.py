@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from hit.data.maneuvers import CLASS_NAMES
-from hit.data.split import vehicle_split
+from hit.data.split import DROP_GUARD, NOT_SPLIT, time_split, time_split_periods, vehicle_split
 from hit.data.windows import (
     DROP_GAP_FUT, DROP_GAP_HIST, WindowConfig, Windows, load_windows, make_windows, save_windows,
     source_steps,
@@ -13,7 +13,7 @@ from hit.data.windows import (
 from hit.errors import ConfigError
 from hit.schema import Tracks
 
-CFG = WindowConfig()
+CFG = WindowConfig(split_by="train")  # window-cutting tests: no split drops; splits are tested below
 
 
 def track(tid, t, x, y, lane=-1, vx=0.0, vy=0.0):
@@ -96,7 +96,7 @@ def test_gap_windows_dropped_and_counted_by_reason():
 def test_stride():
     t = t10(20.0)
     tr = build([track(1, t, 0.0, 10.0 * t)])
-    w = make_windows(tr, WindowConfig(stride=5), progress=False)
+    w = make_windows(tr, WindowConfig(stride=5, split_by="train"), progress=False)
     g = np.rint(w.t0 / 0.2).astype(int)
     assert np.all(g % 5 == 0) and list(g) == list(range(15, 75, 5))
 
@@ -219,7 +219,7 @@ def test_region_bounds_lanes_known_and_unknown():
         assert list(row[1:4]) == [4, 5, 1] and np.all(row[4:] == -1)
     assert np.all(tw.n_shed == 0)
     # narrower region by config
-    w2 = make_windows(build(parts), WindowConfig(region_along=10.0, region_lateral=5.0), progress=False)
+    w2 = make_windows(build(parts), WindowConfig(region_along=10.0, region_lateral=5.0, split_by="train"), progress=False)
     tw2 = w2.take(w2.node_ids[:, 0] == 0)
     assert list(tw2.node_ids[0, 1:3]) == [4, -1]
 
@@ -242,24 +242,86 @@ def test_neighbour_history_masked_where_absent():
 def test_max_neighbors_zero_and_override():
     t = t10(10.0)
     tr = build([track(0, t, 0.0, 10 * t), track(1, t, 1.0, 10 * t + 3)])
-    w = make_windows(tr, WindowConfig(max_neighbors=0), progress=False)
+    w = make_windows(tr, WindowConfig(max_neighbors=0, split_by="train"), progress=False)
     assert w.hist.shape[2] == 1 and np.all(w.n_shed == 1)
 
 
 # --------------------------------------------------------------------------------------
 # splits
+def window_spans(w, cfg: WindowConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(W,) start and end seconds of every window's span (first history sample, last future sample)."""
+    return w.t0 - cfg.hist_seconds, w.t0 + cfg.fut_seconds
+
+
+def assert_time_split_cannot_leak(w, cfg: WindowConfig) -> None:
+    """Per source: every val/test window starts at least guard_s after the last train window
+    ends (and test after val), so no window, target or neighbour shares a moment across splits."""
+    a, b = window_spans(w, cfg)
+    for src in np.unique(w.source):
+        s = w.source == src
+        for early, late in ((0, 1), (0, 2), (1, 2)):
+            e, l_ = s & (w.split == early), s & (w.split == late)
+            if e.any() and l_.any():
+                assert a[l_].min() - b[e].max() >= cfg.guard_s - 1e-6, (w.sources[src], early, late)
+        assert w.split_info[w.sources[src]]["by"] == "time"
+
+
+def test_time_split_periods_and_guard():
+    periods = time_split_periods(100.0, 200.0, (0.6, 0.15, 0.25), guard_s=8.0)
+    assert np.allclose(periods, ((100.0, 156.0), (164.0, 171.0), (179.0, 200.0)))
+    labels = time_split(np.array([100.0, 150.0, 150.0, 164.0, 170.0, 180.0]),
+                        np.array([108.0, 156.0, 158.0, 171.0, 178.0, 188.0]), periods)
+    assert labels.tolist() == [0, 0, NOT_SPLIT, 1, NOT_SPLIT, 2]
+    with pytest.raises(ConfigError):
+        WindowConfig(guard_s=7.0)  # shorter than one 8 s window span: windows could overlap
+    assert WindowConfig(split_by="vehicle", guard_s=0.0).split_fractions == (0.7, 0.1, 0.2)
+
+
+def test_time_split_drops_straddling_windows_and_cannot_leak():
+    t = t10(200.0)
+    parts = [track(i, t, 3.7 * (i % 5), 10 * t + 40.0 * (i // 5)) for i in range(20)]
+    tr = build(parts)
+    everything = make_windows(tr, CFG, progress=False)
+    w = make_windows(tr, WindowConfig(), progress=False)
+    a, b = window_spans(everything, WindowConfig())
+    periods = time_split_periods(float(tr.t.min()), float(tr.t.max()))
+    inside = np.zeros(len(everything), bool)
+    for lo, hi in periods:  # the reference: a window is kept iff its span lies inside one period
+        inside |= (a >= lo - 1e-6) & (b <= hi + 1e-6)
+    assert len(w) == int(inside.sum()) and w.drops[DROP_GUARD] == len(everything) - len(w) > 0
+    assert set(np.unique(w.split).tolist()) == {0, 1, 2}
+    assert_time_split_cannot_leak(w, WindowConfig())
+    # a train window reaching into the guard would be a leak: the check must see it
+    bad_split = w.split.copy()
+    bad_split[np.flatnonzero(w.split == 1)[0]] = 0
+    leaky = w.take(np.arange(len(w)))
+    leaky.split = bad_split
+    with pytest.raises(AssertionError):
+        assert_time_split_cannot_leak(leaky, WindowConfig())
+
+
+def test_whole_file_split_and_saved_split_info(tmp_path):
+    t = t10(20.0)
+    tr = build([track(i, t, 3.7 * i, 10 * t) for i in range(3)])
+    w = make_windows(tr, WindowConfig(split_by="test"), progress=False)
+    assert len(w) > 0 and np.all(w.split == 2) and DROP_GUARD not in w.drops
+    back = load_windows(save_windows(tmp_path / "w.npz", w))
+    assert back.split_info == w.split_info == {w.sources[0]: {"by": "test"}}
+
+
 def test_split_by_vehicle_disjoint_and_proportional():
     t = t10(10.0)
     parts = [track(i, t, 3.7 * (i % 5), 10 * t + 40.0 * (i // 5)) for i in range(300)]
-    w = make_windows(build(parts), CFG, progress=False)
+    by_vehicle = WindowConfig(split_by="vehicle")
+    w = make_windows(build(parts), by_vehicle, progress=False)
     owner = {}
     for tid, s in zip(w.node_ids[:, 0].tolist(), w.split.tolist()):
         assert owner.setdefault(tid, s) == s                 # one vehicle, one split
     counts = np.bincount(list(owner.values()), minlength=3)
     assert list(counts) == [210, 30, 60]
-    again = make_windows(build(parts), CFG, progress=False)
+    again = make_windows(build(parts), by_vehicle, progress=False)
     assert np.array_equal(again.split, w.split)
-    other = make_windows(build(parts), WindowConfig(seed=1), progress=False)
+    other = make_windows(build(parts), WindowConfig(split_by="vehicle", seed=1), progress=False)
     assert not np.array_equal(other.split, w.split)
 
 
@@ -377,9 +439,9 @@ def random_scene(seed=0, n=40, seconds=30.0, hz=10):
 
 
 @pytest.mark.parametrize("cfg,hz", [
-    (WindowConfig(), 10),
-    (WindowConfig(max_neighbors=3, stride=2), 10),
-    (WindowConfig(max_neighbors=5, stride=3, region_along=15.0, region_lateral=4.0), 25),
+    (WindowConfig(split_by="train"), 10),
+    (WindowConfig(max_neighbors=3, stride=2, split_by="train"), 10),
+    (WindowConfig(max_neighbors=5, stride=3, region_along=15.0, region_lateral=4.0, split_by="train"), 25),
 ])
 def test_matches_slow_reference(cfg, hz):
     tr = random_scene(hz=hz)
@@ -443,7 +505,7 @@ def load_us101(path) -> Tracks:
 
 def test_us101_windows(us101_path, capsys):
     tr = load_us101(us101_path)
-    w = make_windows(tr, CFG, progress=False)
+    w = make_windows(tr, WindowConfig(), progress=False)  # the default: split by time
     assert len(w) > 10000
     assert w.fut.shape[1:] == (25, 2) and w.hist.shape[1:] == (16, 25, 6)
     assert np.isfinite(w.fut).all() and np.isfinite(w.hist).all()
@@ -466,7 +528,8 @@ def test_us101_windows(us101_path, capsys):
               f"split {np.bincount(w.split, minlength=3).tolist()}, "
               + ", ".join(f"{n}={c}" for n, c in zip(CLASS_NAMES, hist9)))
     splits = np.bincount(w.split, minlength=3) / len(w)
-    assert 0.55 < splits[0] < 0.85 and splits[2] > 0.1
+    assert 0.5 < splits[0] < 0.7 and 0.1 < splits[1] < 0.2 and 0.18 < splits[2] < 0.32
+    assert_time_split_cannot_leak(w, WindowConfig())
     assert hist9[0] < len(w)  # not all keep-keep
 
 

@@ -1,6 +1,6 @@
 """`hit-edge demo`: the main job -- the streaming runtime live on loopback Zenoh, on real data.
 
-    hit-edge demo [--start 420] [--duration 90] [--speed 3] [--model FILE.onnx] [--out runs/demo] [--secure]
+    hit-edge demo [--start S] [--duration 90] [--speed 3] [--model FILE.onnx] [--out runs/demo] [--secure]
 
 What runs (three processes on 127.0.0.1, multicast scouting off, every session but the
 router in client mode):
@@ -14,6 +14,16 @@ router in client mode):
    plays a clip of the real NGSIM US-101 extract shipped in ``data/`` (the clip is
    ``--duration`` s from ``--start`` s into the recording, written to ``OUT/clip.npz``) on
    ``hit/tracks/<source>`` at S times the recorded pace.
+
+Which period. By default the clip is the recording's **temporal test period**: its time
+range cut as ``hit-edge data windows`` cuts it (``hit.data.split.time_split_periods`` with
+``WindowConfig``'s defaults: first 60 % train, next 15 % validation, last 25 % test, 8 s
+guards), starting at the test period's first frame -- so the first prediction with a full
+3 s history has its whole history inside the period, as the first test window does -- for
+``--duration`` s, clipped to the period's end. Models trained on the recording's windows
+never trained on it (shipped extract: 529-619 s of 0-700 s). A ``--start`` is replayed as
+given; the summary line ``replayed`` says which periods the clip overlaps (``ReplayPeriod``),
+e.g. that 420-510 s (the default before the time split) lies in the validation period.
 
 Separate processes rather than threads: each has its own interpreter and GIL like separate
 nodes of a vehicle, the runtime is exactly the deployed command, and everything crosses the
@@ -66,7 +76,9 @@ SAMPLE_EVERY = 10
 @dataclass(frozen=True)
 class DemoConfig:
     """data: the recording (default: the shipped US-101 extract); start_s / duration_s:
-    the clip, seconds into the recording (duration 0: to its end); speed: replay pace
+    the clip, seconds into the recording (start None: the temporal test period's start, and the
+    clip ends at that period's end at the latest; duration 0: to the end of the period, or of
+    the recording for a given start); speed: replay pace
     factor; model: ONNX file for the runtime (None: ``hit-edge run``'s default model);
     out: output directory; n_plot: objects in the PNG; wire_format: Zenoh payloads;
     settle_s: extra wait after the runtime subscribed before publishing (0: none needed -- ``hit-edge
@@ -76,7 +88,7 @@ class DemoConfig:
     policy (certificates made in ``out/certs``)."""
 
     data: Path | None = None
-    start_s: float = checked(420.0, ge=0, unit="s")
+    start_s: float | None = checked(None, ge=0, optional=True, unit="s")
     duration_s: float = checked(90.0, ge=0, unit="s")
     speed: float = checked(3.0, gt=0)
     model: Path | None = None
@@ -98,9 +110,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d = DemoConfig()
     p.add_argument("--data", type=Path, default=None, help="recording to replay (default: the shipped NGSIM US-101 extract, data/)")
     p.add_argument("--start", type=float, default=d.start_s, metavar="S",
-                   help="clip start, seconds into the recording (default %(default)s: its densest minute)")
+                   help="clip start, seconds into the recording (default: the start of its temporal test period -- "
+                        "the last 25 %% of its time range after an 8 s guard, as hit-edge data windows splits it -- "
+                        "which models trained on the recording never saw; a given start that overlaps the training "
+                        "or validation period is replayed and the summary says so)")
     p.add_argument("--duration", type=float, default=d.duration_s, metavar="S",
-                   help="clip length in recorded seconds, 0 = to the end (default %(default)s)")
+                   help="clip length in recorded seconds, 0 = to the end (of the test period by default) "
+                        "(default %(default)s; with the default start the clip ends at the test period's end at the "
+                        "latest)")
     p.add_argument("--speed", type=float, default=d.speed,
                    help="replay pace factor, 1 = recorded pace (default %(default)s)")
     p.add_argument("--model", type=Path, default=None, metavar="FILE.onnx",
@@ -117,6 +134,83 @@ def config_from_args(args) -> DemoConfig:
     return DemoConfig(data=args.data, start_s=args.start, duration_s=args.duration, speed=args.speed,
                       model=args.model, out=args.out, n_plot=args.plot_objects, wire_format=args.wire_format,
                       timeout_s=args.timeout, secure=args.secure)
+
+
+#: hit.data.split's period names, as the summary words them
+PERIOD_WORDS = {"train": "training", "val": "validation", "test": "temporal test"}
+
+
+def split_periods(tracks) -> dict[str, tuple[float, float]]:
+    """The (start, end) of the train, val and test periods of a one-source recording, seconds
+    into it: ``hit.data.split.time_split_periods`` of its time range with ``WindowConfig``'s
+    defaults (fractions, ``guard_s``), i.e. what ``hit-edge data windows`` splits by default."""
+    from hit.data.split import SPLIT_NAMES, time_split_periods
+    from hit.data.windows import WindowConfig
+
+    wc = WindowConfig()
+    t0, t1 = float(tracks.t.min()), float(tracks.t.max())
+    periods = time_split_periods(t0, t1, wc.split_fractions, wc.guard_s)
+    return {name: (lo - t0, hi - t0) for name, (lo, hi) in zip(SPLIT_NAMES, periods)}
+
+
+def default_clip(tracks, duration_s: float, periods: dict[str, tuple[float, float]]) -> tuple[float, float]:
+    """(start_s, duration_s) of the default clip: from the test period's first frame, ``duration_s``
+    long (0: to the period's end) and never past the period's end. ConfigError when the test
+    period holds no frame (a recording too short to split)."""
+    lo, hi = periods["test"]
+    rel = np.unique(tracks.t) - float(tracks.t.min())
+    inside = rel[(rel >= lo - 1e-6) & (rel <= hi + 1e-6)]
+    if inside.size == 0:
+        raise ConfigError(f"demo: the recording's temporal test period {lo:.1f}-{hi:.1f} s holds no frame; "
+                          "give --start")
+    start = float(inside[0])
+    if duration_s <= 0 or start + duration_s >= hi:
+        return start, 0.0  # to the recording's end, which is the test period's end (time_split_periods)
+    return start, float(duration_s)
+
+
+@dataclass(frozen=True)
+class ReplayPeriod:
+    """What was replayed against the recording's time split: the clip's first and last frame
+    (``start_s``, ``end_s``, seconds into the recording), the split's periods (``split_periods``),
+    those the clip overlaps (``overlaps``: names of ``hit.data.split.SPLIT_NAMES``, in order; a
+    guard gap is no period) and whether it was the default clip."""
+
+    start_s: float
+    end_s: float
+    periods: dict
+    overlaps: tuple[str, ...]
+    default: bool
+
+    @classmethod
+    def of(cls, start_s: float, end_s: float, periods: dict, default: bool) -> "ReplayPeriod":
+        eps = 1e-6
+        over = tuple(n for n, (lo, hi) in periods.items() if start_s <= hi + eps and end_s >= lo - eps and hi >= lo)
+        return cls(float(start_s), float(end_s), dict(periods), over, default)
+
+    def _span(self, name: str) -> str:
+        lo, hi = self.periods[name]
+        return f"{lo:.0f}-{hi:.0f} s"
+
+    def describe(self) -> str:
+        """One line: the clip and what it is, e.g. "529-619 s: the temporal test period (529-700 s),
+        never trained on"."""
+        head = f"{self.start_s:.0f}-{self.end_s:.0f} s"
+        if self.overlaps == ("test",):
+            what = "the temporal test period" if self.default else "inside the temporal test period"
+            return f"{head}: {what} ({self._span('test')}), never trained on"
+        if not self.overlaps:
+            return f"{head}: in a guard gap of the time split, in no period"
+        role = {"train": "which models trained on this recording learned from",
+                "val": "on which models trained on this recording were chosen (best epoch, int8 file)"}
+        seen = [f"the {PERIOD_WORDS[n]} period ({self._span(n)}), {role[n]}" for n in self.overlaps if n != "test"]
+        return (f"{head}: overlaps {', and '.join(seen)} -- the default start replays the temporal test period "
+                f"({self._span('test')}), never trained on")
+
+    def as_dict(self) -> dict:
+        return {"start_s": self.start_s, "end_s": self.end_s, "default": self.default,
+                "periods": {k: list(v) for k, v in self.periods.items()}, "overlaps": list(self.overlaps),
+                "text": self.describe()}
 
 
 def write_clip(tracks, start_s: float, duration_s: float, path: Path):
@@ -374,7 +468,8 @@ def format_summary(s: dict) -> str:
     """The end-of-run summary, human-readable."""
     lat, e2e = s["runtime processing ms (received -> answer queued)"], s["end-to-end ms (track frame seen -> prediction seen)"]
     err = s.get("prediction error vs the recording (m)", {})
-    lines = [
+    lines = [f"replayed    {s['replayed']['text']}"] if "replayed" in s else []
+    lines += [
         (f"frames      published {s['frames published']}, answered {s['frames answered']} "
          f"(not answered: {s['frames not answered (skipped by the runtime)']}), id mismatches {s['id mismatches']}"),
         (f"objects     {s['objects predicted']} predicted ({s['objects predicted by the model']} model, "
@@ -419,15 +514,22 @@ def run_demo(cfg: DemoConfig) -> int:
     tracks, _ = load(data)
     if len(tracks.sources) != 1:
         raise ConfigError(f"demo: {data} holds {len(tracks.sources)} sources; the demo replays one")
-    clip, n_frames, t0 = write_clip(tracks, cfg.start_s, cfg.duration_s, out / "clip.npz")
+    periods = split_periods(tracks)
+    if cfg.start_s is None:
+        start_s, duration_s = default_clip(tracks, cfg.duration_s, periods)
+    else:
+        start_s, duration_s = cfg.start_s, cfg.duration_s
+    clip, n_frames, t0 = write_clip(tracks, start_s, duration_s, out / "clip.npz")
+    replay = ReplayPeriod.of(float(clip.t.min()) - t0, float(clip.t.max()) - t0, periods, cfg.start_s is None)
     period = float(np.median(np.diff(np.unique(clip.t)))) if n_frames > 1 else 0.1
     deadline_ms = 1e3 * period / cfg.speed
-    print(f"      clip {cfg.start_s:g}-{cfg.start_s + (clip.t.max() - clip.t.min()):.0f} s: {n_frames} frames, "
+    print(f"      clip {replay.describe()}: {n_frames} frames, "
           f"{len(np.unique(clip.track_id))} vehicles, {len(clip)} rows -> {out / 'clip.npz'}", flush=True)
     truth = _Truth(TruthTable(tracks), tracks.sources[0])
     print(f"      featurizer kernels ready in {prewarm_featurizer():.1f} s (numba cache "
           f"{os.environ['NUMBA_CACHE_DIR']}; the first run on a machine compiles them)", flush=True)
     summary, samples = stream(cfg, out / "clip.npz", n_frames, deadline_ms, truth)
+    summary["replayed"] = replay.as_dict()
     summary["prediction error vs the recording (m)"] = summarize_errors(samples)
     summary["config"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
     print("[3/3] summary")
@@ -437,8 +539,8 @@ def run_demo(cfg: DemoConfig) -> int:
         print("plot        skipped: matplotlib is not installed (pip install 'hit-edge[plots]')", file=sys.stderr)
     elif picked:
         png = plot_samples(picked, out / "predictions.png", t_origin=t0,
-                           title=f"{_model_name(cfg.model)} on the NGSIM US-101 extract, streamed over Zenoh "
-                                 f"({data.name}); t = seconds into the recording")
+                           title=f"{_model_name(cfg.model)} on {data.name}, streamed over Zenoh\nreplayed "
+                                 f"{replay.describe().split(' -- ')[0]}; t = seconds into the recording")
         summary["plotted objects"] = [{"track_id": s.track_id, "t_s": s.t_obj - t0} for s in picked]
         print(f"plot        {png}")
     else:

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from hit.data import stats as stats_mod
 from hit.data.loaders import load
+from hit.data.split import SPLIT_MODES, SPLIT_NAMES
 from hit.data.windows import WindowConfig, Windows, make_windows, save_windows
 from hit.errors import ConfigError
 
@@ -40,12 +41,33 @@ def add_window_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"neighbour region along the road, +- metres (default {d.region_along})")
     g.add_argument("--region-lateral", type=float, default=d.region_lateral,
                    help=f"neighbour band where lanes are unknown, +- metres (default {d.region_lateral})")
-    g.add_argument("--seed", type=int, default=d.seed, help=f"split seed (default {d.seed})")
+    g.add_argument("--split-by", choices=SPLIT_MODES, default=d.split_by,
+                   help="time: each recording's first 60 %% trains, the next 15 %% validates, the last 25 %% "
+                        "tests, with a guard gap around each cut (default); vehicle: by vehicle id (windows of "
+                        "one period share traffic: flatters a model); train/val/test: the whole file to that "
+                        "split (held-out scenes)")
+    g.add_argument("--split-fractions", type=_fractions, default=None, metavar="TRAIN,VAL,TEST",
+                   help="split shares, e.g. 0.6,0.15,0.25 (default: 0.6,0.15,0.25 by time, 0.7,0.1,0.2 by vehicle)")
+    g.add_argument("--guard-s", type=float, default=d.guard_s,
+                   help=f"time split: seconds around each cut that belong to no split, at least one window "
+                        f"span (default {d.guard_s:g})")
+    g.add_argument("--seed", type=int, default=d.seed, help=f"vehicle split seed (default {d.seed})")
+
+
+def _fractions(text: str) -> tuple[float, float, float]:
+    try:
+        parts = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: three comma-separated numbers, e.g. 0.6,0.15,0.25") from None
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: three comma-separated numbers, e.g. 0.6,0.15,0.25")
+    return parts
 
 
 def window_config(args: argparse.Namespace) -> WindowConfig:
     return replace(WindowConfig(), stride=args.stride, max_neighbors=args.max_neighbors,
-                   region_along=args.region_along, region_lateral=args.region_lateral, seed=args.seed)
+                   region_along=args.region_along, region_lateral=args.region_lateral, seed=args.seed,
+                   split_by=args.split_by, split_fractions=args.split_fractions, guard_s=args.guard_s)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -107,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.data_command == "windows":
         w = windows_main(args.paths, cfg, args.out, args.fmt)
-        print(f"{len(w):,} windows from {len(args.paths)} file(s) -> {args.out} "
+        print(f"{len(w):,} windows from {len(args.paths)} file(s) -> {args.out} (split by {cfg.split_by}: "
+              f"{', '.join(f'{n} {int((w.split == i).sum()):,}' for i, n in enumerate(SPLIT_NAMES))}) "
               f"(dropped: {', '.join(f'{k} {v}' for k, v in w.drops.items()) or 'none'})")
         return 0
     raise ConfigError(f"unknown data command {args.data_command!r}")

@@ -36,7 +36,13 @@ Neighbours
     at most ``max_neighbors`` (K = 24); the rest are counted in ``n_shed``. Their
     histories are taken on the same 16 slots and masked where absent.
 
-Maneuvers: ``hit.data.maneuvers``; splits: ``hit.data.split``.
+Splits
+    ``cfg.split_by`` (``hit.data.split``): ``time`` by default (each recording's first 60 %
+    trains, the next 15 % validates, the last 25 % tests, with a guard gap of ``guard_s``
+    = 8 s around each cut; windows reaching into a guard are dropped as ``DROP_GUARD``),
+    ``vehicle`` (the older split by vehicle id) or a whole file to ``train``/``val``/``test``.
+
+Maneuvers: ``hit.data.maneuvers``.
 
 Everything is vectorised per recording (one Python loop over grid times for the
 neighbour search, none over windows). Size: ``hist`` is 9.6 kB per window (float32,
@@ -56,7 +62,8 @@ from tqdm import tqdm
 from hit.protocol import PAPER
 from hit.data.maneuvers import lateral_labels, longitudinal_labels
 from hit.data.npz import read_npz, write_npz
-from hit.data.split import vehicle_split
+from hit.data.split import (DROP_GUARD, NOT_SPLIT, SPLIT_MODES, SPLIT_NAMES, TIME_FRACTIONS, VEHICLE_FRACTIONS,
+                            time_split, time_split_periods, vehicle_split)
 from hit.config_checks import bad, check_fields, checked
 from hit.errors import DataFormatError
 from hit.schema import Tracks
@@ -91,8 +98,10 @@ class WindowConfig:
     brake_ratio: float = checked(0.8, ge=0)   # v_fut / v_past below this: brake
     accel_ratio: float = 1.25                 # v_fut / v_past above this: accelerate (> brake_ratio)
     min_speed: float = checked(0.5, ge=0, unit="m/s")           # below this in past and future: keep
-    split_fractions: tuple[float, float, float] = (0.7, 0.1, 0.2)
-    seed: int = 0                    # split seed
+    split_by: str = checked("time", choices=SPLIT_MODES)  # hit.data.split: time | vehicle | train | val | test
+    split_fractions: tuple[float, float, float] | None = None  # None: 0.6/0.15/0.25 by time, 0.7/0.1/0.2 by vehicle
+    guard_s: float = checked(8.0, ge=0, unit="s")  # time split: gap around each cut, at least one window span
+    seed: int = 0                    # vehicle split seed
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -100,6 +109,12 @@ class WindowConfig:
             bad(self, "time_tol", f"must be < dt/2 = {self.dt / 2} s")
         if not self.accel_ratio > self.brake_ratio:
             bad(self, "accel_ratio", f"must exceed brake_ratio={self.brake_ratio}")
+        if self.split_fractions is None:
+            object.__setattr__(self, "split_fractions", VEHICLE_FRACTIONS if self.split_by == "vehicle" else TIME_FRACTIONS)
+        object.__setattr__(self, "split_fractions", tuple(float(f) for f in self.split_fractions))
+        if self.split_by == "time" and self.guard_s < self.hist_seconds + self.fut_seconds - 1e-9:
+            bad(self, "guard_s", f"must be at least one window span ({self.hist_seconds + self.fut_seconds:g} s) "
+                                 "so that no window of one split overlaps a window of another")
         fr = self.split_fractions
         if len(fr) != 3 or min(fr) < 0 or abs(sum(fr) - 1.0) > 1e-9:
             bad(self, "split_fractions", "must be 3 non-negative numbers summing to 1")
@@ -159,11 +174,14 @@ class Windows:
     node_ids   (W, N) int64          track ids, [:, 0] = target, -1 absent
     t0         (W,) float64          s, timestamp of the current step (source clock)
     source     (W,) int16            index into ``sources``
-    split      (W,) int8             0 train, 1 val, 2 test (by vehicle id per recording)
+    split      (W,) int8             0 train, 1 val, 2 test (``WindowConfig.split_by``, ``hit.data.split``)
     n_shed     (W,) int16            neighbours inside the region but past the K budget
     sources    tuple[str, ...]
     drops      dict[str, int]        windows dropped by reason
     counts     dict[str, int]        (added) bookkeeping: tracks, segments, candidates, ...
+    split_info dict[str, dict]       per source name: how it was split (``{"by": "time", "periods":
+                                     [[start, end] x 3], "guard_s": g}``, ``{"by": "vehicle", ...}``
+                                     or ``{"by": "test"}``), saved with the windows
     """
 
     hist: np.ndarray
@@ -179,6 +197,7 @@ class Windows:
     sources: tuple[str, ...] = ("unknown",)
     drops: dict[str, int] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    split_info: dict[str, dict] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         w = None
@@ -217,7 +236,7 @@ class Windows:
         if isinstance(index, (int, np.integer)):
             index = [int(index)]
         return Windows(**{k: v[index] for k, v in self.arrays().items()}, sources=self.sources,
-                       drops=dict(self.drops), counts=dict(self.counts))
+                       drops=dict(self.drops), counts=dict(self.counts), split_info=dict(self.split_info))
 
     @classmethod
     def empty(cls, cfg: WindowConfig = WindowConfig(), sources: tuple[str, ...] = ("unknown",)) -> "Windows":
@@ -237,7 +256,9 @@ class Windows:
         cols: dict[str, list[np.ndarray]] = {k: [] for k in _ARRAYS}
         drops: Counter = Counter()
         counts: Counter = Counter()
+        split_info: dict[str, dict] = {}
         for p in parts:
+            split_info.update(p.split_info)
             for s in p.sources:
                 if s not in names:
                     names.append(s)
@@ -247,7 +268,7 @@ class Windows:
             drops.update(p.drops)
             counts.update(p.counts)
         return Windows(**{k: np.concatenate(v) for k, v in cols.items()}, sources=tuple(names),
-                       drops=dict(drops), counts=dict(counts))
+                       drops=dict(drops), counts=dict(counts), split_info=split_info)
 
 
 # ----------------------------------------------------------------------------------------
@@ -256,7 +277,7 @@ def save_windows(path, w: Windows) -> Path:
     """Write ``w`` to ``path`` (.npz, deflated, fixed member order and dates: equal input -> equal bytes)."""
     members = dict(w.arrays())
     members["sources"] = np.array(w.sources, dtype=np.str_)
-    members["meta"] = np.array(json.dumps({"drops": w.drops, "counts": w.counts}, sort_keys=True), dtype=np.str_)
+    members["meta"] = np.array(json.dumps({"drops": w.drops, "counts": w.counts, "split_info": w.split_info}, sort_keys=True), dtype=np.str_)
     # level 1: hist is mostly zeros, higher levels cost time for little
     return write_npz(path, members, kind="windows", version=WINDOWS_FORMAT_VERSION, compresslevel=1)
 
@@ -266,7 +287,7 @@ def load_windows(path) -> Windows:
     z = read_npz(path, kind="windows", version=WINDOWS_FORMAT_VERSION, required=list(_ARRAYS) + ["sources", "meta"])
     meta = json.loads(str(z["meta"]))
     return Windows(**{k: z[k] for k in _ARRAYS}, sources=tuple(str(s) for s in z["sources"]),
-                   drops=meta.get("drops", {}), counts=meta.get("counts", {}))
+                   drops=meta.get("drops", {}), counts=meta.get("counts", {}), split_info=meta.get("split_info", {}))
 
 
 # ----------------------------------------------------------------------------------------
@@ -470,8 +491,13 @@ def _recording_windows(tr: Tracks, src: int, cfg: WindowConfig, progress: bool) 
     drops[DROP_GAP_FUT] += int(gap_f.sum())
     keep = ~(gap_h | gap_f)
     seg, slot, t_hist, t_fut = seg[keep], slot[keep], t_hist[keep], t_fut[keep]
+    split, info = _split_labels(tr, src, grid, seg, t[t_hist[:, 0]], t[t_fut[:, -1]], cfg)
+    in_split = split != NOT_SPLIT
+    if cfg.split_by == "time":
+        drops[DROP_GUARD] += int((~in_split).sum())
+    seg, slot, t_hist, t_fut, split = seg[in_split], slot[in_split], t_hist[in_split], t_fut[in_split], split[in_split]
     order = np.argsort(slot, kind="stable")
-    seg, slot, t_hist, t_fut = seg[order], slot[order], t_hist[order], t_fut[order]
+    seg, slot, t_hist, t_fut, split = seg[order], slot[order], t_hist[order], t_fut[order], split[order]
     w = seg.shape[0]
 
     # maneuver labels
@@ -509,12 +535,26 @@ def _recording_windows(tr: Tracks, src: int, cfg: WindowConfig, progress: bool) 
     fut = np.stack([x[t_fut], y[t_fut]], axis=-1) - p0[:, None, :]
     node_ids = np.where(nodes >= 0, grid.seg_tid[np.where(nodes >= 0, nodes, 0)], -1)
 
-    splits = vehicle_split(tid, tr.sources[src], cfg.split_fractions, cfg.seed)
-    split = np.array([splits[i] for i in grid.seg_tid.tolist()], np.int8)[seg] if w else np.zeros(0, np.int8)
     arrays = dict(hist=hist, hist_mask=mask, fut=fut.astype(np.float32), lat=lat, lon=lon,
                   node_ids=node_ids, t0=t[r0], source=np.full(w, src, np.int16), split=split,
                   n_shed=np.minimum(shed, np.iinfo(np.int16).max))
-    return arrays, drops, counts
+    return arrays, drops, counts, info
+
+
+def _split_labels(tr: Tracks, src: int, grid: "_Grid", seg: np.ndarray, span_start: np.ndarray,
+                  span_end: np.ndarray, cfg: WindowConfig) -> tuple[np.ndarray, dict]:
+    """(C,) int8 split of each candidate (``NOT_SPLIT`` = in a time guard) and how the source was split."""
+    if cfg.split_by in SPLIT_NAMES:
+        return np.full(seg.shape, SPLIT_NAMES.index(cfg.split_by), np.int8), {"by": cfg.split_by}
+    if cfg.split_by == "vehicle":
+        splits = vehicle_split(tr.track_id, tr.sources[src], cfg.split_fractions, cfg.seed)
+        labels = np.array([splits[i] for i in grid.seg_tid.tolist()], np.int8)[seg] if seg.size else np.zeros(0, np.int8)
+        return labels, {"by": "vehicle", "fractions": list(cfg.split_fractions), "seed": cfg.seed}
+    t = tr.t[np.isfinite(tr.t)]
+    periods = time_split_periods(float(t.min()), float(t.max()), cfg.split_fractions, cfg.guard_s) if t.size else ()
+    return (time_split(span_start, span_end, periods),
+            {"by": "time", "fractions": list(cfg.split_fractions), "guard_s": cfg.guard_s,
+             "periods": [list(p) for p in periods]})
 
 
 def make_windows(tracks: Tracks, cfg: WindowConfig = WindowConfig(), progress: bool = True) -> Windows:
@@ -529,13 +569,16 @@ def make_windows(tracks: Tracks, cfg: WindowConfig = WindowConfig(), progress: b
     steps = source_steps(tr, cfg.dt, cfg.time_tol)
     for src in np.unique(tr.source).tolist():
         lo, hi = np.searchsorted(tr.source, [src, src + 1])
-        arrays, drops, counts = _recording_windows(tr.take(slice(int(lo), int(hi))), int(src), cfg, progress)
-        parts.append(Windows(**arrays, sources=tr.sources, drops=dict(drops), counts=dict(counts)))
+        arrays, drops, counts, info = _recording_windows(tr.take(slice(int(lo), int(hi))), int(src), cfg, progress)
+        parts.append(Windows(**arrays, sources=tr.sources, drops=dict(drops), counts=dict(counts),
+                             split_info={tr.sources[int(src)]: info}))
     if not parts:
         return Windows.empty(cfg, tr.sources)
     out = Windows.concat(parts) if len(parts) > 1 else parts[0]  # all parts share tr.sources
     out.drops.setdefault(DROP_GAP_HIST, 0)
     out.drops.setdefault(DROP_GAP_FUT, 0)
+    if cfg.split_by == "time":
+        out.drops.setdefault(DROP_GUARD, 0)
     out.counts["irregular-step tracks"] = steps["irregular tracks"]
     out.counts["tracks whose step does not divide dt"] = steps["tracks whose step does not divide dt"]
     return out

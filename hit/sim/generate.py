@@ -9,9 +9,14 @@ Outputs (all byte-identical for the same config and SUMO version):
   route, depart time, every drawn parameter, ``aggressiveness`` and ``observed_rows``
   (rows of the vehicle in tracks.npz; 0 if it never reached the section while recorded);
 * ``scene.json``  config, layout, driver distributions and score formula, SUMO version,
-  counts (vehicles, tracks, rows, lane changes, labels, SUMO's statistics);
+  counts (vehicles, tracks, rows, lane changes, labels, SUMO's statistics); a family
+  scene also has ``"family"`` and ``"layout_params"`` (everything drawn,
+  ``hit.sim.families.FamilyParams``), and the ``"family"`` key of ``"config"`` appears
+  only then (fixed-layout scene.json bytes are as before families existed);
 * ``fcd.xml.gz`` only with ``keep_fcd`` (SUMO's own header carries a date and paths, so
   this file is not reproducible byte for byte and is not part of the compared outputs).
+
+The tracks' source name is ``sumo-<family or layout>-seed<seed>`` (``source_name``).
 
 SUMO's work files (net, routes, raw FCD, stderr) live in a temporary directory that is
 removed afterwards, unless ``workdir`` is given.
@@ -33,7 +38,7 @@ import numpy as np
 from hit.data.store import save_tracks
 from hit.schema import Tracks
 from hit.sim import drivers as drv
-from hit.sim.convert import fcd_to_tracks, finish_scene_tracks, track_id_of
+from hit.sim.convert import fcd_to_tracks, finish_scene_tracks, to_road_frame, track_id_of
 from hit.sim.network import LANE_WIDTH
 from hit.sim.runner import FCD_ATTRIBUTES, SumoRun, run_scene
 from hit.sim.scenario import SceneConfig
@@ -54,8 +59,16 @@ class SceneResult:
 
 
 def default_out_dir(cfg: SceneConfig) -> Path:
-    """``runs/sim/<layout>-seed<seed>`` (relative to the current directory)."""
+    """``runs/sim/<layout>-seed<seed>``, or ``runs/sim/family-<family>-seed<seed>`` for a family
+    scene (relative to the current directory)."""
+    if cfg.family is not None:
+        return Path("runs") / "sim" / f"family-{cfg.family}-seed{cfg.seed}"
     return Path("runs") / "sim" / f"{cfg.layout}-seed{cfg.seed}"
+
+
+def source_name(cfg: SceneConfig) -> str:
+    """The tracks' source name: ``sumo-<family>-seed<seed>``, or ``sumo-<layout>-seed<seed>``."""
+    return f"sumo-{cfg.family if cfg.family is not None else cfg.layout}-seed{cfg.seed}"
 
 
 def generate_scene(cfg: SceneConfig, out_dir: Path | None = None, keep_fcd: bool = False,
@@ -93,8 +106,8 @@ def _tracks_of(run: SumoRun, cfg: SceneConfig) -> Tracks:
     lengths = {f"t{v.vid}": v.driver.length for v in run.vehicles}
     widths = {f"t{v.vid}": v.driver.width for v in run.vehicles}
     trucks = {f"t{v.vid}" for v in run.vehicles if v.driver.is_truck}
-    raw = fcd_to_tracks(run.fcd_path, lengths, widths, trucks, f"sumo-{cfg.layout}-seed{cfg.seed}")
-    return finish_scene_tracks(raw, cfg.warmup_s, run.layout.observed_x)
+    raw = fcd_to_tracks(run.fcd_path, lengths, widths, trucks, source_name(cfg))
+    return finish_scene_tracks(to_road_frame(raw, run.layout.bend), cfg.warmup_s, run.layout.observed_x)
 
 
 def drivers_csv(run: SumoRun, rows_per_track: dict) -> str:
@@ -131,25 +144,34 @@ def scene_summary(cfg: SceneConfig, run: SumoRun, tracks: Tracks) -> dict:
             labels_obs[v.driver.label] = labels_obs.get(v.driver.label, 0) + 1
     aggr = np.array([v.driver.aggressiveness for v in run.vehicles if track_id_of(v.vid) in observed])
     speed = np.hypot(tracks.vx, tracks.vy)
-    return {
+    config = dataclasses.asdict(cfg)
+    if cfg.family is None:
+        del config["family"]
+    frame = ("x lateral (m, to the driver's right, 0 = left road border), y along the road (m, "
+             "= SUMO x), centre of the vehicle; t = SUMO simulation time (s), recorded from the end "
+             "of the warm-up; lane = section lane from the left (0 = leftmost, width "
+             f"{LANE_WIDTH} m)")
+    if not run.layout.bend.straight:
+        frame += ("; the road lies on an arc (layout_params): positions mapped back by the exact inverse "
+                  "of the bend (y = arc length of the mainline centre line), velocity, acceleration and "
+                  "heading rotated by the local road heading (hit.sim.convert.to_road_frame)")
+    summary = {
         "layout": cfg.layout, "seed": cfg.seed, "minutes": cfg.minutes,
-        "config": dataclasses.asdict(cfg),
+        "config": config,
         "sumo_version": run.sumo_version,
         "converter": "hit.data.loaders.sumo_fcd.load_sumo_fcd(road_axis='x') + hit.sim.convert.finish_scene_tracks",
-        "frame": ("x lateral (m, to the driver's right, 0 = left road border), y along the road (m, "
-                  "= SUMO x), centre of the vehicle; t = SUMO simulation time (s), recorded from the end "
-                  "of the warm-up; lane = section lane from the left (0 = leftmost, width "
-                  f"{LANE_WIDTH} m)"),
+        "frame": frame,
         "fcd_attributes": FCD_ATTRIBUTES,
         "layout_detail": {
             "observed_edges": list(run.layout.observed_edges), "observed_x_m": list(run.layout.observed_x),
             "lanes_max": run.layout.n_lanes_max,
             "routes": {k: list(v) for k, v in run.layout.routes.items()},
             "route_flows_veh_per_h": {k: round(v * cfg.demand_scale, 3) for k, v in run.layout.route_flows.items()},
+            **({"depart_lanes": dict(run.layout.depart_lanes)} if run.layout.depart_lanes else {}),
         },
         "drivers": {
-            "types": list(drv.DRIVER_TYPES), "type_weights": list(cfg.drivers.type_weights),
-            "truck_share": cfg.drivers.truck_share,
+            "types": list(drv.DRIVER_TYPES), "type_weights": list(run.drivers.type_weights),
+            "truck_share": run.drivers.truck_share,
             "parameters": {k: {"bounds": [lo, hi], "unit": u, "mean_by_type": list(drv.TYPE_MEANS[k]),
                                "std_by_type": list(drv.TYPE_STDS[k]),
                                "distribution": "normal clipped to bounds"}
@@ -174,3 +196,7 @@ def scene_summary(cfg: SceneConfig, run: SumoRun, tracks: Tracks) -> dict:
             "sumo": run.stats,
         },
     }
+    if cfg.family is not None:
+        summary["family"] = cfg.family
+        summary["layout_params"] = run.layout_params
+    return summary

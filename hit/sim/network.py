@@ -27,17 +27,31 @@ Layouts (lengths in metres):
 
 Only the lanes of the observed edges (and the internal junction lanes between them)
 are recorded; ``observed_x`` is the SUMO x range kept after conversion.
+
+The randomized layout families (``hit.sim.families``) are built the same way, in these
+straight coordinates, and may then be bent onto an arc (``bend_layout``, the transform
+of ``hit.sim.bend``); ``Layout.bend`` records it so the conversion can map the FCD back.
+The two layouts above are always straight.
 """
 from __future__ import annotations
 
+import math
 import subprocess
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 from hit.errors import ConfigError, SimulationError
+from hit.sim.bend import Bend
 
 LANE_WIDTH = 3.7  # m, 12 ft freeway lanes
+# Bent edge shapes are polylines; SUMO's vehicle heading steps at every point. With points every
+# 2 m (heading steps <= 0.2 degrees and chord sag <= 1 mm at a 600 m radius) and netconvert writing
+# them to the micrometre, lane-keeping vehicles on a bend show no more lateral-acceleration noise than
+# on a straight road (at 10 m the steps gave 1.2 m/s^2 spikes at 600 m; at 2 decimals the rounding
+# of dense points gave the same as heading noise).
+SHAPE_SPACING = 2.0   # m, largest gap between the points of a bent edge shape
+BENT_PRECISION = 6    # decimals of netconvert's output for bent layouts (straight ones keep the default 2)
 
 
 @dataclass(frozen=True)
@@ -54,6 +68,8 @@ class Layout:
     nodes: tuple[tuple[str, float, float], ...]          # id, x, y (m)
     edges: tuple[tuple[str, str, str, int, float, str], ...]  # id, from, to, lanes, speed m/s, shape
     connections: tuple[tuple[str, str, int, int], ...]   # from edge, to edge, from lane, to lane
+    bend: Bend = Bend()                  # how nodes and shapes were bent (straight: as listed)
+    depart_lanes: tuple[tuple[str, str], ...] = ()  # route id -> SUMO departLane (others: "free")
 
 
 @dataclass(frozen=True)
@@ -133,14 +149,56 @@ def get_layout(name: str, cfg: NetworkConfig = NetworkConfig()) -> Layout:
         raise ConfigError(f"unknown layout {name!r}; choose from {', '.join(LAYOUT_NAMES)}") from None
 
 
+def edge_points(layout: Layout, edge: tuple[str, str, str, int, float, str]) -> list[tuple[float, float]]:
+    """The polyline of one edge of ``layout``: its ``shape`` if given, else from-node -> to-node; (x, y) m."""
+    _, fr, to, _, _, shape = edge
+    if shape:
+        try:
+            return [(float(a), float(b)) for a, b in (p.split(",") for p in shape.split())]
+        except ValueError as exc:
+            raise ConfigError(f"layout {layout.name!r}: edge {edge[0]!r} has a bad shape {shape!r}") from exc
+    where = {i: (x, y) for i, x, y in layout.nodes}
+    return [where[fr], where[to]]
+
+
+def densify(points: list[tuple[float, float]], spacing: float = SHAPE_SPACING) -> list[tuple[float, float]]:
+    """Split every segment of a polyline ((x, y) m) into equal pieces no longer than ``spacing`` m."""
+    out = [points[0]]
+    for (x0, y0), (x1, y1) in zip(points[:-1], points[1:]):
+        k = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / spacing - 1e-9))
+        out += [(x0 + (x1 - x0) * i / k, y0 + (y1 - y0) * i / k) for i in range(1, k + 1)]
+    return out
+
+
+def bend_layout(layout: Layout, bend: Bend, spacing: float = SHAPE_SPACING) -> Layout:
+    """``layout`` (straight coordinates) mapped through ``bend``: every node, and every edge as a
+    shape densified to ``spacing`` m before mapping. A straight ``bend`` returns ``layout`` as is."""
+    if not layout.bend.straight:
+        raise ConfigError(f"layout {layout.name!r} is bent already")
+    if bend.straight:
+        return layout
+    nodes = []
+    for nid, x, y in layout.nodes:
+        bx, by = bend.to_world(x, y)
+        nodes.append((nid, float(bx), float(by)))
+    edges = []
+    for edge in layout.edges:
+        pts = densify(edge_points(layout, edge), spacing)
+        bx, by = bend.to_world([p[0] for p in pts], [p[1] for p in pts])
+        shape = " ".join(f"{a:.{BENT_PRECISION}f},{b:.{BENT_PRECISION}f}" for a, b in zip(bx.tolist(), by.tolist()))
+        edges.append(edge[:5] + (shape,))
+    return replace(layout, nodes=tuple(nodes), edges=tuple(edges), bend=bend)
+
+
 def write_plain_xml(layout: Layout, directory: Path) -> tuple[Path, Path, Path]:
     """Write ``<name>.nod.xml``, ``.edg.xml``, ``.con.xml`` into ``directory``; returns the paths."""
     directory.mkdir(parents=True, exist_ok=True)
     nod = directory / f"{layout.name}.nod.xml"
     edg = directory / f"{layout.name}.edg.xml"
     con = directory / f"{layout.name}.con.xml"
+    d = 2 if layout.bend.straight else BENT_PRECISION  # decimals of node coordinates
     lines = ["<nodes>"] + [
-        f'    <node id="{i}" x="{x:.2f}" y="{y:.2f}" type="priority"/>' for i, x, y in layout.nodes] + ["</nodes>"]
+        f'    <node id="{i}" x="{x:.{d}f}" y="{y:.{d}f}" type="priority"/>' for i, x, y in layout.nodes] + ["</nodes>"]
     nod.write_text("\n".join(lines) + "\n")
     lines = ["<edges>"]
     for eid, fr, to, n, speed, shape in layout.edges:
@@ -165,6 +223,10 @@ def build_network(layout: Layout, directory: Path, netconvert: str = "netconvert
            "--output-file", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true",
            "--no-internal-links", "false", "--write-license", "false", "--output.street-names", "false",
            "--junctions.corner-detail", "0", "--xml-validation", "never", "--no-warnings", "true"]
+    if not layout.bend.straight:
+        # lane shapes of a bend with mm-exact points: at the default 2 decimals the rounding of
+        # densely spaced points turns into heading noise (and lateral acceleration spikes)
+        cmd += ["--precision", str(BENT_PRECISION)]
     _run_checked(cmd, "netconvert")
     return net
 

@@ -12,6 +12,9 @@ lane change instead of a jump), FCD with acceleration, restricted to the observe
 edges (and the internal junction lanes between them) by
 ``--fcd-output.filter-edges.input-file``, collisions only warned, no teleports for
 waiting (``--time-to-teleport -1``) so vehicles never jump.
+
+A family scene (``SceneConfig.family``) draws its layout and driver mix first
+(``hit.sim.families``); the vehicles are then drawn exactly as for a fixed layout.
 """
 from __future__ import annotations
 
@@ -27,6 +30,8 @@ import numpy as np
 from tqdm import tqdm
 
 from hit.errors import SimulationError
+from hit.sim.drivers import DriverConfig
+from hit.sim.families import draw_layout_params, family_layout
 from hit.sim.network import Layout, build_network, get_layout
 from hit.sim.scenario import SceneConfig, Vehicle, draw_vehicles, write_routes
 
@@ -43,6 +48,8 @@ class SumoRun:
     fcd_path: Path
     stats: dict[str, int]      # deterministic counters from SUMO's statistic output
     sumo_version: str
+    drivers: DriverConfig = DriverConfig()  # the driver mix the vehicles were drawn with
+    layout_params: dict | None = None       # a family's drawn FamilyParams.as_dict(); None for a fixed layout
 
 
 def sumo_binary(name: str = "sumo") -> str:
@@ -116,10 +123,14 @@ def sumo_command(sumo: str, cfg: SceneConfig, net: Path, routes: Path, fcd: Path
 def run_scene(cfg: SceneConfig, workdir: Path, progress: bool = True) -> SumoRun:
     """Build, write and simulate ``cfg`` inside ``workdir``; returns the FCD path and counters."""
     workdir.mkdir(parents=True, exist_ok=True)
-    layout = get_layout(cfg.layout, cfg.network)
+    if cfg.family is not None:
+        params = draw_layout_params(cfg.family, cfg.seed)
+        layout, drivers, layout_params = family_layout(params), params.drivers(), params.as_dict()
+    else:
+        layout, drivers, layout_params = get_layout(cfg.layout, cfg.network), cfg.drivers, None
     net = build_network(layout, workdir, sumo_binary("netconvert"))
     rng = np.random.default_rng(cfg.seed)
-    vehicles = draw_vehicles(layout, cfg, rng)
+    vehicles = draw_vehicles(layout, cfg, rng, drivers)
     routes = write_routes(layout, vehicles, workdir / "scene.rou.xml")
     edge_filter = workdir / "observed_edges.txt"
     edges = list(layout.observed_edges) + internal_edges(net, layout.observed_junctions)
@@ -130,7 +141,7 @@ def run_scene(cfg: SceneConfig, workdir: Path, progress: bool = True) -> SumoRun
     _run_with_progress(cmd, cfg.end_s, workdir / "sumo.stderr.txt", progress, f"sumo {cfg.layout} seed {cfg.seed}")
     if not fcd.is_file():
         raise SimulationError(f"sumo finished but wrote no FCD file at {fcd}")
-    return SumoRun(layout, vehicles, fcd, read_statistics(stats), sumo_version(sumo))
+    return SumoRun(layout, vehicles, fcd, read_statistics(stats), sumo_version(sumo), drivers, layout_params)
 
 
 def _run_with_progress(cmd: list[str], end_s: float, stderr_path: Path, progress: bool, desc: str) -> None:
