@@ -66,6 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "sensor N is used as it is, a sensor-0 DBC is shifted by 0x10*N")
     p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
     p.add_argument("--speed", type=float, default=1.0, help="replay pace factor with --realtime")
+    p.add_argument("--strict-input", action="store_true",
+                   help="CAN-log replays: stop with an error naming the file and line at the first malformed "
+                        "line (default: skip it, count it as 'CAN log line skipped: malformed'; docs/can.md)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after answering this many frames")
     p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
                    help="stop after S seconds without a frame (live sources)")
@@ -118,6 +121,7 @@ def build_source(spec: str, args):
         options = dict(realtime=args.realtime, speed=args.speed)
         if Path(path).suffix.lower() in CAN_LOG_SUFFIXES:
             options["radar"] = radar_config(args)
+            options["strict"] = getattr(args, "strict_input", False)
         else:
             _reject_radar_options(args, spec)
         return make_source("replay", path=path, **options), not args.realtime

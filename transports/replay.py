@@ -4,9 +4,10 @@ possible.
 - ``TracksReplaySource``: any file ``hit.data.loaders.load`` reads (NGSIM CSV, highD,
   SUMO FCD, our ``.npz``) -- rows grouped into one frame per (source, timestamp), frames in
   time order; or a ``Tracks`` given directly.
-- ``CanLogReplaySource``: a CAN log python-can's ``can.LogReader`` reads (chosen by suffix:
-  candump ``.log``, ``.asc``, ``.blf``, ``.trc``), decoded by ``Ars408Decoder``: one frame per
-  complete radar cycle.
+- ``CanLogReplaySource``: a CAN log python-can reads (chosen by suffix: candump ``.log``,
+  ``.asc``, ``.blf``, ``.trc``), decoded by ``Ars408Decoder``: one frame per complete radar
+  cycle. Malformed lines of the text formats are skipped and counted (``strict`` raises
+  instead); see the class docstring.
 - ``open_replay(path, ...)`` picks one by suffix (CAN log suffixes -> CAN, else Tracks).
 
 Pacing (``ReplayConfig.realtime``): frame k is released at ``start + (t_k - t_0) / speed``
@@ -37,11 +38,14 @@ CAN_LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 @dataclass(frozen=True)
 class ReplayConfig:
     """realtime: release frames at recorded pace; speed: pace factor (2.0 = twice as fast);
-    max_frames: stop after this many frames (None: the whole file)."""
+    max_frames: stop after this many frames (None: the whole file); strict: a malformed line
+    (or unreadable record) of a CAN log raises ``DataFormatError`` naming the file and line
+    instead of being skipped and counted (``CanLogReplaySource``)."""
 
     realtime: bool = False
     speed: float = checked(1.0, gt=0)
     max_frames: int | None = checked(None, ge=0, optional=True)
+    strict: bool = False
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -150,8 +154,53 @@ class TracksReplaySource(Source):
         return TrackFrame(name, t, seq, rows)
 
 
+class _NumberedLines:
+    """A text file's lines as an iterator, numbered from 1 as they are read (``lineno``: the
+    number of the last line handed out, i.e. the one a python-can reader is parsing)."""
+
+    def __init__(self, fh):
+        self._fh = fh
+        self.lineno = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> str:
+        line = next(self._fh)
+        self.lineno += 1
+        return line
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def _resumable_text_reader(suffix: str, lines: _NumberedLines):
+    """python-can's reader for a text log (``.log`` CanutilsLogReader, ``.asc`` ASCReader,
+    ``.trc`` TRCReader) over ``lines``, made resumable: a parse error ends python-can's
+    generator, and ``iter(reader)`` again continues with the next line, keeping the header
+    state (ASC base and start time, TRC version and columns) read once at the start."""
+    import can
+
+    base = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".trc": can.TRCReader}[suffix]
+
+    class Resumable(base):
+        header_read = False
+
+        def _extract_header(self):
+            if self.header_read:
+                return None
+            first = super()._extract_header()
+            self.header_read = True
+            return first
+
+    reader = Resumable(lines)
+    if suffix == ".log":
+        reader.header_read = True    # candump logs have no header
+    return reader
+
+
 class CanLogReplaySource(Source):
-    """Frames from an ARS408 CAN log (``can.LogReader``), one per complete radar cycle.
+    """Frames from an ARS408 CAN log (read by python-can), one per complete radar cycle.
 
     ``radar``: the decoder's ``Ars408Config`` (its DBC and the sensor id the log was recorded
     from; default: the shipped DBC, sensor id 0); a missing or non-ARS408 DBC, or one without
@@ -161,9 +210,29 @@ class CanLogReplaySource(Source):
     ``cycle_timeout_s`` of silence in the log's clock, or at the end of the log. Decoded
     cycles wait in a ``CycleQueue`` of ``READY_CYCLES`` (``recv`` drains it before reading
     more of the log, so it holds at most 2 and never drops in practice).
+
+    **Malformed lines.** Text logs (candump ``.log``, ``.asc``, ``.trc``) are read line by line
+    with python-can's own parsers; a line the parser raises on is skipped, counted in
+    ``dropped[MALFORMED_LINE]``, logged rate-limited with its line number (``drop``), and the
+    line numbers and errors of the first ``MAX_MALFORMED_EXAMPLES`` are kept in
+    ``malformed_lines`` [(line, "Type: message")]; every other line is still replayed. What
+    python-can itself accepts is not a malformed line: lines the ASC / TRC readers ignore
+    (comments, unknown events; TRC logs its own warning for short lines), and a candump line
+    whose data has an odd number of hex digits (python-can reads the last digit as a byte;
+    the decoder then sees a wrong frame and drops what it cannot use by its own reasons).
+    A broken header (ASC / TRC) raises ``DataFormatError``: without it no line can be read.
+    Bytes that are not UTF-8 are read as U+FFFD, so such a line is malformed, not fatal.
+    Binary ``.blf``: records are not lines; a corrupt record ends the readable part of the
+    file (python-can cannot find the next record): it is counted once in
+    ``dropped[UNREADABLE_RECORD]`` and the replay ends cleanly there, after the messages
+    before it. ``strict`` (``ReplayConfig``) raises ``DataFormatError`` instead, naming the
+    file and, for text logs, the line.
     """
 
     READY_CYCLES = 64
+    MAX_MALFORMED_EXAMPLES = 10
+    MALFORMED_LINE = "CAN log line skipped: malformed"
+    UNREADABLE_RECORD = "CAN log record unreadable: rest of the file skipped"
 
     def __init__(self, path, *, radar: Ars408Config | None = None, config: ReplayConfig | None = None,
                  **overrides):
@@ -173,7 +242,9 @@ class CanLogReplaySource(Source):
         self.decoder = Ars408Decoder(radar or Ars408Config(), dropped=self.dropped, drop_examples=self.drop_examples)
         self._pacer = _Pacer(self.config)
         self._reader = None
+        self._lines: _NumberedLines | None = None
         self._iter = None
+        self.malformed_lines: list[tuple[int, str]] = []
         self._held = None
         self._ready = CycleQueue(self, self.READY_CYCLES)
         self._eof = False
@@ -184,15 +255,22 @@ class CanLogReplaySource(Source):
 
         if not self.path.is_file():
             raise DataFormatError(self.path, "no such CAN log file")
-        try:
-            self._reader = can.LogReader(str(self.path))
-        except ValueError as exc:
-            raise DataFormatError(self.path, f"python-can cannot read this log type: {exc}") from exc
+        suffix = self.path.suffix.lower()
+        if suffix in (".log", ".asc", ".trc"):
+            self._lines = _NumberedLines(open(self.path, encoding="utf-8", errors="replace"))
+            self._reader = _resumable_text_reader(suffix, self._lines)
+        else:
+            try:
+                self._reader = can.LogReader(str(self.path))
+            except ValueError as exc:
+                raise DataFormatError(self.path, f"python-can cannot read this log type: {exc}") from exc
         self._iter = iter(self._reader)
 
     def _close(self) -> None:
         if self._reader is not None and hasattr(self._reader, "stop"):
             self._reader.stop()
+        elif self._lines is not None:
+            self._lines.close()
 
     @property
     def exhausted(self) -> bool:
@@ -203,12 +281,35 @@ class CanLogReplaySource(Source):
         if self._held is not None:
             msg, self._held = self._held, None
             return msg
-        try:
-            return next(self._iter)
-        except StopIteration:
-            return None
-        except Exception as exc:  # a reader's parse error: name the file
-            raise DataFormatError(self.path, f"CAN log unreadable: {type(exc).__name__}: {exc}") from exc
+        while True:
+            try:
+                return next(self._iter)
+            except StopIteration:
+                return None
+            except Exception as exc:  # a reader's parse error (python-can raises what the line gives)
+                if not self._skip_malformed(exc):
+                    return None
+                self._iter = iter(self._reader)     # resume after the bad line
+
+    def _skip_malformed(self, exc: Exception) -> bool:
+        """Count (or, strict, raise for) the reader's parse error ``exc``; True if reading can
+        go on with the next line, False if the readable part of the file ended (binary log)."""
+        what = f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, OSError):     # the file, not a line: no line after it to go on with
+            raise DataFormatError(self.path, f"CAN log unreadable: {what}") from exc
+        if self._lines is None:      # binary: no next record to find
+            if self.config.strict:
+                raise DataFormatError(self.path, f"CAN log record unreadable: {what}") from exc
+            self.drop(self.UNREADABLE_RECORD, 1, what)
+            return False
+        line = self._lines.lineno
+        if self.config.strict or not self._reader.header_read:
+            reason = "malformed CAN log line" if self._reader.header_read else "CAN log header unreadable"
+            raise DataFormatError(self.path, f"{reason} ({what})", line=line) from exc
+        if len(self.malformed_lines) < self.MAX_MALFORMED_EXAMPLES:
+            self.malformed_lines.append((line, what))
+        self.drop(self.MALFORMED_LINE, 1, f"line {line}: {what}")
+        return True
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:
         deadline = _deadline(timeout)
