@@ -28,7 +28,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from calibration.card_eval import TEST_SETS, evaluate_shipped, sha256  # noqa: E402
+from calibration.card_eval import evaluate_shipped, sha256  # noqa: E402
 from scripts.scene_plan import load_plan  # noqa: E402
 
 WEIGHTS = ROOT / "hit" / "weights"
@@ -310,7 +310,7 @@ def data_section(run_dir: Path, facts: dict) -> str:
   {p[2][0] - t0:.1f}-{p[2][1] - t0:.0f} s** of the recording ({', '.join(f'{n:,}' for n in c['w-us101.npz'])} windows),
   with a {info['guard_s']:g} s guard gap around each cut ({us['guard_drops']:,} windows reaching into a guard dropped):
   no train window, target or neighbour shares a moment with a validation or test window.
-  The US-101 training windows count twice in the mix (`US101_WEIGHT=2`)."""
+  The US-101 training windows are listed `US101_WEIGHT` times in the training mix (the command above)."""
 
 
 CHOSEN_BY = """| choice | chosen on |

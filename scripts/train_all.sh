@@ -70,7 +70,7 @@ prep=$(( $(date +%s) - start ))
 if [[ "${PREP_ONLY:-0}" == 1 ]]; then echo "scenes + windows in $prep s (PREP_ONLY=1: no training)"; exit 0; fi
 
 echo "== train ($EPOCHS epochs x $EPOCH_WINDOWS windows each, safety net ${TRAIN_MIN} min)"
-echo "EPOCHS=$EPOCHS EPOCH_WINDOWS=$EPOCH_WINDOWS US101_WEIGHT=$US101_WEIGHT TRAIN_MIN=$TRAIN_MIN" > "$OUT/budget.txt"
+echo "EPOCHS=$EPOCHS EPOCH_WINDOWS=$EPOCH_WINDOWS US101_WEIGHT=$US101_WEIGHT TRAIN_MIN=$TRAIN_MIN${SEEDS:+ SEEDS=\"$SEEDS\"}" > "$OUT/budget.txt"
 DATA="$OUT/w-sim-train.npz $OUT/w-sim-val.npz$(for _ in $(seq "$US101_WEIGHT"); do printf ' %s' "$OUT/w-us101.npz"; done)"
 train() {  # train MODEL SEED DIR: one model, its log beside DIR
     rm -f "$3"/{last,best}.pt  # never resume or keep a stale best by accident
