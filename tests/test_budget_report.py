@@ -12,6 +12,7 @@ from edge.budget.report import (
     build_report,
     derive,
     host_summary,
+    markdown,
     series_stats,
 )
 from edge.budget.spec import load_presets, spec_from
@@ -168,6 +169,20 @@ def test_impossible_budget_fails_names_the_stage_and_sheds_to_cv(tmp_path, capsy
     for png in ("latency_hist.png", "latency_timeline.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "FAILED" in capsys.readouterr().out
+
+
+def test_a_limit_not_applied_fails_an_otherwise_clean_run():
+    """A run that met its deadlines under limits it did not get says nothing about those limits."""
+    a = _arrays()
+    parent = {"t_spawn": 50.0, "rss": [(100.0, 200.0)], "limits": {}, "notes": []}
+    clean = {k: (v[:2] if hasattr(v, "shape") and v.shape[:1] == a["t_due"].shape[:1] else v) for k, v in a.items()}
+    ok = build_report(_spec(), clean, _child(50.0), parent)["verdict"]
+    refused = build_report(_spec(), clean, _child(50.0), {**parent, "not_applied": ["CPU quota 0.5 per core: no cgroup v2"]})
+    v = refused["verdict"]
+    assert ok["passed"] is True and ok["limits_not_applied"] == []
+    assert v["passed"] is False and v["limits_not_applied"] == ["CPU quota 0.5 per core: no cgroup v2"]
+    assert v["reasons"][0].startswith("a requested limit was not applied: CPU quota")
+    assert "FAILED" in markdown(refused).splitlines()[0]
 
 
 def test_generous_budget_passes_with_exit_0(tmp_path):

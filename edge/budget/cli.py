@@ -153,8 +153,9 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
+    not_applied: list[str] = []  # requested limits that did not take: each one fails the verdict
     cpus = spec.cpus if spec.cpus is not None else tuple(sorted(os.sched_getaffinity(0)))
-    quota = _apply_quota(spec, cpus, notes, log)
+    quota = _apply_quota(spec, cpus, notes, not_applied, log)
     bg = None
     spec_path = _write_child_spec(spec, quota, out_dir)
     env, cache, cache_files = _child_env(spec)
@@ -172,7 +173,7 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         lines = _Lines(proc.stdout)
         ready = _wait_json(lines, "ready", 600.0, proc)
-        _note_ready(spec, proc.pid, ready, quota, bg, limits, notes, log)
+        _note_ready(spec, proc.pid, ready, quota, bg, limits, notes, not_applied, log)
         stat0 = quota.stat() if quota is not None else {}
         log(f"hit-edge budget: measured process {proc.pid} ready (cold start "
             f"{(ready['t_built'] - t_spawn) * 1e3:.0f} ms, warm-up {(ready['t_warm'] - ready['t_built']) * 1e3:.0f} ms); "
@@ -187,19 +188,23 @@ def run_budget(spec: BudgetSpec, out_dir: Path, log=print) -> dict:
         _tear_down(proc, bg, quota, limits, notes)
     child, arrays = _read_child_results(out_dir)
     parent = {"t_spawn": t_spawn, "rss": rss, "host": host, "limits": limits, "notes": notes,
+              "not_applied": not_applied,
               "load_late": bg.lateness() if bg is not None else {},
               "numba_cache_dir": str(cache), "numba_cache_files_before": cache_files}
     return _write_report(spec, out_dir, arrays, child, parent)
 
 
-def _apply_quota(spec: BudgetSpec, cpus: tuple[int, ...], notes: list[str], log) -> CpuQuota | None:
+def _apply_quota(spec: BudgetSpec, cpus: tuple[int, ...], notes: list[str], not_applied: list[str],
+                 log) -> CpuQuota | None:
     """The cgroup CPU quota of ``spec.cpu_quota`` per core over ``cpus`` (None: not asked for);
-    one that could not be applied is noted (``notes``, ``log``) and the run goes on without."""
+    one that could not be applied is noted (``notes``, ``not_applied``, ``log``) and the run goes
+    on without it, to a FAILED verdict."""
     quota = None
     if spec.cpu_quota is not None:
         quota = CpuQuota(spec.cpu_quota, len(cpus), spec.cgroup_period_us, rt=spec.sched_fifo is not None)
         if not quota.apply():
             notes.append(f"CPU quota NOT applied: {quota.error}; continuing without a quota")
+            not_applied.append(f"CPU quota {spec.cpu_quota:g} per core: {quota.error}")
             log(f"hit-edge budget: {notes[-1]}")
     return quota
 
@@ -225,10 +230,10 @@ def _child_env(spec: BudgetSpec) -> tuple[dict, Path, int]:
 
 
 def _note_ready(spec: BudgetSpec, pid: int, ready: dict, quota: CpuQuota | None, bg: BackgroundLoad | None,
-                limits: dict, notes: list[str], log) -> None:
+                limits: dict, notes: list[str], not_applied: list[str], log) -> None:
     """Once the child is ready: read its limits back into ``limits`` (and the background load's),
-    and note (``notes``, ``log``) every limit that did not take: a background load not under
-    SCHED_FIFO, the child's cgroup / FIFO / mlock errors."""
+    and note (``notes``, ``not_applied``, ``log``) every requested limit that did not take: a
+    background load not under SCHED_FIFO, the child's cgroup / FIFO / mlock errors."""
     limits.update(_limits_readback(spec, pid, ready, quota))
     if bg is not None:
         limits["background_load_readback"] = bg.readback()
@@ -236,10 +241,12 @@ def _note_ready(spec: BudgetSpec, pid: int, ready: dict, quota: CpuQuota | None,
                                         for r in limits["background_load_readback"]):
             notes.append(f"background load NOT under SCHED_FIFO {spec.background_fifo} (refused: no "
                          "CAP_SYS_NICE?); it runs at normal priority and does not preempt the runtime")
+            not_applied.append(f"background load under SCHED_FIFO {spec.background_fifo}: refused")
             log(f"hit-edge budget: {notes[-1]}")
     for key in ("cgroup_error", "fifo_error", "mlock_error"):
         if ready.get(key):
             notes.append(ready[key])
+            not_applied.append(ready[key])
             log(f"hit-edge budget: {ready[key]}")
 
 

@@ -165,7 +165,8 @@ def build_report(spec: dict, arrays: dict, child: dict, parent: dict) -> dict:
     n_pub = int(miss.published.sum())
     host_rep = host_summary(parent.get("host", []), arrays, service, budget, miss.published)
     host_rep["per_frame_steal"] = _per_frame_steal(r, arrays, d, miss.published, parent)
-    verdict = _verdict(spec, d, miss, n, n_pub, loop, deadline, budget, blame_counts, worst)
+    verdict = _verdict(spec, d, miss, n, n_pub, loop, deadline, budget, blame_counts, worst,
+                       parent.get("not_applied", []))
     return {
         "spec": spec, "verdict": verdict,
         "end_to_end_ms": series_stats(e2e), "service_ms": series_stats(service),
@@ -287,11 +288,14 @@ def _per_frame_steal(r: dict, arrays: dict, d: dict, published: np.ndarray, pare
 
 
 def _verdict(spec: dict, d: dict, miss: _Misses, n: int, n_pub: int, loop: dict, deadline: float, budget: float,
-             blame_counts: dict[str, int], worst: dict | None) -> dict:
-    """The verdict: passed only if all ``n`` frames were published within ``deadline`` ms and
-    ``budget`` ms; the counts behind it, the frames over only by host steal, and the reasons."""
+             blame_counts: dict[str, int], worst: dict | None, not_applied: list[str] = ()) -> dict:
+    """The verdict: passed only if every requested limit was applied (``not_applied`` empty: a
+    run under limits it did not get says nothing about them) and all ``n`` frames were published
+    within ``deadline`` ms and ``budget`` ms; the counts behind it, the frames over only by host
+    steal, and the reasons."""
     service = d["service"]
-    verdict = {"passed": bool(n_pub == n and not miss.deadline.any() and not miss.budget.any()),
+    verdict = {"passed": bool(n_pub == n and not miss.deadline.any() and not miss.budget.any() and not not_applied),
+               "limits_not_applied": list(not_applied),
                "frames_released": n, "frames_answered": int(miss.answered.sum()), "frames_published": n_pub,
                "stale_frames_skipped": int(loop.get("stale frames dropped", 0)),
                "answers_dropped_sink_slow": int(loop.get("answers dropped: sink slow", 0)),
@@ -304,7 +308,8 @@ def _verdict(spec: dict, d: dict, miss: _Misses, n: int, n_pub: int, loop: dict,
                                                "through_load_ms": float(d["steal_indirect"][k])}
                                               for k in np.nonzero(miss.by_steal)[0][:50]],
                "worst_frame": worst}
-    reasons = _fail_reasons(d, miss, n, n_pub, deadline, budget, blame_counts)
+    reasons = [f"a requested limit was not applied: {x}" for x in not_applied]
+    reasons += _fail_reasons(d, miss, n, n_pub, deadline, budget, blame_counts)
     if miss.by_steal.any():
         verdict["host_steal_note"] = _host_steal_note(spec, d, miss.by_steal, budget)
     verdict["reasons"] = reasons
