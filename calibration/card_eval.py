@@ -4,8 +4,8 @@
 (``scripts/train_all.sh``) -- the US-101 extract's temporal test period (split 2 of
 ``w-us101.npz``) and the held-out SUMO layout family (``w-sim-test.npz``) -- and scores CV, CA and
 every shipped file on them: the PyTorch checkpoints (HiT (S), -BA, V-LSTM, the scene-level
-variants, the pruned ones) with ``hit.eval.model_metrics``, and the int8 ONNX files with
-``calibration.profile_eval.onnx_predict``. Nothing else in the project reads a test split to
+variants, the pruned ones) and the int8 ONNX files (``calibration.profile_eval.onnx_predict``),
+both with ``hit.eval.prediction_metrics``. Nothing else in the project reads a test split to
 make a choice; ``scripts/model_card.py`` writes what this returns into the card.
 
 Graphs that decode only their 3 most probable modes (the scene-level ONNX files) are scored on
@@ -62,7 +62,7 @@ def _sq_err(ml: np.ndarray, fut: np.ndarray, dt: float = PAPER.dt_s) -> np.ndarr
 def onnx_metrics(path: Path, data, threads: int = 2) -> tuple[dict, np.ndarray]:
     """Metrics of one ONNX file (see the module doc for 3-mode graphs) and its most likely mode (W, F, 2)."""
     from calibration.profile_eval import onnx_predict  # noqa: PLC0415
-    from hit.eval import calibration_metrics, mixture_nll, trajectory_metrics  # noqa: PLC0415
+    from hit.eval import prediction_metrics  # noqa: PLC0415
 
     traj, logp = onnx_predict(path, data, threads=threads)
     decoded = np.isfinite(traj[:, :, 0, 0])  # (W, M)
@@ -74,22 +74,23 @@ def onnx_metrics(path: Path, data, threads: int = 2) -> tuple[dict, np.ndarray]:
         traj = np.take_along_axis(traj, idx[:, :, None, None], axis=1)
         logp = np.take_along_axis(logp, idx, axis=1).astype(np.float64)
         logp = logp - np.logaddexp.reduce(logp, axis=1, keepdims=True)
-    best = logp.argmax(axis=1)
-    ml = traj[np.arange(len(traj)), best, :, :2]
-    out = trajectory_metrics(ml, data.fut, PAPER.dt_s, traj[..., :2], logp)
-    out["nll"] = mixture_nll(traj, logp, data.fut)
-    out.update(calibration_metrics(traj[..., :2], data.fut, logp))
+    out = prediction_metrics(traj, logp, data, PAPER.dt_s)
     if m < PAPER.n_modes:
         for key in [k for k in out if k.endswith(f"_{PAPER.n_modes}")] + ["min_ade"]:
             out[key] = None
     out["decoded_modes"] = m
-    return out, ml
+    return out, _most_likely(traj, logp)
 
 
-def checkpoint_metrics(path: Path, test: dict) -> tuple[dict, np.ndarray]:
-    """``hit.eval.model_metrics`` of one checkpoint on a test set and its most likely mode (W, F, 2)."""
+def _most_likely(traj: np.ndarray, logp: np.ndarray) -> np.ndarray:
+    """(W, F, 2) the most likely mode's positions."""
+    return traj[np.arange(len(traj)), logp.argmax(axis=1), :, :2]
+
+
+def checkpoint_predictions(path: Path, test: dict):
+    """(model, data, traj (W,M,F,5), mode_logp (W,M), lat_logits, lon_logits) of one checkpoint on a
+    test set (``load_test_set``), its featurizer criteria's features in ``data``."""
     from hit.checkpoint import load_checkpoint  # noqa: PLC0415
-    from hit.eval import model_metrics  # noqa: PLC0415
     from hit.model import HiT  # noqa: PLC0415
     from hit.train import checkpoint_criteria, predict  # noqa: PLC0415
 
@@ -97,11 +98,23 @@ def checkpoint_metrics(path: Path, test: dict) -> tuple[dict, np.ndarray]:
     data = test["data"]
     if isinstance(model, HiT):
         data = replace(data, features=test["features"][checkpoint_criteria(payload)])
-    out = model_metrics(model, data, progress=False, name=Path(path).name)
-    traj, logp, _, _ = predict(model, data)
-    ml = traj[np.arange(len(traj)), logp.argmax(axis=1), :, :2]
+    return (model, data, *predict(model, data))
+
+
+def checkpoint_most_likely(path: Path, test: dict) -> np.ndarray:
+    """(W, F, 2) the most likely mode of one checkpoint on a test set."""
+    _, _, traj, logp, _, _ = checkpoint_predictions(path, test)
+    return _most_likely(traj, logp)
+
+
+def checkpoint_metrics(path: Path, test: dict) -> tuple[dict, np.ndarray]:
+    """``hit.eval.prediction_metrics`` of one checkpoint on a test set and its most likely mode (W, F, 2)."""
+    from hit.eval import prediction_metrics  # noqa: PLC0415
+
+    model, data, traj, logp, lat, lon = checkpoint_predictions(path, test)
+    out = prediction_metrics(traj, logp, data, model.cfg.dt, lat, lon)
     out["parameters"] = sum(p.numel() for p in model.parameters())
-    return out, ml
+    return out, _most_likely(traj, logp)
 
 
 def evaluate_shipped(run_dir: Path, files: dict[str, Path], threads: int = 2, progress: bool = True,

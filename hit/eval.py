@@ -165,16 +165,15 @@ def mode_diagnostics(traj: np.ndarray, mode_logp: np.ndarray, fut: np.ndarray, l
             "wrong_mode_sq_error_share_last": float(e2[wrong].sum() / max(e2.sum(), 1e-12))}
 
 
-def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool = True, name: str = "",
-                  diagnostics: bool = False) -> dict:
-    """All metrics of one torch predictor on ``data`` (most likely predicted mode).
-
-    With ``diagnostics`` and a multimodal model, adds ``"diagnostics"`` (``mode_diagnostics``)."""
-    t0 = time.perf_counter()
-    traj, logp, lat_logits, lon_logits = predict(model, data, batch_size, progress, desc=f"eval {name}")
+def prediction_metrics(traj: np.ndarray, logp: np.ndarray, data: WindowData, dt: float,
+                       lat_logits: np.ndarray | None = None, lon_logits: np.ndarray | None = None,
+                       diagnostics: bool = False) -> dict:
+    """All metrics of predictions traj (W,M,F,5), mode_logp (W,M) against ``data`` (most likely
+    predicted mode for RMSE / ADE / FDE). With lat/lon logits (a maneuver-mode model): maneuver,
+    lateral and longitudinal accuracy, and with ``diagnostics`` ``"diagnostics"`` (``mode_diagnostics``)."""
     best = logp.argmax(axis=1)  # predicted probabilities only
     ml = traj[np.arange(len(traj)), best, :, :2]
-    out = trajectory_metrics(ml, data.fut, model.cfg.dt, traj[..., :2], logp)
+    out = trajectory_metrics(ml, data.fut, dt, traj[..., :2], logp)
     out["nll"] = mixture_nll(traj, logp, data.fut)
     out.update(calibration_metrics(traj[..., :2], data.fut, logp))
     if lat_logits is not None:
@@ -182,7 +181,16 @@ def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool
         out["lat_acc"] = float((lat_logits.argmax(1) == data.lat).mean())
         out["lon_acc"] = float((lon_logits.argmax(1) == data.lon).mean())
         if diagnostics:
-            out["diagnostics"] = mode_diagnostics(traj, logp, data.fut, 3 * data.lat + data.lon, model.cfg.dt)
+            out["diagnostics"] = mode_diagnostics(traj, logp, data.fut, 3 * data.lat + data.lon, dt)
+    return out
+
+
+def model_metrics(model, data: WindowData, batch_size: int = 256, progress: bool = True, name: str = "",
+                  diagnostics: bool = False) -> dict:
+    """All metrics of one torch predictor on ``data`` (``prediction_metrics`` of its predictions)."""
+    t0 = time.perf_counter()
+    traj, logp, lat_logits, lon_logits = predict(model, data, batch_size, progress, desc=f"eval {name}")
+    out = prediction_metrics(traj, logp, data, model.cfg.dt, lat_logits, lon_logits, diagnostics)
     out["seconds"] = time.perf_counter() - t0
     return out
 

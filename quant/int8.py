@@ -38,7 +38,6 @@ profile, and the method of the scene-level runtime graphs, the runtime default a
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import tempfile
@@ -49,6 +48,7 @@ import numpy as np
 
 from hit.config_checks import check_fields, checked
 from hit.errors import ConfigError, ModelLoadError
+from hit.paths import file_sha256 as sha256
 from hit.protocol import PAPER
 from quant.calib_data import (
     CalibConfig,
@@ -244,10 +244,6 @@ def qdq_error_report(fp32_onnx, qdq_onnx, inputs: dict[str, np.ndarray], n_windo
 
 
 # ------------------------------------------------------------------------------ one command
-
-def sha256(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
 
 def stamp(onnx_path, meta: dict[str, str]) -> None:
     """Write ``meta`` into the ONNX file's ``metadata_props`` (provenance of a shipped artifact)."""

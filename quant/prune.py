@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import hashlib
 import math
 import sys
 import time
@@ -70,6 +69,7 @@ from tqdm import tqdm
 from hit.config_checks import bad, check_fields, checked
 from hit.errors import ConfigError, ModelLoadError
 from hit.losses import HiTLoss, loss_config_for
+from hit.paths import file_sha256
 from hit.checkpoint import load_checkpoint, save_checkpoint
 from hit.model import HiT
 
@@ -410,7 +410,7 @@ def prune_main(checkpoint, out, cfg: PruneConfig = PruneConfig(), train_paths=DE
     log(f"{checkpoint}: {n_parameters(model):,} -> {n_parameters(pruned):,} parameters "
         f"(encoder units {len(keep.enc)}/{model.cfg.enc_hidden}, decoder units {len(keep.dec)}/"
         f"{model.cfg.dec_hidden}, heads {len(keep.heads)}/{model.cfg.n_heads})")
-    info = {"source": str(checkpoint), "source_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
+    info = {"source": str(checkpoint), "source_sha256": file_sha256(checkpoint),
             "prune_config": asdict(cfg), "keep": asdict(keep), "importance": _jsonable(scores),
             "parameters_before": n_parameters(model), "parameters": n_parameters(pruned),
             "val_source": _jsonable(val_source),

@@ -22,13 +22,15 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from calibration.card_eval import evaluate_shipped, sha256  # noqa: E402
+from calibration.card_eval import evaluate_shipped  # noqa: E402
+from hit.paths import file_sha256 as sha256  # noqa: E402
 from scripts.scene_plan import load_plan  # noqa: E402
 
 WEIGHTS = ROOT / "hit" / "weights"
@@ -172,7 +174,7 @@ def seed_study(run_dir: Path, report: dict, out: Path = WEIGHTS) -> dict:
     cluster-bootstrap 95 % interval of the relative RMSE difference per horizon (``hit.bootstrap``).
     Returns ``{"seeds": [...], test set: {rmse_a, rmse_b, diff, lo, hi, per_seed: {model: [[h]]}}}``
     ({} without seed runs)."""
-    from calibration.card_eval import _clusters, _sq_err, checkpoint_metrics, load_test_set  # noqa: PLC0415
+    from calibration.card_eval import _clusters, _sq_err, checkpoint_most_likely, load_test_set  # noqa: PLC0415
     from hit.bootstrap import paired_rmse_difference  # noqa: PLC0415
 
     seeds = sorted(int(p.name.split("-")[1]) for p in run_dir.glob("seed-*") if (p / "hit" / "best.pt").exists()
@@ -184,7 +186,7 @@ def seed_study(run_dir: Path, report: dict, out: Path = WEIGHTS) -> dict:
     study: dict = {"seeds": [0, *seeds]}
     for key, ts in report["test_sets"].items():
         test = load_test_set(Path(ts["path"]), ("centrality",))
-        sq = {m: np.stack([_sq_err(checkpoint_metrics(p, test)[1], test["data"].fut) for p in ps])
+        sq = {m: np.stack([_sq_err(checkpoint_most_likely(p, test), test["data"].fut) for p in ps])
               for m, ps in paths.items()}
         res = paired_rmse_difference(sq["hit"], sq["hit-ba"], _clusters(test["data"]))
         study[key] = {k: v.tolist() for k, v in res.items()}
@@ -230,8 +232,6 @@ def validation_gap(run_dir: Path, out: Path = WEIGHTS, threads: int = 2) -> dict
     kcfg = KinematicConfig(fut_steps=data.fut.shape[1])
     rows = {"CV": trajectory_metrics(KINEMATIC_BASELINES["cv"](data.hist, kcfg), data.fut, kcfg.dt)}
     rows["hit-s.pt"] = checkpoint_metrics(out / "hit-s.pt", {"data": data, "features": {"centrality": feats}})[0]
-    from dataclasses import replace  # noqa: PLC0415
-
     rows[RUNTIME_INT8] = onnx_metrics(out / RUNTIME_INT8, replace(data, features=feats), threads)[0]
     return {"windows": len(data), "results": {n: {f"rmse_{h}s": r[f"rmse_{h}s"] for h in HORIZONS}
                                                 for n, r in rows.items()}}
