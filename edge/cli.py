@@ -12,6 +12,15 @@ answered). The ARS408 (``can`` and CAN logs) is decoded with ``--dbc`` for the r
 ``--sensor-id`` (docs/can.md). Sinks: ``zenoh`` publishes on ``hit/predictions/<source>`` and
 ``hit/diagnostics/<node>``; ``stdout`` writes JSON lines; ``file:PATH`` writes wire messages
 (``.jsonl`` JSON lines, otherwise length-prefixed binary; see docs/wire-format.md).
+Shards and failover (``--shard NAME``, repeatable; ``--role active|standby``; Zenoh only):
+the runtime serves only ``hit/tracks/NAME/**`` and publishes on ``hit/predictions/NAME/<source>``
+while it holds the shard's liveliness token; a standby takes over when that token goes
+(``edge/failover.py``, docs/scale-out.md).
+
+ROS 2 / Autoware (the ``[ros2]`` extra, docs/ros2.md): ``--source ros2`` reads
+``autoware_perception_msgs/TrackedObjects`` as rmw_zenoh carries them (``--ros-in-topic``,
+``--ros-domain-id``, ``--ros-distro``), ``--sink ros2`` answers PredictedObjects
+(``--ros-out-topic``); ``--source rosbag:BAG`` / ``--sink rosbag:OUT`` read and write rosbag2 bags.
 
 The model: ``--model FILE.onnx`` (an export of a checkpoint: ``python -m quant.export`` /
 ``python -m quant.int8``), else the config's ``model`` part, else the shipped runtime default
@@ -23,7 +32,10 @@ if present, else constant velocity for every object (said on stderr). A summary 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
+import threading
 from dataclasses import replace
 from pathlib import Path
 
@@ -48,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from transports.zenoh_io import add_tls_arguments
 
     add_tls_arguments(p)
+    from transports.ros2.options import add_ros2_arguments
+
+    add_ros2_arguments(p)
     p.add_argument("--can-interface", default="virtual",
                    help="python-can interface: virtual (in-process), slcan (USB-serial adapters), socketcan, "
                         "pcan, kvaser, ... (default: %(default)s)")
@@ -67,8 +82,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true", help="replay at the recorded pace")
     p.add_argument("--speed", type=float, default=1.0, help="replay pace factor with --realtime")
     p.add_argument("--strict-input", action="store_true",
-                   help="CAN-log replays: stop with an error naming the file and line at the first malformed "
-                        "line (default: skip it, count it as 'CAN log line skipped: malformed'; docs/can.md)")
+                   help="replays of CAN logs, NGSIM CSVs and SUMO FCD files: stop with an error naming the file, "
+                        "the line and why at the first malformed line (default: skip it, count it by reason, e.g. "
+                        "'CAN log line skipped: malformed', 'malformed line: wrong number of fields'; "
+                        "CAN logs: docs/can.md)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after answering this many frames")
     p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
                    help="stop after S seconds without a frame (live sources)")
@@ -82,6 +99,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="per-source input rate limit, frames/s (token bucket, burst sanitize.rate_burst); "
                         "frames over it are dropped, counted as 'frames dropped: source rate limit' "
                         "(default: off)")
+    g = p.add_argument_group("shards and failover (Zenoh; docs/scale-out.md)")
+    g.add_argument("--shard", action="append", default=None, metavar="NAME",
+                   help="serve only shard NAME (one key chunk): track frames on hit/tracks/NAME/**, predictions "
+                        "on hit/predictions/NAME/<source>; repeatable (one process serving several shards, each "
+                        "with its own track buffers); the active runtime of a shard holds the liveliness token "
+                        "hit/runtime/NAME/active/<zid>; needs --source zenoh --sink zenoh (default: no shards: "
+                        "every frame on hit/tracks/**, predictions on hit/predictions/<source>)")
+    g.add_argument("--role", choices=("active", "standby"), default="active",
+                   help="with --shard: active claims each shard nobody holds at start (a shard already held "
+                        "makes it standby); standby subscribes and computes but publishes a shard only once "
+                        "its active token goes (the process died, its session closed, its link dropped); "
+                        "the runtime that took over stays active (default: %(default)s)")
+    g.add_argument("--standby-claim-delay", type=float, default=1.0, metavar="S",
+                   help="--role standby: seconds to wait at start (and after a zenoh link loss) before "
+                        "claiming a shard that nobody holds (default: %(default)s)")
 
 
 def radar_config(args):
@@ -118,10 +150,9 @@ def build_source(spec: str, args):
         path = spec[len("replay:"):]
         if not path:
             raise ConfigError("--source replay:PATH needs a path")
-        options = dict(realtime=args.realtime, speed=args.speed)
+        options = dict(realtime=args.realtime, speed=args.speed, strict=getattr(args, "strict_input", False))
         if Path(path).suffix.lower() in CAN_LOG_SUFFIXES:
             options["radar"] = radar_config(args)
-            options["strict"] = getattr(args, "strict_input", False)
         else:
             _reject_radar_options(args, spec)
         return make_source("replay", path=path, **options), not args.realtime
@@ -130,15 +161,36 @@ def build_source(spec: str, args):
 
         _reject_radar_options(args, spec)
         zc = ZenohConfig(mode=args.zenoh_mode, connect=(args.connect,), listen=(), wire_format=args.wire_format,
-                         tls=tls_from_args(args))
+                         tls=tls_from_args(args), shards=tuple(getattr(args, "shard", None) or ()))
         return make_source("zenoh", config=zc), False
     if spec == "can":
         return make_source("can", interface=args.can_interface, channel=args.can_channel,
                            bitrate=args.can_bitrate, radar=radar_config(args)), False
-    raise ConfigError(f"--source {spec!r}: choose zenoh, can or replay:PATH")
+    if spec == "ros2" or spec.startswith("rosbag:"):
+        return _build_ros2_source(spec, args)
+    raise ConfigError(f"--source {spec!r}: choose zenoh, can, replay:PATH, ros2 or rosbag:PATH")
 
 
-def build_sink(spec: str, args, node: str):
+def _build_ros2_source(spec: str, args):
+    """The ``ros2`` (rmw_zenoh) or ``rosbag:PATH`` source (docs/ros2.md); returns (source, is_fast_replay)."""
+    from transports.base import make_source
+
+    _reject_radar_options(args, spec)
+    if spec == "ros2":
+        from transports.ros2.zenoh_ros import ros2_config
+        from transports.zenoh_io import ZenohConfig, tls_from_args
+
+        zc = ZenohConfig(mode=args.zenoh_mode, connect=(args.connect,), listen=(), tls=tls_from_args(args))
+        return make_source("ros2", config=ros2_config(args, zc)), False
+    path = spec[len("rosbag:"):]
+    if not path:
+        raise ConfigError("--source rosbag:PATH needs the path of a rosbag2 directory")
+    return make_source("rosbag", path=path, topic=args.ros_in_topic, distro=args.ros_distro), True
+
+
+def build_sink(spec: str, args, node: str, source=None):
+    """A (not opened) transports Sink for ``spec``; a ``ros2`` / ``rosbag:`` sink shares the
+    ``source``'s frame contexts (and, for ``ros2`` with a ``ros2`` source, its ROS node)."""
     from transports.base import make_sink
 
     if spec.startswith("file:"):
@@ -154,7 +206,30 @@ def build_sink(spec: str, args, node: str):
         zc = ZenohConfig(mode=args.zenoh_mode, connect=(args.connect,), listen=(), wire_format=args.wire_format,
                          node=node, tls=tls_from_args(args))
         return make_sink("zenoh", config=zc)
-    raise ConfigError(f"--sink {spec!r}: choose zenoh, stdout or file:PATH")
+    if spec == "ros2" or spec.startswith("rosbag:"):
+        return _build_ros2_sink(spec, args, source)
+    raise ConfigError(f"--sink {spec!r}: choose zenoh, stdout, file:PATH, ros2 or rosbag:PATH")
+
+
+def _build_ros2_sink(spec: str, args, source):
+    from transports.base import make_sink
+    from transports.ros2.options import sigma_topic
+
+    contexts = getattr(source, "contexts", None)
+    if spec == "ros2":
+        from transports.ros2.zenoh_ros import ros2_config
+        from transports.zenoh_io import ZenohConfig, tls_from_args
+
+        zc = ZenohConfig(mode=args.zenoh_mode, connect=(args.connect,), listen=(), tls=tls_from_args(args))
+        node = getattr(source, "node", None) if type(source).__name__ == "Ros2Source" else None
+        cfg = node.config if node is not None else ros2_config(args, zc)
+        return make_sink("ros2", config=cfg, node=node, contexts=contexts)
+    path = spec[len("rosbag:"):]
+    if not path:
+        raise ConfigError("--sink rosbag:PATH needs the path of a new rosbag2 directory")
+    return make_sink("rosbag", path=path, storage=args.ros_bag_storage, distro=args.ros_distro,
+                     in_topic=args.ros_in_topic, out_topic=args.ros_out_topic, sigma_topic=sigma_topic(args),
+                     contexts=contexts)
 
 
 def resolve_config(args) -> EdgeConfig:
@@ -196,21 +271,40 @@ def summary(loop) -> str:
             f"{dict(loop.runtime.buffers.restarts) or 'none'}")
 
 
-def main(cfg: EdgeConfig, source, sink, *, max_frames: int | None = None, send_diagnostics: bool = True):
-    """Run the loop over open-able ``source`` and ``sink``; returns the finished ``StreamingLoop``."""
+def main(cfg: EdgeConfig, source, sink, *, max_frames: int | None = None, send_diagnostics: bool = True,
+         runtime=None):
+    """Run the loop over open-able ``source`` and ``sink``; returns the finished ``StreamingLoop``.
+    ``runtime``: what answers the frames (default ``EdgeRuntime(cfg)``; ``--shard`` passes an
+    ``edge.failover.ShardRuntimes``, one runtime per shard)."""
     from .loop import StreamingLoop
     from .runtime import EdgeRuntime
 
-    runtime = EdgeRuntime(cfg)
+    runtime = EdgeRuntime(cfg) if runtime is None else runtime
     if cfg.loop.warmup:
         runtime.warmup()     # before subscribing: a live source's first frames never wait behind the JIT
     with source, sink:
         loop = StreamingLoop(source, sink, runtime, max_frames=max_frames, send_diagnostics=send_diagnostics)
-        try:
-            loop.run()
-        except KeyboardInterrupt:
-            pass
+        with _stop_on_sigterm(loop):
+            try:
+                loop.run()
+            except KeyboardInterrupt:
+                pass
     return loop
+
+
+@contextlib.contextmanager
+def _stop_on_sigterm(loop):
+    """SIGTERM (systemd, ``hit-edge supervise``, ``kill``) ends the loop as Ctrl-C does: the frame
+    in hand is finished, the sinks are flushed and closed, and the summary is printed. Only in
+    the main thread (where Python runs signal handlers); elsewhere nothing is installed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: loop.stop())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run(args) -> int:
@@ -221,9 +315,25 @@ def run(args) -> int:
               file=sys.stderr)
     if fast_replay:
         cfg = replace(cfg, loop=replace(cfg.loop, answer="every", publish_full="wait"))
-    sink = build_sink(args.sink, args, cfg.loop.node)
-    loop = main(cfg, source, sink, max_frames=args.max_frames, send_diagnostics=not args.no_diagnostics)
+    sink = build_sink(args.sink, args, cfg.loop.node, source=source)
+    if getattr(args, "role", "active") != "active" and not getattr(args, "shard", None):
+        raise ConfigError(f"--role {args.role} needs --shard NAME (roles are per shard)")
+    runtime = None
+    if getattr(args, "shard", None):
+        from .failover import FailoverConfig, ShardRuntimes, failover_sink
+
+        sink = failover_sink(sink, source, FailoverConfig(tuple(args.shard), role=args.role,
+                                                          standby_claim_delay_s=args.standby_claim_delay))
+        runtime = ShardRuntimes(cfg, sink.failover.shards, source.shard_of)
+    loop = main(cfg, source, sink, max_frames=args.max_frames, send_diagnostics=not args.no_diagnostics,
+                runtime=runtime)
     print(f"hit-edge run: {summary(loop)}", file=sys.stderr)
+    if getattr(args, "shard", None):
+        from .failover import report
+
+        withheld = {k: v for k, v in sink.counts.items() if "withheld" in k}
+        for line in report(sink.roles) + [f"answers withheld (standby) {withheld or 'none'}"]:
+            print(f"hit-edge run: {line}", file=sys.stderr)
     if source.dropped:
         print(f"hit-edge run: source dropped {dict(source.dropped)}", file=sys.stderr)
     outages = source_outages(source.counts)
@@ -231,6 +341,9 @@ def run(args) -> int:
         print(f"hit-edge run: source outages {outages}", file=sys.stderr)
     for line in radar_report(getattr(source, "decoder", None)):
         print(f"hit-edge run: {line}", file=sys.stderr)
+    for end in (source, sink):          # ROS 2 back-ends: objects mapped by reason (docs/ros2.md)
+        for line in getattr(end, "mapping_report", lambda: [])():
+            print(f"hit-edge run: {line}", file=sys.stderr)
     return 0
 
 

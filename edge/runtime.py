@@ -227,8 +227,11 @@ class EdgeRuntime:
         return None if k is None else self.phases[self.buffers.phase_of(k)]
 
     def _restart_tracks(self) -> None:
-        """Forget every track (a confirmed source clock jump, ``edge.sanitize``)."""
+        """Forget every track (a confirmed source clock jump, ``edge.sanitize``). The new buffers
+        keep the old ones' restart counts, so ``buffers.restarts`` stays a whole-run count."""
+        restarts = self.buffers.restarts
         self.buffers = TrackBuffers(self.cfg.grid, capacity=self.buffers.capacity)
+        self.buffers.restarts.update(restarts)
         self.phases = self._new_phases()
 
     def _answer(self, frame: TrackFrame, shed: Counter, invalid: Counter, ingest_only: bool,

@@ -25,6 +25,7 @@ EXTRA_OF: dict[str, str] = {
     "matplotlib": "plots",
     "cryptography": "security",
     "networkx": "test", "hypothesis": "test", "atheris": "test", "pytest": "test",
+    "rosbags": "ros2", "mcap": "ros2", "foxglove": "ros2",
 }
 
 # name -> (module, one-line help)
@@ -38,10 +39,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("calibration.featurizer_calib", "fit featurizer constants: `hit-edge calibrate featurizer --data W.npz --out calib-vN.json`"),
     "behavior": ("calibration.behavior_check", "does the aggressiveness score mean anything? AUC / Spearman vs SUMO driver labels"),
     "run": ("edge.cli", "the streaming runtime: `hit-edge run --source zenoh|can|replay:PATH --sink zenoh|stdout|file:PATH`"),
+    "supervise": ("edge.supervise", "restart a crashed runtime with bounded exponential backoff: `hit-edge supervise [--max-restarts N] -- run ...`"),
+    "bag": ("transports.ros2.bag_cli", "rosbag2 bags of Autoware objects: `hit-edge bag convert RECORDING OUT_BAG` (TrackedObjects), `hit-edge bag info BAG`"),
     "certs": ("transports.certs", "a private CA + router and client certificates for TLS / mTLS Zenoh links: `hit-edge certs --out DIR --client perception --client hit-edge`"),
     "budget": ("edge.budget.cli", "CPU budget harness: the runtime under 2-core NPU-class limits, deadline verdict + report"),
     "soak": ("reliability.soak", "accelerated soak through the full loop: `hit-edge soak --frames 36000 --objects 64`; no crash, every frame answered, RSS growth"),
-    "faults": ("reliability.faults", "inject faults for real (router restart, CAN pty loss, broken model file, failing model calls); writes docs/reliability/faults.json"),
+    "faults": ("reliability.faults", "inject faults for real (router restart, CAN pty loss, broken model file, failing model calls, runtime crash under the supervisor, clock steps, stalled subscriber, disk full); writes docs/reliability/faults.json"),
     "reliability-table": ("reliability.table", "regenerate docs/reliability.md from the fuzz / fault / soak JSON results in docs/reliability/"),
     "fuzz": ("reliability.fuzz", "fuzz the wire and ARS408 CAN decoders: `hit-edge fuzz --decoder wire-binary|wire-json|ars408 --inputs 100000`"),
     "prune": ("quant.prune", "structured pruning of GRU units and attention heads + short fine-tune: `hit-edge prune CKPT --ratio 0.25 --out P.pt`"),

@@ -26,8 +26,8 @@ WEIGHTS_DIR = REPO_ROOT / "hit" / "weights"
 #: probable modes (``hit/weights/MODEL_CARD.md``)
 RUNTIME_ONNX = WEIGHTS_DIR / "hit-s-scene-strided-int8.onnx"
 
-#: the shipped fp32 per-target HiT (S) ONNX model (GRU ops): the model of the fault, soak and
-#: bad-object runs and of the offline demo
+#: the shipped fp32 per-target HiT (S) ONNX model (GRU ops): the faithful reference, and the
+#: offline demo's comparison row (the reliability runs use ``RUNTIME_ONNX``)
 FP32_ONNX = WEIGHTS_DIR / "hit-s.onnx"
 
 #: the shipped Zenoh access-control policy of the router (package data of ``transports``;

@@ -5,7 +5,8 @@ Method: a twin-runtime differential test on a steady scene (``n_objects`` vehicl
 3.5 m apart at 18-24 m/s, 10 Hz). Runtime A sees the stream with a defect injected every
 ``every`` frames (a random object / frame, seeded); twin B sees the same stream with the
 defect removed (the bad rows deleted, the bad frame not sent). Both run the same predictor
-(the shipped fp32 HiT (S) ONNX model by default, 1 thread). Per injection:
+(by default the runtime's default model ``hit.paths.RUNTIME_ONNX``, the scene-level static
+int8 HiT (S), 1 thread). Per injection:
 
 - *detected*: A counted the defect under its reason (``Diagnostics.invalid`` /
   ``shed`` / ``runtime.stats`` / ``buffers.restarts`` / the source's ``dropped``);
@@ -14,6 +15,17 @@ defect removed (the bad rows deleted, the bad frame not sent). Both run the same
   counts injections with any such object; it must be 0.
 - *changed*: any bit of a good object's answer (points, probabilities, modes, fallback flag)
   differs between A and B -- the strong claim (bit-identical) holds where it is 0.
+  ``compared`` counts the good objects' model answers (B used the model) the claim covers, so
+  a 0 is not the trivial one of constant-velocity answers only.
+
+Scene-level model. Every target's answer of the shipped model sees its neighbours' histories,
+so a defect that reached the scene would legitimately move the neighbours' answers. It does
+not reach it: the sanitizer rejects a bad row before the track buffers, so at the injected
+frame A's buffers hold what B's hold (the defect object absent for that frame, its earlier
+history kept in both, still a neighbour agent of the scene in both) and the bit-identical
+comparison stays the claim, with no tolerance. The one category where the runtimes' inputs
+differ is the crowd of far objects: A keeps them up to the object capacity (the rest are shed)
+in its buffers and featurizer, B never saw them; its *changed* count and note say so.
 
 Categories where no defect-free twin exists -- an impossible jump, an id reused by another
 object after a gap -- compare the *other* objects instead: each must still get a model
@@ -43,12 +55,16 @@ class Category:
     detected: int = 0
     frames_lost: int = 0
     changed: int = 0
+    compared: int = 0
+    max_point_diff_m: float = 0.0
     note: str = ""
     reasons: Counter = field(default_factory=Counter)
 
     def to_dict(self) -> dict:
         return {"category": self.category, "inputs": self.inputs, "detected": self.detected,
-                "frames_lost": self.frames_lost, "answers_changed": self.changed, "note": self.note,
+                "frames_lost": self.frames_lost, "answers_changed": self.changed,
+                "model_answers_compared": self.compared, "max_point_diff_m": self.max_point_diff_m,
+                "note": self.note,
                 "reasons": dict(self.reasons)}
 
 
@@ -80,23 +96,33 @@ def _frame_from(source: str, t: float, seq: int, cols: dict) -> TrackFrame:
     return TrackFrame(source, t, seq, Tracks.from_columns(t=np.full(n, t), sources=(source,), **cols))
 
 
-def _compare(pa, pb, skip: set) -> tuple[bool, bool]:
-    """(lost, changed) over the good objects (ids not in ``skip``) B answers: *lost* -- A does
-    not answer one, or answers it by constant velocity where B used the model; *changed* -- an
-    answer differs from B's in any bit (points, probabilities, modes, fallback flag)."""
+def _compare(pa, pb, skip: set) -> tuple[bool, bool, int, float]:
+    """(lost, changed, compared, diff) over the good objects (ids not in ``skip``) B answers:
+    *lost* -- A does not answer one, or answers it by constant velocity where B used the model;
+    *changed* -- an answer differs from B's in any bit (points, probabilities, modes, fallback
+    flag); *compared* -- how many of B's answers compared were model answers; *diff* -- the
+    largest |difference| of a point's x or y (m) between two answers with the same modes."""
     ia = {int(t): i for i, t in enumerate(pa.track_id.tolist())}
     lost = changed = False
+    compared = 0
+    diff = 0.0
     for j, tid in enumerate(pb.track_id.tolist()):
         if tid in skip:
             continue
+        compared += int(not pb.cv_fallback[j])
         i = ia.get(tid)
         if i is None or (pa.cv_fallback[i] and not pb.cv_fallback[j]):
             lost = changed = True
             continue
-        if (pa.cv_fallback[i] != pb.cv_fallback[j] or pa.n_modes[i] != pb.n_modes[j]
-                or not np.array_equal(pa.points[i], pb.points[j]) or not np.array_equal(pa.probs[i], pb.probs[j])):
+        same_modes = pa.cv_fallback[i] == pb.cv_fallback[j] and pa.n_modes[i] == pb.n_modes[j]
+        if (not same_modes or not np.array_equal(pa.points[i], pb.points[j])
+                or not np.array_equal(pa.probs[i], pb.probs[j])):
             changed = True
-    return lost, changed
+            if same_modes:
+                m = int(pa.n_modes[i])
+                d = np.abs(pa.points[i][:m, :, :2].astype(np.float64) - pb.points[j][:m, :, :2])
+                diff = max(diff, float(np.nanmax(d)) if d.size else 0.0)
+    return lost, changed, compared, diff
 
 
 def _runtime(predictor_factory, **budget):
@@ -172,7 +198,7 @@ def _twin_category(name: str, kind: str, scene: Scene, r: random.Random, n_injec
         else:
             pa = pb = None
             hit = detected(Counter(), a)
-        lost, changed = _compare(pa, pb, bad_ids) if pb is not None else (False, False)
+        lost, changed, compared, diff = _compare(pa, pb, bad_ids) if pb is not None else (False, False, 0, 0.0)
         if kind in ("t_fwd", "t_back"):                   # no twin frame: every object must be answered
             lost = pa is None or len(pa) != n_objects
         if not (kind.startswith("t_") or kind == "empty"):
@@ -180,16 +206,20 @@ def _twin_category(name: str, kind: str, scene: Scene, r: random.Random, n_injec
         nxt = scene.frame(k)
         pa2, _ = a.process(nxt)
         pb2, _ = b.process(nxt)
-        lost2, changed2 = _compare(pa2, pb2, set())
+        lost2, changed2, compared2, diff2 = _compare(pa2, pb2, set())
         lost, changed = lost or lost2, changed or changed2
         cat.changed += int(changed)
+        cat.compared += compared + compared2
+        cat.max_point_diff_m = max(cat.max_point_diff_m, diff, diff2)
         k += 1
         cat.inputs += 1
         cat.detected += int(hit)
         cat.frames_lost += int(lost)
         bar.update(1)
-    cat.note = ("every good object answered bit-identically to the defect-free twin" if not cat.changed else
-                f"good objects' answers differed from the twin after {cat.changed} of {cat.inputs} injections"
+    cat.note = (f"every good object answered bit-identically to the defect-free twin ({cat.compared} model "
+                "answers compared)" if not cat.changed else
+                f"good objects' answers differed from the twin after {cat.changed} of {cat.inputs} injections "
+                f"(largest point difference {cat.max_point_diff_m:.3g} m over {cat.compared} model answers compared)"
                 + (f" (featurizer restarted {a.stats['featurizer reset: capacity']} times: more track "
                    "instances within T ticks than max_objects)" if a.stats["featurizer reset: capacity"] else ""))
     return cat
@@ -334,19 +364,40 @@ def _raw_track_bytes(source: str, t: float, seq: int, cols: dict, fmt: str) -> b
 
 
 def shipped_onnx_predictor():
-    """The shipped fp32 HiT (S) ONNX model, 1 thread."""
+    """The runtime's default model (``hit.paths.RUNTIME_ONNX``: the scene-level static int8
+    HiT (S)), 1 thread."""
     from edge.predictor import OnnxPredictor
-    from hit.paths import FP32_ONNX
+    from hit.paths import RUNTIME_ONNX
 
-    return OnnxPredictor(FP32_ONNX, 1, 1)
+    return OnnxPredictor(RUNTIME_ONNX, 1, 1)
 
 
-def report(cats: list[Category], seed: int, predictor: str) -> dict:
-    """The ``{"kind": "inputs", ...}`` document ``reliability.table`` reads."""
-    return {"kind": "inputs", "title": TITLE, "seed": seed, "predictor": predictor,
-            "note": ("Twin-runtime differential test (`hit-edge fuzz --decoder runtime`, "
-                     "`reliability.bad_objects`): one runtime sees the defect, its twin the same stream "
-                     "without it; *frames lost* counts injections after which a good object was not answered, "
-                     "or answered by constant velocity where the twin used the model; the note says whether every "
-                     "answer was bit-identical to the twin's."),
-            "categories": [c.to_dict() for c in cats]}
+def model_identity(path) -> dict:
+    """``{"model_file": file name, "model_sha256": hex sha256}`` of the ONNX model at ``path``."""
+    from pathlib import Path
+
+    from hit.paths import file_sha256
+
+    return {"model_file": Path(path).name, "model_sha256": file_sha256(path)}
+
+
+def report(cats: list[Category], seed: int, predictor: str, model_path=None) -> dict:
+    """The ``{"kind": "inputs", ...}`` document ``reliability.table`` reads; ``model_path``: the
+    ONNX file the categories ran with (its name and sha256 go into the document)."""
+    doc = {"kind": "inputs", "title": TITLE, "seed": seed, "predictor": predictor}
+    if model_path is not None:
+        doc.update(model_identity(model_path))
+    doc["note"] = (
+        "Twin-runtime differential test (`hit-edge fuzz --decoder runtime`, `reliability.bad_objects`): "
+        "one runtime sees the defect, its twin the same stream without it; *frames lost* counts injections "
+        "after which a good object was not answered, or answered by constant velocity where the twin used "
+        "the model; the note says whether every answer was bit-identical to the twin's (and over how many "
+        "model answers). The model is scene-level (every target's answer sees its neighbours): a defect "
+        "object is rejected before the track buffers, so both runtimes' scenes are the same at every frame "
+        "and bit-identical is still the claim, with no tolerance; only in the crowd category do the "
+        "runtimes' inputs differ (the far objects kept up to the object capacity enter one runtime's "
+        "buffers and featurizer).")
+    if model_path is not None:
+        doc["note"] += f" Model: `{doc['model_file']}` (sha256 {doc['model_sha256']})."
+    doc["categories"] = [c.to_dict() for c in cats]
+    return doc

@@ -784,14 +784,15 @@ def run(args: argparse.Namespace) -> int:
 def _run_bad_objects(args: argparse.Namespace) -> int:
     """``--decoder runtime``: ``reliability.bad_objects`` -> ``OUT/bad-objects.json``; returns
     the frames lost plus the undetected injections (0 is a pass)."""
-    from hit.paths import FP32_ONNX
+    from hit.paths import RUNTIME_ONNX
     from reliability import bad_objects
 
     n = args.inputs if args.decoder == "runtime" else 50
     t0 = time.perf_counter()
     with _quiet():
         cats = bad_objects.run_categories(n_inject=n, seed=args.seed, progress=not args.no_progress)
-    doc = bad_objects.report(cats, args.seed, f"hit/weights/{FP32_ONNX.name} (fp32, 1 thread)")
+    doc = bad_objects.report(cats, args.seed, f"hit/weights/{RUNTIME_ONNX.name} (scene-level static int8, "
+                                              "the runtime default, 1 thread)", model_path=RUNTIME_ONNX)
     doc["wall_s"] = round(time.perf_counter() - t0, 1)
     path = args.out / "bad-objects.json"
     path.write_text(json.dumps(doc, indent=1) + "\n")

@@ -1,9 +1,14 @@
-"""Soak run: many frames of synthetic highway traffic through the full loop, accelerated.
+"""Soak run: many frames of synthetic highway traffic through the full loop, at the real
+10 Hz pace or accelerated.
 
-``hit-edge soak --frames 36000 --objects 64`` (one hour at 10 Hz) pushes frames through
-``EdgeRuntime`` + ``StreamingLoop`` over the in-process transport (``transports.inproc``:
-a producer thread -> ``InprocSource`` -> loop -> ``InprocSink`` -> a consumer thread) as
-fast as the runtime answers, and checks what a long run must hold:
+``hit-edge soak --frames 36000 --objects 64 --pace real`` (one hour of wall time) pushes
+frames through ``EdgeRuntime`` + ``StreamingLoop`` over the in-process transport
+(``transports.inproc``: a producer thread -> ``InprocSource`` -> loop -> ``InprocSink`` -> a
+consumer thread), by default with the runtime's default model (``hit.paths.RUNTIME_ONNX``, the
+scene-level int8 file: its path through ``TrackBuffers.agent_history`` and the scene inputs is
+what is soaked). ``--pace real`` sends frame i at ``t0 + 0.1 s * i`` of wall time, as a sensor
+does; ``--pace fast`` (accelerated) sends the next frame as soon as the channel has room, so
+frames queue and the loop never idles. Either way it checks what a long run must hold:
 
 - no crash (the loop's and its threads' exceptions are re-raised);
 - every frame answered: the consumer marks each answered ``seq``; ``frames_lost`` =
@@ -13,7 +18,14 @@ fast as the runtime answers, and checks what a long run must hold:
 - memory: RSS (``VmRSS`` of ``/proc/self/status``) sampled every ``rss_every`` frames;
   growth = RSS at the end - RSS at the end of warm-up (``warmup_frames``), in MB
   (1 MB = 2**20 bytes); the max after warm-up and a least-squares slope (MB per hour of
-  10 Hz input) are reported too.
+  10 Hz input) are reported too;
+- deadlines: the loop's deadline misses (processing time over ``loop.deadline_ms``, 100 ms),
+  each listed with its frame, its processing time and the host's steal (``/proc/stat``) in
+  the RSS sample interval around it, so a miss can be told apart from the hypervisor taking
+  the CPU away; the loop's processing-time and the end-to-end (producer put -> consumer got)
+  latency percentiles;
+- the conditions: the model file and its sha256, the process's nice value and the host's
+  load average at the start and the end (a soak on a shared host says what else ran).
 
 Traffic (``SyntheticTraffic``): ``objects`` vehicles on 4 lanes (3.5 m) in a road frame
 (x lateral, y along the road, metres), 22-30 m/s, seen from an ego moving at 26 m/s
@@ -37,13 +49,16 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.budget.cpulimits import host_cpu_ticks
 from hit.config_checks import bad, check_fields, checked
 from hit.errors import HitEdgeError
-from hit.paths import FP32_ONNX
+from hit.paths import RUNTIME_ONNX, file_sha256
 
 DEFAULT_OUT = Path("docs") / "reliability" / "soak.json"   # relative to the working directory
 FRAME_DT = 0.1          # s, 10 Hz input
+MAX_MISSES_LISTED = 200  # deadline misses listed one by one in the result (all are counted)
 MB = float(2 ** 20)
+TICKS_PER_S = float(os.sysconf("SC_CLK_TCK"))   # /proc/stat's unit (USER_HZ)
 
 
 def rss_bytes() -> int:
@@ -63,7 +78,8 @@ class SoakConfig:
     """One soak run.
 
     frames: frames sent (10 Hz timestamps); objects: vehicles per frame; predictor: "onnx"
-    (``onnx_path``, default the shipped fp32 ``hit-s.onnx``) or "cv"; threads: ONNX Runtime
+    (``onnx_path``, default the runtime default ``hit.paths.RUNTIME_ONNX``) or "cv"; pace:
+    "real" (one frame per 0.1 s of wall time) or "fast" (accelerated); threads: ONNX Runtime
     intra-op threads (and 1 numba featurizer thread); max_targets: objects answered per
     frame (None: all ``objects``); warmup_frames: frames before the RSS baseline;
     rss_every: frames between RSS samples; keep_diagnostics: diagnostics the loop keeps
@@ -75,6 +91,7 @@ class SoakConfig:
     objects: int = checked(64, integer=True, ge=1, le=160)  # <= 160: budget.max_objects
     predictor: str = checked("onnx", choices=("onnx", "cv"))
     onnx_path: str | None = None
+    pace: str = checked("fast", choices=("fast", "real"))
     threads: int = checked(1, integer=True, ge=1)
     max_targets: int | None = checked(None, integer=True, ge=1, optional=True)
     warmup_frames: int = checked(2000, integer=True, ge=0)
@@ -176,7 +193,7 @@ def _edge_config(cfg: SoakConfig):
     from edge.config import BudgetConfig, EdgeConfig, LoopConfig, ModelConfig
 
     if cfg.predictor == "onnx":
-        path = Path(cfg.onnx_path) if cfg.onnx_path else FP32_ONNX
+        path = Path(cfg.onnx_path) if cfg.onnx_path else RUNTIME_ONNX
         model = ModelConfig(kind="onnx", onnx_path=str(path), intra_op_threads=cfg.threads, inter_op_threads=1)
     else:
         model = ModelConfig(kind="cv")
@@ -220,18 +237,28 @@ def run_soak(cfg: SoakConfig, progress: bool = True) -> dict:
     answered = np.zeros(cfg.frames, bool)
     dup = [0]
     lat = np.full(cfg.frames, np.nan)
+    sent_at = np.full(cfg.frames, np.nan)        # perf_counter s when the producer put frame seq
+    got_at = np.full(cfg.frames, np.nan)         # perf_counter s when the consumer got its answer
     rss_frames: list[int] = []
     rss_mb: list[float] = []
+    steal_ticks: list[int] = []                  # host /proc/stat steal at each RSS sample, ticks
+    misses: list[dict] = []
     stop = threading.Event()
     producer_error: list[BaseException] = []
 
     def produce() -> None:
         try:
-            for _ in range(cfg.frames):
+            t_first = time.perf_counter()
+            for i in range(cfg.frames):
+                if cfg.pace == "real":               # frame i at t_first + 0.1 s * i, as a sensor sends
+                    if stop.wait(max(0.0, t_first + i * FRAME_DT - time.perf_counter())):
+                        return
                 while len(tracks_in) >= 32:          # wait for room: the bounded channel never drops here
                     if stop.wait(0.0005):
                         return
-                tracks_in.put(traffic.frame())
+                frame = traffic.frame()
+                sent_at[i] = time.perf_counter()
+                tracks_in.put(frame)
         except BaseException as exc:  # re-raised below
             producer_error.append(exc)
 
@@ -246,6 +273,7 @@ def run_soak(cfg: SoakConfig, progress: bool = True) -> dict:
                 if answered[item.seq]:
                     dup[0] += 1
                 answered[item.seq] = True
+                got_at[item.seq] = time.perf_counter()
 
     bar = None
     if progress:
@@ -255,16 +283,24 @@ def run_soak(cfg: SoakConfig, progress: bool = True) -> dict:
                    mininterval=2.0)
     n_done = [0]
 
+    deadline_ms = ecfg.loop.deadline_ms
+
     def on_answer(pred, diag) -> None:
         i = n_done[0]
         lat[i] = diag.processing_time_ms
         n_done[0] = i + 1
+        if diag.processing_time_ms > deadline_ms and len(misses) < MAX_MISSES_LISTED:
+            misses.append({"seq": int(pred.seq), "answer": i, "processing_ms": round(diag.processing_time_ms, 2)})
         if i % cfg.rss_every == 0 or i + 1 == cfg.frames:
             rss_frames.append(i + 1)
             rss_mb.append(rss_bytes() / MB)
+            steal_ticks.append(host_cpu_ticks()["steal"])
         if bar is not None:
             bar.update(1)
 
+    if ecfg.loop.warmup:
+        runtime.warmup()         # before the first frame is sent: its latency never includes the JIT
+    load_start = os.getloadavg()
     t0 = time.perf_counter()
     prod = threading.Thread(target=produce, name="soak-producer", daemon=True)
     cons = threading.Thread(target=consume, name="soak-consumer", daemon=True)
@@ -287,13 +323,19 @@ def run_soak(cfg: SoakConfig, progress: bool = True) -> dict:
 
     n_answered = int(answered.sum())
     done = lat[~np.isnan(lat)]
+    e2e = (got_at - sent_at)[answered] * 1000.0
     rt = runtime.stats
+    model = ecfg.model.onnx_path
     return {
         "kind": "soak",
         "config": asdict(cfg),
-        "model_file": ecfg.model.onnx_path,
+        "pace": "real (10 Hz wall clock)" if cfg.pace == "real" else "accelerated (as fast as answered)",
+        "model_file": Path(model).name if model else None,
+        "model_sha256": file_sha256(Path(model)) if model else None,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                    "omp_num_threads": os.environ.get("OMP_NUM_THREADS")},
+                    "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "nice": os.nice(0),
+                    "loadavg_start": [round(v, 2) for v in load_start],
+                    "loadavg_end": [round(v, 2) for v in os.getloadavg()]},
         "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "wall_s": round(wall, 1),
         "frames_per_s": round(cfg.frames / wall, 2),
@@ -308,12 +350,38 @@ def run_soak(cfg: SoakConfig, progress: bool = True) -> dict:
         "model_predictions": int(rt["model predictions"]),
         "cv_predictions": int(rt["cv predictions"]),
         "ids_used": int(traffic.next_id),
-        "latency_ms": {"p50": round(float(np.percentile(done, 50)), 3),
-                       "p99": round(float(np.percentile(done, 99)), 3),
-                       "max": round(float(done.max()), 3)},
+        "latency_ms": _percentiles(done),
+        "e2e_latency_ms": _percentiles(e2e),
+        "deadline_ms": deadline_ms,
+        "heap_trim_s": ecfg.loop.heap_trim_s,
+        "heap_trims": int(stats["heap trims"]),
+        "heap_trim_max_ms": float(stats["heap trim max ms"]),
         "deadline_misses": int(stats["deadline misses"]),
+        "deadline_misses_listed": _with_steal(misses, rss_frames, steal_ticks),
+        "host_steal_s": round((steal_ticks[-1] - steal_ticks[0]) / TICKS_PER_S, 2) if steal_ticks else None,
         "rss_mb": rss_figures(rss_frames, rss_mb, cfg.warmup_frames),
     }
+
+
+def _percentiles(ms: np.ndarray) -> dict:
+    """p50 / p99 / max of ``ms`` (milliseconds), rounded; None values when empty."""
+    if not len(ms):
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": round(float(np.percentile(ms, 50)), 3), "p99": round(float(np.percentile(ms, 99)), 3),
+            "max": round(float(ms.max()), 3)}
+
+
+def _with_steal(misses: list[dict], sample_frames: list[int], steal_ticks: list[int]) -> list[dict]:
+    """Each listed deadline miss with ``host_steal_ms``: the host's steal (``/proc/stat``, all
+    CPUs) in the RSS sample interval that holds it (None past the last sample)."""
+    out = []
+    for m in misses:
+        k = int(np.searchsorted(sample_frames, m["answer"] + 1))      # first sample at or after this answer
+        steal = None
+        if 0 < k < len(sample_frames):
+            steal = round((steal_ticks[k] - steal_ticks[k - 1]) * 1000.0 / TICKS_PER_S, 1)
+        out.append({**m, "host_steal_ms": steal})
+    return out
 
 
 def summary(res: dict) -> str:
@@ -323,8 +391,9 @@ def summary(res: dict) -> str:
     return (f"soak: {res['frames_answered']}/{res['frames_sent']} frames answered, {res['frames_lost']} lost, "
             f"{res['answers_dropped']} dropped; {c['objects']} objects, predictor {c['predictor']} "
             f"(model {res['model_predictions']}, cv {res['cv_predictions']} predictions); "
-            f"{res['wall_s']} s wall ({res['frames_per_s']} frames/s); latency ms p50 {res['latency_ms']['p50']} "
-            f"p99 {res['latency_ms']['p99']}; RSS {r['at_warmup']} MB at frame {r['warmup_frames']} -> "
+            f"{res['wall_s']} s wall, {res['pace']} ({res['frames_per_s']} frames/s); processing ms p50 "
+            f"{res['latency_ms']['p50']} p99 {res['latency_ms']['p99']} max {res['latency_ms']['max']}; "
+            f"{res['deadline_misses']} deadline misses (> {res['deadline_ms']:g} ms); host steal {res['host_steal_s']} s; RSS {r['at_warmup']} MB at frame {r['warmup_frames']} -> "
             f"{r['final']} MB (growth {r['growth']} MB, max {r['max_growth']} MB, "
             f"slope {r['slope_mb_per_hour']} MB/h)")
 
@@ -333,8 +402,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=36_000, help="frames to send (10 Hz timestamps; 36000 = one hour)")
     p.add_argument("--objects", type=int, default=64, help="vehicles per frame (<= 160)")
     p.add_argument("--predictor", choices=("onnx", "cv"), default="onnx",
-                   help="onnx: the model (default the shipped fp32 hit-s.onnx); cv: constant velocity only")
-    p.add_argument("--model", default=None, metavar="FILE.onnx", help="ONNX model (default hit/weights/hit-s.onnx)")
+                   help="onnx: the model (default the runtime default, hit/weights/"
+                        f"{RUNTIME_ONNX.name}); cv: constant velocity only")
+    p.add_argument("--model", default=None, metavar="FILE.onnx",
+                   help=f"ONNX model (default hit/weights/{RUNTIME_ONNX.name})")
+    p.add_argument("--pace", choices=("fast", "real"), default="fast",
+                   help="real: one frame per 0.1 s of wall time, as a sensor sends (36000 frames = one hour); "
+                        "fast: accelerated, the next frame as soon as the loop has room (default)")
     p.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads (default 1)")
     p.add_argument("--max-targets", type=int, default=None,
                    help="objects answered per frame (budget.max_targets; default all --objects)")
@@ -350,15 +424,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     warm = args.warmup_frames if args.warmup_frames is not None else min(2000, args.frames // 10)
     cfg = SoakConfig(frames=args.frames, objects=args.objects, predictor=args.predictor, onnx_path=args.model,
-                     threads=args.threads, max_targets=args.max_targets, warmup_frames=warm,
+                     pace=args.pace, threads=args.threads, max_targets=args.max_targets, warmup_frames=warm,
                      rss_every=args.rss_every, keep_diagnostics=args.keep_diagnostics, seed=args.seed)
     res = run_soak(cfg, progress=not args.no_progress)
     res["command"] = "hit-edge soak " + " ".join(
         f"--{k} {v}" for k, v in (("frames", cfg.frames), ("objects", cfg.objects), ("predictor", cfg.predictor),
-                                   ("threads", cfg.threads)))
+                                   ("pace", cfg.pace), ("threads", cfg.threads)))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")
     print(summary(res))
     print(f"written {out}")
-    return 0 if res["frames_lost"] == 0 and res["answers_dropped"] == 0 else 1
+    return 0 if res["frames_lost"] == 0 and res["answers_dropped"] == 0 and res["frames_answered_twice"] == 0 else 1

@@ -10,13 +10,17 @@ Inputs (every ``*.json`` of ``--results``, default ``docs/reliability/``), recog
   ``oracle_failures``, ``reasons``;
 - ``faults.json`` (``hit-edge faults``): ``{"kind": "faults", NAME: {"fault", "survived",
   "frames_lost", ...}}``;
-- ``soak.json`` (``hit-edge soak``): ``{"kind": "soak", ...}`` (``reliability.soak``);
+- soak results (``hit-edge soak``): ``{"kind": "soak", ...}`` (``reliability.soak``), any
+  number (``soak.json``: the one-hour real-pace run; ``soak-accelerated.json``: the
+  accelerated one); real-pace runs are listed first;
+- ``failover.json`` (``python benchmarks/bench_failover.py``): ``{"kind": "failover", "model",
+  "takeover", "router_restart_in_takeover", "throughput"}`` (``edge.failover``, docs/scale-out.md);
 - bad-input category files: ``{"kind": "inputs", "title": str, "categories": [{"category":
   str, "inputs": int, "detected": int, "frames_lost": int, "note": str}]}`` (optional).
 
 ``--check`` regenerates in memory and exits 1 if the page on disk differs (stale), without
-writing. ``--plot`` (default on) also draws the soak's RSS samples to
-``docs/reliability/soak-rss.png``.
+writing. ``--plot`` (default on) also draws each soak's RSS samples to
+``docs/reliability/<result file stem>-rss.png``.
 """
 from __future__ import annotations
 
@@ -36,10 +40,11 @@ LOOP_KEEP_DIAGNOSTICS = 1_000
 
 
 def load_results(results_dir: Path) -> dict:
-    """{"fuzz": [report...], "faults": {name: result}, "soak": dict | None, "inputs": [doc...]}
-    from the JSON files of ``results_dir`` (sorted by name). Raises DataFormatError for a
-    file that is not JSON or not one of the known kinds."""
-    out: dict = {"fuzz": [], "faults": {}, "soak": None, "inputs": [], "files": []}
+    """{"fuzz": [report...], "faults": {name: result}, "soaks": [result...] (real pace first, each
+    with its file's ``stem``), "inputs": [doc...]} from the JSON files of ``results_dir``
+    (sorted by name). Raises DataFormatError for a file that is not JSON or not one of the
+    known kinds."""
+    out: dict = {"fuzz": [], "faults": {}, "soaks": [], "inputs": [], "failover": None, "files": []}
     for path in sorted(Path(results_dir).glob("*.json")):
         try:
             doc = json.loads(path.read_text())
@@ -53,14 +58,44 @@ def load_results(results_dir: Path) -> dict:
         elif kind == "faults":
             out["faults"].update({k: v for k, v in doc.items() if k != "kind"})
         elif kind == "soak":
-            out["soak"] = doc
+            out["soaks"].append({**doc, "stem": path.stem})
         elif kind == "inputs":
             out["inputs"].append(doc)
+        elif kind == "failover":
+            out["failover"] = doc
         else:
             raise DataFormatError(path, f"unknown reliability result (kind {kind!r}); expected a fuzz report "
-                                        "or kind 'faults' / 'soak' / 'inputs'")
+                                        "or kind 'faults' / 'soak' / 'inputs' / 'failover'")
         out["files"].append(path.name)
+    out["soaks"].sort(key=lambda d: _pace(d) != "real")
     return out
+
+
+def _pace(s: dict) -> str:
+    """"real" or "fast" (results written before the pace was recorded were accelerated)."""
+    return s["config"].get("pace", "fast")
+
+
+def _model(s: dict) -> str:
+    """The model of a result: `file` (sha256 first 12 hex digits), or the predictor's name."""
+    name = Path(s["model_file"]).name if s.get("model_file") else None
+    if name is None:
+        return s["config"].get("predictor", "?")
+    sha = s.get("model_sha256")
+    return f"`{name}` (sha256 {sha[:12]})" if sha else f"`{name}` (sha256 not recorded)"
+
+
+def _misses(s: dict) -> str:
+    """Deadline misses of a soak: the count, and how many fell in sample intervals whose host
+    steal covers the overrun (processing time - deadline)."""
+    n = int(s.get("deadline_misses", 0))
+    listed = s.get("deadline_misses_listed")
+    if n == 0 or not listed:
+        return f"{_n(n)}"
+    d = float(s.get("deadline_ms", 100.0))
+    by_steal = sum(1 for m in listed if m.get("host_steal_ms") is not None
+                   and m["host_steal_ms"] >= m["processing_ms"] - d)
+    return f"{_n(n)} ({by_steal} of the {len(listed)} listed within host steal)"
 
 
 def _n(v) -> str:
@@ -97,7 +132,33 @@ def _fault_line(name: str, r: dict) -> str:
     if name == "inference":
         return (f"{r['failures_injected']} failing model calls of {r['model_calls']} (raise / non-finite) over "
                 f"{r['frames']} frames: {r['targets_answered_by_cv']} targets answered by CV and counted, "
-                f"{r['frames_answered']} of {r['frames']} frames answered")
+                f"{r['frames_answered']} of {r['frames']} frames answered"
+                + (f"; NaN inputs refused by the real session {r['nan_refused_by_session']} of {r['nan_calls']}"
+                   if "nan_calls" in r else ""))
+    if name == "crash":
+        return (f"child SIGKILLed after {r['answers_before_kill']} answers; supervisor restarts counted: "
+                f"{r['restarts_counted']} ({', '.join(r['child_exits'])}); kill -> first answer "
+                f"{r['kill_to_first_answer_s']:.1f} s, -> model answers {r['kill_to_model_answer_s']:.1f} s "
+                f"({r['frames_cv_only_after_restart']} frames by CV first: empty buffers); "
+                f"{r['frames_unanswered_in_outage']} of {r['frames_published']} frames unanswered, all in the "
+                f"outage; answered twice under one (source, seq): {r['answered_twice']}")
+    if name == "clock":
+        b, a = r["back"], r["ahead"]
+        return (f"back {r['step_s']:g} s: 1 frame by CV (suspect), clock reset {r['clock_resets']}x, model again "
+                f"after {b['frames_to_model_answer']} frames; ahead {r['step_s']:g} s: "
+                f"{r['track_restarts_by_gap_after_step_ahead']} tracks restarted (gap), model again after "
+                f"{a['frames_to_model_answer']} frames; {r['frames_answered']} of {r['frames']} frames answered")
+    if name == "stall":
+        pin, pout = r["processing_ms_in_stall"], r["processing_ms_outside"]
+        return (f"subscriber blocked {r['stall_s']:.1f} s; {r['answers_in_stall_window']} answers meanwhile, "
+                f"deadline misses in the stall {r['deadline_misses_in_stall']} (total {r['deadline_misses_total']}); "
+                f"processing ms max {pin['max']} in / {pout['max']} outside; publish queue drops "
+                f"{r['answers_dropped_publish_queue']}, stale frames {r['stale_frames_dropped']}; healthy "
+                f"subscriber got {r['healthy_subscriber_received']}, the stalled one {r['stalled_subscriber_received']}")
+    if name == "disk":
+        return (f"{r['policy']}: `{r['cli_stderr']}`; failed writes counted {sum(r['sink_dropped'].values())}, "
+                f"answers not written {r.get('answers_not_written', '?')} (the run stopped on the first); control "
+                f"run into a file: {r['control_messages_read_back']} messages written and read back")
     return r.get("note", "")
 
 
@@ -127,15 +188,30 @@ def _summary(res: dict) -> list[str]:
     for r in res["faults"].values():
         lost = int(r.get("frames_lost", 0))
         total_lost += lost
-        w(f"| fault: {r['fault']} | 1 run | survived: {_ok(bool(r.get('survived')))} | {lost} |")
-    s = res["soak"]
-    if s is not None:
+        model = f", `{r['model_file']}` ({r.get('model_sha256', '?')[:12]})" if r.get("model_file") else ""
+        w(f"| fault: {r['fault']}{model} | 1 run | survived: {_ok(bool(r.get('survived')))} | {lost} |")
+    for s in res["soaks"]:
         c, rss = s["config"], s["rss_mb"]
         total_lost += int(s["frames_lost"])
-        w(f"| soak: {_n(s['frames_sent'])} frames x {c['objects']} objects, {c['predictor']} | 1 run, "
+        pace = "real 10 Hz pace" if _pace(s) == "real" else "accelerated"
+        w(f"| soak ({pace}): {_n(s['frames_sent'])} frames x {c['objects']} objects, {_model(s)} | 1 run, "
           f"{s['wall_s'] / 60:.0f} min | every frame answered: {_ok(s['frames_lost'] == 0 and s['answers_dropped'] == 0)}; "
+          f"deadline misses: {_misses(s)}; "
           f"RSS growth after warm-up {rss['growth']:+.1f} MB (max {rss['max_growth']:+.1f}; bar < 10 MB: "
           f"{_ok(rss['max_growth'] < 10.0)}) | {s['frames_lost']} |")
+    fo = res.get("failover")
+    if fo is not None:
+        t, r = fo["takeover"], fo["router_restart_in_takeover"]
+        m = fo["model"]
+        w(f"| failover: active runtime SIGKILLed, the standby takes over (`{m['file']}`, sha256 {m['sha256'][:12]}) | "
+          f"{len(t['kills'])} kills | first answer after the kill: median {t['first_answer_s']['median'] * 1e3:.0f} ms, "
+          f"max {t['first_answer_s']['max'] * 1e3:.0f} ms (bar 500 ms: {_ok(t['first_answer_s']['max'] <= 0.5)}); "
+          f"frames unanswered per kill max {t['unanswered_per_kill']['max']} (bar 5: "
+          f"{_ok(t['unanswered_per_kill']['max'] <= 5)}); answered twice per kill max "
+          f"{t['answered_twice_per_kill']['max']} | 0 |")
+        w(f"| failover: the router SIGKILLed and restarted during a takeover | 1 run | one active runtime at the end: "
+          f"{_ok(r['one_active'])}; {r['unanswered']} frames unanswered between the runtime's kill and the first answer "
+          f"through the restarted router, {r['first_answer_after_router_up_s']:.2f} s after it was back | - |")
     w("")
     w(f"Faults survived: **{survived} of {n_faults}**. Frames lost over all runs: **{total_lost}**.")
     w("")
@@ -201,13 +277,14 @@ def _faults_section(faults: dict) -> list[str]:
         w("Each fault injected for real on loopback (`hit-edge faults`, `reliability.faults`; the same "
           "scenarios are tests in `tests/test_reliability_faults.py`).")
         w("")
-        w("| fault | survived | frames received | frames answered | frames lost | what happened |")
-        w("|---|---|---|---|---|---|")
+        w("| fault | model (sha256) | survived | frames received | frames answered | frames lost | what happened |")
+        w("|---|---|---|---|---|---|---|")
         for name, r in faults.items():
             rec = r.get("frames_received", r.get("frames", "-"))
             ans = r.get("frames_answered", "-")
-            w(f"| {r['fault']} | {_ok(bool(r.get('survived')))} | {_n(rec)} | {_n(ans)} | {r.get('frames_lost', 0)} | "
-              f"{_fault_line(name, r)} |")
+            model = f"`{r['model_file']}` ({r.get('model_sha256', '?')[:12]})" if r.get("model_file") else "-"
+            w(f"| {r['fault']} | {model} | {_ok(bool(r.get('survived')))} | {_n(rec)} | {_n(ans)} | "
+              f"{r.get('frames_lost', 0)} | {_fault_line(name, r)} |")
     w("")
     return L
 
@@ -215,61 +292,89 @@ def _faults_section(faults: dict) -> list[str]:
 def _soak_rows(s: dict) -> list[tuple[str, str]]:
     """(figure, value) rows of the soak table from a soak result (``reliability.soak``)."""
     c, rss, lat = s["config"], s["rss_mb"], s["latency_ms"]
-    return [
+    rows = [
         ("frames sent / answered / lost", f"{_n(s['frames_sent'])} / {_n(s['frames_answered'])} / {s['frames_lost']}"),
         ("answers dropped / answered twice", f"{s['answers_dropped']} / {s['frames_answered_twice']}"),
         ("objects received / predicted", f"{_n(s['objects_received'])} / {_n(s['objects_predicted'])}"),
         ("predictions by the model / by CV", f"{_n(s['model_predictions'])} / {_n(s['cv_predictions'])}"),
-        ("predictor", f"{c['predictor']}" + (f" `{Path(s['model_file']).name}`" if s.get("model_file") else "")
+        ("predictor", f"{c['predictor']} {_model(s)}"
          + f", {c['threads']} thread(s), max_targets {c['max_targets'] or c['objects']}"),
         ("track ids used (id churn)", _n(s["ids_used"])),
+        ("pace", "real: one frame per 0.1 s of wall time" if _pace(s) == "real"
+         else "accelerated: the next frame as soon as the loop has room"),
         ("wall time", f"{s['wall_s']:.0f} s ({s['frames_per_s']:.1f} frames/s, "
                       f"{s['frames_sent'] * 0.1 / s['wall_s']:.1f}x real time)"),
         ("processing ms p50 / p99 / max", f"{lat['p50']:.1f} / {lat['p99']:.1f} / {lat['max']:.1f}"),
+    ]
+    if s.get("e2e_latency_ms") and s["e2e_latency_ms"].get("p50") is not None:
+        e = s["e2e_latency_ms"]
+        rows.append(("sent -> answer received ms p50 / p99 / max", f"{e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f}"))
+    if "deadline_misses" in s:
+        rows.append((f"deadline misses (processing > {s.get('deadline_ms', 100.0):g} ms)", _misses(s)))
+    if "heap_trims" in s:
+        rows.append(("C-heap trims between frames (`edge.heap`; slowest)",
+                     f"{_n(s['heap_trims'])} every {s['heap_trim_s']:g} s ({s['heap_trim_max_ms']:.2f} ms)"
+                     if s.get("heap_trim_s") else "off"))
+    if s.get("host_steal_s") is not None:
+        rows.append(("host steal over the run (`/proc/stat`, all CPUs)", f"{s['host_steal_s']:.2f} s"))
+    m = s.get("machine", {})
+    if "nice" in m:
+        rows.append(("nice / load average at start and end (1, 5, 15 min)",
+                     f"{m['nice']} / {', '.join(f'{v:.2f}' for v in m['loadavg_start'])} -> "
+                     f"{', '.join(f'{v:.2f}' for v in m['loadavg_end'])}"))
+    rows += [
         ("RSS at warm-up end (frame " + _n(rss["warmup_frames"]) + ")", f"{rss['at_warmup']:.1f} MB"),
         ("RSS at the end / max after warm-up", f"{rss['final']:.1f} / {rss['max_after_warmup']:.1f} MB"),
         ("RSS growth after warm-up (end / max)", f"{rss['growth']:+.2f} / {rss['max_growth']:+.2f} MB (bar: < 10 MB)"),
         ("RSS trend (least squares)", f"{rss['slope_mb_per_hour']:+.2f} MB per hour of input"),
     ]
+    return rows
 
 
-def _soak_section(s: dict | None, rss_png: str | None) -> list[str]:
-    """The soak section: how it ran, its figures (``_soak_rows``), what MB and the latency mean,
-    and the RSS plot if ``rss_png``."""
+def _soak_section(s: dict, rss_png: str | None) -> list[str]:
+    """One soak's section: how it ran, its figures (``_soak_rows``), what MB and the latency
+    mean, and the RSS plot if ``rss_png``."""
     L: list[str] = []
     w = L.append
-    w("## Soak")
+    c = s["config"]
+    real = _pace(s) == "real"
+    w(f"## Soak, {'real 10 Hz pace' if real else 'accelerated'} (`{s['stem']}.json`)")
     w("")
-    if s is None:
-        w("No soak result (run `hit-edge soak --frames 36000 --objects 64`).")
-    else:
-        c = s["config"]
-        w(f"`{s.get('command', 'hit-edge soak')}` -- synthetic 4-lane traffic (`reliability.soak.SyntheticTraffic`), "
-          f"{c['objects']} objects per frame, 10 Hz timestamps, sent as fast as the runtime answers through "
-          "`EdgeRuntime` + `StreamingLoop` over the in-process transport. Finished "
-          f"{s.get('finished_utc', '?')} on {s['machine']['cpus']} CPUs (shared with other work).")
+    how = ("sent at the real pace, one frame per 0.1 s of wall time, as a sensor sends" if real else
+           "sent as fast as the runtime answers (accelerated: frames queue, the loop never idles, so its "
+           "processing times include the contention of a saturated 2-core host)")
+    w(f"`{s.get('command', 'hit-edge soak')}` -- synthetic 4-lane traffic (`reliability.soak.SyntheticTraffic`), "
+      f"{c['objects']} objects per frame, 10 Hz timestamps, {how}, through "
+      "`EdgeRuntime` + `StreamingLoop` over the in-process transport. Finished "
+      f"{s.get('finished_utc', '?')} on {s['machine']['cpus']} CPUs (shared with other work).")
+    w("")
+    w("| figure | value |")
+    w("|---|---|")
+    for k, v in _soak_rows(s):
+        w(f"| {k} | {v} |")
+    w("")
+    listed = s.get("deadline_misses_listed") or []
+    if listed:
+        w("Deadline misses (frame, processing ms, host steal ms in its RSS sample interval): "
+          + "; ".join(f"{m['seq']}: {m['processing_ms']:.1f} ms, steal {m['host_steal_ms']}" for m in listed[:20])
+          + (f"; ... ({len(listed) - 20} more listed in the JSON)" if len(listed) > 20 else "") + ".")
         w("")
-        w("| figure | value |")
-        w("|---|---|")
-        for k, v in _soak_rows(s):
-            w(f"| {k} | {v} |")
+    w("MB = 2^20 bytes, `VmRSS` of `/proc/self/status`, sampled every "
+      f"{c['rss_every']} frames. Processing time is the loop's, per frame (1 ONNX thread); latency budgets "
+      "under CPU limits are measured by the budget harness, not here. "
+      f"The loop kept its last {c['keep_diagnostics']:,} `Diagnostics` in memory (`--keep-diagnostics`); "
+      f"`StreamingLoop`'s default keeps {LOOP_KEEP_DIAGNOSTICS:,} (a `Diagnostics` is ~0.5 kB). Until that "
+      "deque is full it grows RSS with every frame by itself, so a node meant to run for hours should keep few.")
+    if rss_png:
         w("")
-        w("MB = 2^20 bytes, `VmRSS` of `/proc/self/status`, sampled every "
-          f"{c['rss_every']} frames. The p99 processing time is the soak machine's (2 cores shared by "
-          "several jobs, 1 ONNX thread); latency budgets are measured by the budget harness, not here. "
-          f"The loop kept its last {c['keep_diagnostics']:,} `Diagnostics` in memory (`--keep-diagnostics`); "
-          f"`StreamingLoop`'s default keeps {LOOP_KEEP_DIAGNOSTICS:,} (a `Diagnostics` is ~0.5 kB). Until that "
-          "deque is full it grows RSS with every frame by itself, so a node meant to run for hours should keep few.")
-        if rss_png:
-            w("")
-            w(f"![RSS during the soak]({rss_png})")
+        w(f"![RSS during the soak]({rss_png})")
     w("")
     return L
 
 
-def render(res: dict, rss_png: str | None = None) -> str:
-    """The Markdown page for ``load_results`` output; ``rss_png``: the soak RSS plot's path
-    relative to the page (None: no plot)."""
+def render(res: dict, rss_pngs: dict | None = None) -> str:
+    """The Markdown page for ``load_results`` output; ``rss_pngs``: {soak stem: its RSS plot's
+    path relative to the page} (a soak not in it: no plot)."""
     L = [
         "# Reliability: bad input, faults, soak",
         "",
@@ -285,8 +390,45 @@ def render(res: dict, rss_png: str | None = None) -> str:
     for doc in res["inputs"]:
         L += _inputs_section(doc)
     L += _faults_section(res["faults"])
-    L += _soak_section(res["soak"], rss_png)
+    if not res["soaks"]:
+        L += ["## Soak", "", "No soak result (run `hit-edge soak --frames 36000 --objects 64 --pace real`).", ""]
+    for s in res["soaks"]:
+        L += _soak_section(s, (rss_pngs or {}).get(s["stem"]))
+    if res.get("failover") is not None:
+        L += _failover_section(res["failover"])
     return "\n".join(L)
+
+
+def _failover_section(fo: dict) -> list[str]:
+    """The scale-out section: takeovers after SIGKILL, the router restart during one, and
+    throughput with 1, 2 and 4 runtimes (``benchmarks/bench_failover.py``)."""
+    t, r, m = fo["takeover"], fo["router_restart_in_takeover"], fo["model"]
+    L = ["## Failover and scale-out over Zenoh", "",
+         f"`{fo.get('command', 'python benchmarks/bench_failover.py')}` -- real processes on loopback (a router, a "
+         f"publisher of {t['objects']} objects at {t['rate_hz']:g} Hz, an active and a standby `hit-edge run --shard`, "
+         f"a subscriber), model `{m['file']}` (sha256 {m['sha256']}); docs/scale-out.md says how it works.", "",
+         "| kill | takeover (token claimed) ms | first answer after the kill ms | frames unanswered | "
+         "answered twice | model share, first 10 answers |", "|---|---|---|---|---|---|"]
+    for k in t["kills"]:
+        L.append(f"| {k['kill']} | {k['claim_s'] * 1e3:.0f} | {k['first_answer_s'] * 1e3:.0f} | {k['unanswered']} | "
+                 f"{k['answered_twice']} | {k['model_share_first_10']:.2f} |")
+    L += ["", f"Answered twice outside the takeovers: {t['answered_twice_outside_takeovers']} (a takeover republishes "
+              "the standby's newest withheld answer if under 0.5 s old, so at most one (source, seq) is answered twice "
+              "per takeover; consumers drop the repeat by (source, seq)).", "",
+          f"Router restarted during a takeover: {r['unanswered']} frames unanswered (from the active runtime's kill "
+          f"until answers flowed through the restarted router), {r['answered_twice']} answered twice, active tokens at the end: {len(r['active_tokens_at_end'])}, "
+          f"first answer {r['first_answer_after_router_up_s']:.2f} s after the router was back.", "",
+          "| runtimes | shards | frames sent / answered per s | model share | runtime CPU s per s | "
+          "CPU ms per answered frame | other jobs' CPU s per s |", "|---|---|---|---|---|---|---|"]
+    for row in fo["throughput"]:
+        L.append(f"| {row['runtimes']} | {row['shards_published']} | {row['frames_sent_per_s']:.1f} / "
+                 f"{row['frames_answered_per_s']:.1f} | {row['model_share']:.3f} | "
+                 f"{sum(row['runtime_cpu_per_s']):.2f} | {row['runtime_cpu_ms_per_frame_answered']:.1f} | "
+                 f"{row['other_jobs_cpu_per_s']:.2f} |")
+    L += ["", "The machine has 2 cores: at 16 shards one process is CPU-bound at about one core; "
+              "per answered 64-object frame a runtime costs the CPU ms in the table, so one core answers "
+              "about 1000 / (10 x that) shards at 10 Hz.", ""]
+    return L
 
 
 def plot_rss(soak: dict, out: Path) -> Path:
@@ -303,7 +445,8 @@ def plot_rss(soak: dict, out: Path) -> Path:
     ax.axvline(soak["rss_mb"]["warmup_frames"], color="grey", ls="--", lw=0.8, label="warm-up end")
     ax.set_xlabel("frames answered")
     ax.set_ylabel("RSS, MB")
-    ax.set_title(f"soak: {soak['frames_sent']:,} frames x {soak['config']['objects']} objects")
+    pace = "real pace" if _pace(soak) == "real" else "accelerated"
+    ax.set_title(f"soak ({pace}): {soak['frames_sent']:,} frames x {soak['config']['objects']} objects")
     ax.legend(loc="lower right")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -316,16 +459,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results", type=Path, default=DEFAULT_RESULTS, help="directory of the JSON results")
     p.add_argument("--out", type=Path, default=DEFAULT_PAGE, help="the page to write (default docs/reliability.md)")
     p.add_argument("--check", action="store_true", help="exit 1 if the page on disk is not what the results give")
-    p.add_argument("--no-plot", action="store_true", help="do not draw docs/reliability/soak-rss.png")
+    p.add_argument("--no-plot", action="store_true", help="do not draw the soaks' RSS plots (<stem>-rss.png)")
 
 
 def run(args) -> int:
     res = load_results(args.results)
-    png = Path(args.results) / "soak-rss.png"
-    if res["soak"] is not None and not args.no_plot and not args.check:
-        plot_rss(res["soak"], png)
-    rel = os.path.relpath(png, Path(args.out).parent) if res["soak"] is not None and png.is_file() else None
-    page = render(res, rel)
+    pngs = {}
+    for s in res["soaks"]:
+        png = Path(args.results) / f"{s['stem']}-rss.png"
+        if not args.no_plot and not args.check:
+            plot_rss(s, png)
+        if png.is_file():
+            pngs[s["stem"]] = os.path.relpath(png, Path(args.out).parent)
+    page = render(res, pngs)
     if args.check:
         current = args.out.read_text() if args.out.is_file() else ""
         if current != page:

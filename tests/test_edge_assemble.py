@@ -177,6 +177,20 @@ def test_empty_frames_and_silence_keep_the_grid_going():
     assert rt.buffers.restarts["gap"] == 1 and bool(pred.cv_fallback[0])
 
 
+def test_a_clock_reset_keeps_the_whole_run_restart_count():
+    """A confirmed clock jump replaces the track buffers; the restarts counted before it stay counted."""
+    rt = EdgeRuntime(EdgeConfig(loop=LoopConfig(warmup=False)))
+    for j in range(10):
+        rt.process(_frame(20.0 + 0.1 * j, j, [0.0], [1.0 * j]))
+    rt.process(_frame(30.0, 10, [0.0], [10.0]))                   # 9 s of silence: one gap restart
+    assert rt.buffers.restarts["gap"] == 1
+    before = rt.buffers
+    for j in range(11, 16):                                       # the clock steps back by 20 s and stays there
+        rt.process(_frame(10.0 + 0.1 * j, j, [0.0], [1.0 * j]))
+    assert rt.stats["clock reset"] == 1 and rt.buffers is not before
+    assert rt.buffers.restarts["gap"] >= 1
+
+
 def test_config_file_overrides_and_rejects_unknown_keys(tmp_path):
     import json
 

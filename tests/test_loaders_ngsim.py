@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import csv
 import gzip
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from hit.data.loaders import load, load_ngsim_native, load_ngsim_us101_extract
-from hit.errors import DataFormatError
+from hit.errors import ConfigError, DataFormatError
 from hit.schema import ObjectClass
 
 FT = 0.3048
@@ -256,3 +257,88 @@ def test_cut_inside_the_last_field_is_flagged(peachtree_path, tmp_path):
     assert report.flagged[key] == 1 and report.flag_examples[key] == n_lines
     full, full_report = load(peachtree_path)
     assert key not in full_report.flagged
+
+
+# -- bad_lines: "skip" (lossless replays) and "strict" -------------------------------------------
+def _native_with_bad_lines():
+    """A native file with good rows of vehicle 1 (frames 0..19) and one bad line of each kind;
+    returns (text, {1-based line: reason})."""
+    from hit.data.loaders import _csv
+
+    base = 1_118_846_980_000
+    good = [_native_row(1, f, base + 100 * f, 10.0, 3.0 * f) for f in range(20)]
+    bad = [
+        ("missing or NaN value in column 'Local_Y'", _native_row(2, 1, base + 100, 10.0, "nan")),
+        (_csv.FIELD_COUNT, _native_row(2, 2, base + 200, 10.0, 5.0).replace(",", "", 1)),
+        (_csv.NOT_A_NUMBER, _native_row(2, 3, base + 300, "12.x", 5.0)),
+        ("missing or NaN value in column 'v_Vel'", _native_row(2, 4, base + 400, 10.0, 5.0, vel="inf")),
+        ("negative value in column 'Frame_ID'", _native_row(2, -5, base + 500, 10.0, 5.0)),
+        ("negative value in column 'Vehicle_ID'", _native_row(-2, 6, base + 600, 10.0, 5.0)),
+        (_csv.NOT_AN_INTEGER, _native_row(2, 7, base + 700, 10.0, 5.0, lane="1.5")),
+        (_csv.FIELD_COUNT, _native_row(2, 8, base + 800, 10.0, 5.0) + ",extra"),
+    ]
+    lines, expect = [], {}
+    for k, row in enumerate(good):
+        lines.append(row)
+        if k % 2 == 1 and bad:
+            reason, text = bad.pop(0)
+            lines.append(text)
+            expect[len(lines) + 1] = reason
+    return NATIVE_HEADER + "\n" + "\n".join(lines) + "\n", expect
+
+
+def test_skip_mode_skips_each_bad_line_by_reason_and_keeps_the_rest(tmp_path):
+    text, expect = _native_with_bad_lines()
+    p = tmp_path / "native-bad.csv"
+    p.write_text(text)
+    with pytest.raises(DataFormatError) as err:       # the default: structural problems are fatal
+        load(p)
+    assert err.value.line == next(n for n, r in sorted(expect.items()) if r.startswith("malformed"))
+    tracks, report = load(p, bad_lines="skip", position="front")
+    assert tracks.track_ids().tolist() == [1] and len(tracks) == 20
+    assert np.allclose(tracks.y, 3.0 * np.arange(20) * FT)
+    assert report.skipped == dict(Counter(expect.values()))
+    assert [(n, r) for n, r, _ in report.malformed] == sorted(expect.items())
+    assert report.rows_read == 28 and report.rows_kept == 20
+    details = {n: d for n, _, d in report.malformed}
+    assert "row has 24 fields, header has 25" in details[min(n for n, r in expect.items() if "fields" in r)]
+    assert details[next(n for n, r in expect.items() if "not a number" in r)] == \
+        "column 'Local_X': expected a number, got '12.x'"
+
+
+def test_strict_mode_names_the_first_bad_line_even_a_value(tmp_path):
+    """The first bad line is a NaN (a value problem found after parsing), a field-count problem
+    comes later: strict names the NaN's line."""
+    text, expect = _native_with_bad_lines()
+    p = tmp_path / "native-bad.csv"
+    p.write_text(text)
+    first = min(expect)
+    assert "NaN" in expect[first]
+    with pytest.raises(DataFormatError) as err:
+        load(p, bad_lines="strict")
+    assert err.value.line == first and str(p) in str(err.value)
+    assert err.value.reason == "missing or NaN value in column 'Local_Y' (Local_Y is empty or NaN)"
+    with pytest.raises(ConfigError, match="bad_lines"):
+        load(p, bad_lines="lenient")
+
+
+@pytest.mark.parametrize("which", ["us101", "peachtree"])
+def test_clean_files_load_identically_in_every_mode(which, us101, us101_path, peachtree_path):
+    """The shipped files are clean: "skip" and "strict" give the default's tracks and report."""
+    path = us101_path if which == "us101" else peachtree_path
+    tracks, report = us101 if which == "us101" else load(path)
+    for mode in ("skip", "strict"):
+        t2, r2 = load(path, bad_lines=mode)
+        assert r2.summary() == report.summary() and not r2.malformed
+        for col in ("track_id", "t", "x", "y", "vx", "vy", "ax", "ay", "heading", "length", "lane", "cls"):
+            assert np.array_equal(getattr(t2, col), getattr(tracks, col), equal_nan=True), (mode, col)
+
+
+def test_truncated_last_line_is_one_skipped_line(us101_csv, tmp_path):
+    n_lines = us101_csv.read_bytes().count(b"\n")
+    bad = tmp_path / "us101-truncated.csv"
+    _cut_copy(us101_csv, bad, n_lines)
+    tracks, report = load(bad, bad_lines="skip")
+    (line, reason, detail), = report.malformed
+    assert line == n_lines and "wrong number of fields" in reason and "(file truncated?)" in detail
+    assert len(tracks) == 112_603 - 1

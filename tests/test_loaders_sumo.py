@@ -180,3 +180,50 @@ def test_bad_files_are_fatal_with_line(tmp_path):
         load(gz)
     with pytest.raises(ConfigError):
         load_sumo_fcd(trunc, road_axis="z")
+
+
+# -- bad_lines: "skip" (lossless replays) and "strict" -------------------------------------------
+def test_skip_mode_lists_each_bad_record_and_keeps_the_rest(tmp_path):
+    from hit.data.loaders import sumo_fcd
+
+    steps = [(0.1 * k, [_veh("veh1", 1.0 * k, 0, 90, 10.0), _veh("veh2", 20.0 + k, 0, 90, 10.0)]) for k in range(6)]
+    text = _fcd(steps)
+    lines = text.splitlines(keepends=True)
+    veh2 = [i for i, s in enumerate(lines) if 'id="veh2"' in s]
+    lines[veh2[1]] = lines[veh2[1]].replace(' speed="10.0"', "")                 # lacks speed
+    lines[veh2[2]] = lines[veh2[2]].replace('x="22.0"', 'x="2,2"')               # not a number
+    lines[veh2[3]] = lines[veh2[3]].replace('y="0"', 'y="nan"')                   # NaN
+    ts = [i for i, s in enumerate(lines) if "<timestep" in s]
+    lines[ts[5]] = lines[ts[5]].replace('time="0.50"', 'time="0.5s"')             # its 2 vehicles lose their time
+    lines.insert(2, _veh("veh3", 0, 0, 90, 1.0))                                   # before any <timestep>
+    p = tmp_path / "bad.xml"
+    p.write_text("".join(lines))
+    with pytest.raises(DataFormatError) as err:
+        load(p)
+    assert err.value.line == 3 and "outside a <timestep>" in err.value.reason
+    tracks, report = load(p, bad_lines="skip")
+    expect = {3: sumo_fcd.OUTSIDE_TIMESTEP, veh2[1] + 2: sumo_fcd.lacks_attribute("speed"),
+              veh2[2] + 2: sumo_fcd.NOT_A_NUMBER, veh2[3] + 2: "missing or NaN value in column 'y'",
+              ts[5] + 3: sumo_fcd.TIMESTEP_TIME, ts[5] + 4: sumo_fcd.TIMESTEP_TIME}
+    assert [(n, r) for n, r, _ in report.malformed] == sorted(expect.items())
+    assert report.skipped == {r: list(expect.values()).count(r) for r in expect.values()}
+    assert "time '0.5s'" in dict((n, d) for n, _, d in report.malformed)[ts[5] + 3]
+    assert report.rows_read == 13 and report.rows_kept == len(tracks) == 7
+    assert tracks.t[tracks.track_id == 1].tolist() == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+    assert tracks.t[tracks.track_id == 2].tolist() == pytest.approx([0.0, 0.4])
+    with pytest.raises(DataFormatError) as err:
+        load(p, bad_lines="strict")
+    assert err.value.line == 3 and err.value.reason.startswith(sumo_fcd.OUTSIDE_TIMESTEP)
+
+
+def test_clean_file_loads_identically_in_every_mode(tmp_path):
+    steps = [(0.1 * k, [_veh(f"flow.{v}", 5.0 * v + k, -1.6 * v, 90, 10.0, extra=' acceleration="0.1"')
+                        for v in range(5)]) for k in range(30)]
+    p = tmp_path / "clean.xml.gz"
+    with gzip.open(p, "wt") as f:
+        f.write(_fcd(steps))
+    tracks, report = load(p)
+    for mode in ("skip", "strict"):
+        t2, r2 = load(p, bad_lines=mode)
+        assert r2.summary() == report.summary() and not r2.malformed
+        assert t2 == tracks

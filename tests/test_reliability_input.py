@@ -339,10 +339,18 @@ def test_bad_objects_survive_the_wire_and_are_caught_by_the_runtime(fmt):
 
 
 # -- the per-category figures of the docs table (reliability.bad_objects) ------------------
-def test_bad_object_categories_detected_and_nothing_lost():
+@pytest.mark.parametrize("model", ["runtime default", "mixing stand-in"])
+def test_bad_object_categories_detected_and_nothing_lost(model):
+    """With the shipped runtime default (the scene-level int8 model: every target's answer sees
+    its neighbours) and with the stand-in whose answers mix every input of the window: each
+    defect detected, no frame lost, every good object's model answer bit-identical to the
+    defect-free twin's (the defect object is rejected before the buffers in both)."""
     from reliability import bad_objects
 
-    cats = bad_objects.run_categories(n_inject=2, predictor_factory=MixingPredictor, progress=False)
+    factory = None if model == "runtime default" else MixingPredictor     # None: bad_objects' default
+    if factory is None:
+        assert bad_objects.shipped_onnx_predictor().is_scene
+    cats = bad_objects.run_categories(n_inject=2, predictor_factory=factory, progress=False)
     assert len(cats) == 13
     for c in cats:
         assert c.inputs == 2
@@ -351,6 +359,22 @@ def test_bad_object_categories_detected_and_nothing_lost():
         no_twin = c.category.startswith(("impossible jump", "id reused"))
         if "crowd" not in c.category and not no_twin:
             assert c.changed == 0, c.to_dict()     # bit-identical to the defect-free twin
+            assert c.compared >= 2 * (N_OBJ_SCENE - 1), c.to_dict()    # ... over model answers
+
+
+N_OBJ_SCENE = 8     # bad_objects.Scene's default
+
+
+def test_bad_objects_report_names_the_model_file_and_its_sha256():
+    from hit.paths import RUNTIME_ONNX, file_sha256
+    from reliability import bad_objects
+
+    cat = bad_objects.Category("x", inputs=1, detected=1)
+    doc = bad_objects.report([cat], 0, "p", model_path=RUNTIME_ONNX)
+    assert doc["model_file"] == "hit-s-scene-strided-int8.onnx" == RUNTIME_ONNX.name
+    assert doc["model_sha256"] == file_sha256(RUNTIME_ONNX) and len(doc["model_sha256"]) == 64
+    assert doc["categories"] == [cat.to_dict()] and "scene-level" in doc["note"]
+    assert f"`{RUNTIME_ONNX.name}` (sha256 {doc['model_sha256']})" in doc["note"]     # rendered by the table
 
 
 def test_sanitizer_bounds_come_from_the_edge_config(tmp_path):

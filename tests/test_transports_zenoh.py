@@ -222,3 +222,27 @@ def test_replay_publisher_process_sends_the_ars408_log(router, ars408_log):
     assert child.returncode == 0, err
     assert "published 515 frames" in out
     assert got == expected
+
+
+def test_publisher_shard_option_puts_on_the_shards_key(router, ars408_log):
+    """`python -m transports.publish LOG --shard east`: the frames arrive on hit/tracks/east/<source>
+    (a source subscribed to shard east gets them, one subscribed to shard west gets none)."""
+    with ZenohSource(router.client_config(shards=("east",))) as east, \
+            ZenohSource(router.client_config(shards=("west",))) as west:
+        child = subprocess.Popen([sys.executable, "-m", "transports.publish", str(ars408_log), "--connect",
+                                  router.endpoint, "--max-frames", "20", "--wait-subscriber", "10", "--shard", "east"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            got = []
+            deadline = time.monotonic() + 30.0
+            while len(got) < 20 and time.monotonic() < deadline:
+                f = east.recv(timeout=0.5)
+                if f is not None:
+                    got.append(f)
+            out, err = child.communicate(timeout=20)
+        finally:
+            if child.poll() is None:
+                child.kill()
+        assert child.returncode == 0, err
+        assert len(got) == 20 and west.recv(timeout=0.5) is None
+        assert {east.shard_of[f.source] for f in got} == {"east"}

@@ -3,9 +3,11 @@
 
 The router is embedded in the test process on a free port; the three others are clients of
 it (multicast scouting off, ``ZenohConfig`` enforces it). Real zenoh, the real US-101
-extract, the shipped fp32 model. The runtime answers every frame (``loop.answer="every"``
-from a --config file) so the check is exact; the live default (newest frame only) is the
-demo's. Every process has a deadline and is killed if it outlives it.
+extract, the runtime's default model (``hit.paths.RUNTIME_ONNX``, the scene-level static
+int8 HiT (S): the runtime builds its scene inputs from ``TrackBuffers.agent_history``). The
+runtime answers every frame (``loop.answer="every"`` from a --config file) so the check is
+exact; the live default (newest frame only) is the demo's. Every process has a deadline and
+is killed if it outlives it.
 """
 from __future__ import annotations
 
@@ -17,11 +19,15 @@ import textwrap
 import numpy as np
 import pytest
 
+from edge.config import load_config
+from edge.predictor import OnnxPredictor
+from edge.runtime import EdgeRuntime
 from hit import paths
 from hit.data.loaders import load
 from hit.data.store import save_tracks
+from transports import wire
 from transports.replay import TracksReplaySource
-from transports.zenoh_io import EmbeddedRouter, pick_free_port
+from transports.zenoh_io import EmbeddedRouter, ZenohConfig, pick_free_port
 
 N_FRAMES = 120          # 12 s of the recording at 10 Hz
 CLIP_START_S = 420.0    # a dense part: 20-30 vehicles per frame
@@ -55,7 +61,8 @@ SUBSCRIBER = textwrap.dedent("""
                 if isinstance(f, PredictionFrame):
                     preds.append({"source": f.source, "seq": f.seq, "t": f.t, "ids": f.track_id.tolist(),
                                   "cv": f.cv_fallback.tolist(), "n_modes": f.n_modes.tolist(),
-                                  "finite": bool(np.isfinite(f.points).all())})
+                                  "finite": bool(np.isfinite(f.points).all()),
+                                  "end": f.points[:, 0, -1, :2].tolist()})
                 elif isinstance(f, Diagnostics):
                     diags.append({"seq": f.seq, "received": f.received, "predicted": f.predicted})
                 last = time.monotonic()
@@ -93,7 +100,8 @@ def clip(tmp_path_factory, us101_path):
 def test_publisher_runtime_subscriber_processes(clip, tmp_path):
     clip_path, frames = clip
     cfg = tmp_path / "edge.json"
-    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.FP32_ONNX)},
+    assert OnnxPredictor(paths.RUNTIME_ONNX).is_scene          # the scene-level path is the one run
+    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.RUNTIME_ONNX)},
                                "loop": {"answer": "every", "publish_full": "wait", "deadline_ms": 1000.0}}))
     sub = rt = pub = None
     with EmbeddedRouter(pick_free_port()) as router:
@@ -138,3 +146,19 @@ def test_publisher_runtime_subscriber_processes(clip, tmp_path):
         assert all((m == 1) if c else (m >= 1) for c, m in zip(p["cv"], p["n_modes"]))
     # objects present since before the clip reach 3 s of history within it: the model answers
     assert n_model > 0.3 * sum(len(f) for f in frames)
+    # the runtime process ran the scene-level default model: its most probable mode's end point
+    # is, bit for bit, an in-process runtime's on the same frames as the wire carried them (no
+    # frame budget is set, so nothing timing-dependent decides which objects the model answers)
+    ref = EdgeRuntime(load_config(cfg))
+    ref.warmup()
+    compared = 0
+    for f, p in zip(frames, preds):
+        pr, _ = ref.process(wire.decode(wire.encode(f, ZenohConfig().wire_format)))
+        ends = pr.points[:, 0, -1, :2].tolist()
+        mine = {int(t): (bool(c), e) for t, c, e in zip(pr.track_id, pr.cv_fallback, ends)}
+        for tid, c, e in zip(p["ids"], p["cv"], p["end"]):
+            c_ref, e_ref = mine[tid]
+            if not c and not c_ref:
+                assert e == e_ref, (f.seq, tid, e, e_ref)
+                compared += 1
+    assert compared > 0.3 * sum(len(f) for f in frames)

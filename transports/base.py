@@ -239,6 +239,8 @@ SOURCES: dict[str, tuple[str, str]] = {
     "can": ("transports.can_ars408", "CanSource"),
     "replay": ("transports.replay", "open_replay"),
     "inproc": ("transports.inproc", "InprocSource"),
+    "ros2": ("transports.ros2.zenoh_ros", "Ros2Source"),
+    "rosbag": ("transports.ros2.bag", "RosbagSource"),
 }
 #: sink name -> (module, factory)
 SINKS: dict[str, tuple[str, str]] = {
@@ -246,6 +248,8 @@ SINKS: dict[str, tuple[str, str]] = {
     "inproc": ("transports.inproc", "InprocSink"),
     "stdout": ("transports.file_io", "StdoutSink"),
     "file": ("transports.file_io", "FileSink"),
+    "ros2": ("transports.ros2.zenoh_ros", "Ros2Sink"),
+    "rosbag": ("transports.ros2.bag", "RosbagSink"),
 }
 
 

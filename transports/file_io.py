@@ -2,18 +2,28 @@
 
 - ``FileSink(path)``: ``.jsonl`` / ``.json`` -> one JSON wire message per line; any other
   suffix -> binary wire messages, each preceded by its length as a little-endian u32
-  (``docs/wire-format.md``, "Files").
+  (``docs/wire-format.md``, "Files"). Each message is flushed to the OS as it is written,
+  (unbuffered), so a write error surfaces at the message that hit it and a killed process
+  loses at most that message. A write error (``ENOSPC`` disk full, ``EIO``, ``EDQUOT``, ...) is never
+  swallowed: it is counted in ``dropped["write failed: <errno name>"]`` and raised as a
+  ``SinkWriteError`` naming the file, the errno and how many messages were written; the sink
+  refuses every later message the same way (a file sink that lost a message is no record).
+  In the runtime that stops ``hit-edge run`` with that error on stderr, exit code 1
+  (``edge.loop`` re-raises its publisher thread's failure); under ``hit-edge supervise`` the
+  run is restarted with backoff. The message that failed may be partly written: the
+  reader (``read_frames``) reports such a tail as truncated.
 - ``StdoutSink()``: JSON lines on standard output.
 - ``read_frames(path)``: the frames of such a file, in order (DecodeError on a defect).
 """
 from __future__ import annotations
 
+import errno
 import struct
 import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from hit.errors import DataFormatError, DecodeError
+from hit.errors import DataFormatError, DecodeError, HitEdgeError
 
 from . import wire
 from .base import OutFrame, Sink
@@ -25,31 +35,68 @@ def _is_json_path(path: Path) -> bool:
     return path.suffix.lower() in (".jsonl", ".json")
 
 
+class SinkWriteError(HitEdgeError):
+    """Writing to a file sink failed: ``path``, ``errno`` (an int, e.g. ``errno.ENOSPC``) and
+    ``written`` (messages written before) are kept; the OSError is the cause."""
+
+    def __init__(self, path, err: OSError, written: int):
+        self.path, self.errno, self.written = str(path), err.errno, written
+        name = errno.errorcode.get(err.errno, "?") if err.errno is not None else "?"
+        super().__init__(f"{path}: write failed after {written} messages: [Errno {err.errno}] {name}: "
+                         f"{err.strerror or err}")
+
+
 class FileSink(Sink):
-    """Appends wire messages to ``path`` (JSON lines or length-prefixed binary, by suffix)."""
+    """Appends wire messages to ``path`` (JSON lines or length-prefixed binary, by suffix),
+    one unbuffered write per message; a write error raises ``SinkWriteError`` (module docstring)."""
 
     def __init__(self, path, name: str | None = None):
         self.path = Path(path)
         super().__init__(name or f"file:{self.path}")
         self._json = _is_json_path(self.path)
         self._fh = None
+        self.error: SinkWriteError | None = None     # the first write error; later sends re-raise it
+        self.written = 0                             # messages written whole
 
     def _open(self) -> None:
         try:
-            self._fh = open(self.path, "ab")
+            self._fh = open(self.path, "ab", buffering=0)     # unbuffered: one write per message
         except OSError as exc:
             raise DataFormatError(self.path, f"cannot open for writing: {exc}") from exc
 
+    def _failed(self, exc: OSError) -> SinkWriteError:
+        name = errno.errorcode.get(exc.errno, "OSError") if exc.errno is not None else "OSError"
+        self.drop(f"write failed: {name}", detail=str(exc))
+        if self.error is None:
+            self.error = SinkWriteError(self.path, exc, self.written)
+        return self.error
+
     def _send(self, frame: OutFrame) -> None:
+        if self.error is not None:
+            self.drop(f"write failed: {errno.errorcode.get(self.error.errno, 'OSError')}")
+            raise self.error
         if self._json:
-            self._fh.write(wire.encode_json(frame) + b"\n")
+            data = wire.encode_json(frame) + b"\n"
         else:
-            data = wire.encode_binary(frame)
-            self._fh.write(_LEN.pack(len(data)) + data)
+            body = wire.encode_binary(frame)
+            data = _LEN.pack(len(body)) + body
+        view = memoryview(data)
+        try:
+            while view:                          # a raw write may take part of the bytes
+                view = view[self._fh.write(view):]
+        except OSError as exc:
+            raise self._failed(exc) from exc
+        self.written += 1
 
     def _close(self) -> None:
-        if self._fh is not None:
+        if self._fh is None:
+            return
+        try:
             self._fh.close()
+        except OSError as exc:
+            if self.error is None:                   # not seen by a send: raise it here
+                raise self._failed(exc) from exc
+            # else: the same failure, already raised by the send that hit it
 
 
 class StdoutSink(Sink):

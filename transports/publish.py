@@ -65,7 +65,7 @@ def publish(source: Source, sink: Sink, *, first: TrackFrame | None = None, max_
 
 def main(argv: list[str] | None = None) -> int:
     from .replay import open_replay
-    from .zenoh_io import ZenohConfig, ZenohSink, add_tls_arguments, tls_from_args
+    from .zenoh_io import ZenohConfig, ZenohSink, add_tls_arguments, shard_tracks_prefix, tls_from_args
 
     p = argparse.ArgumentParser(prog="python -m transports.publish",
                                 description="Publish a recording's track frames on Zenoh (loopback only).")
@@ -80,11 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a subscriber before publishing (0: do not wait)")
     p.add_argument("--progress", action="store_true", help="show a progress bar")
+    p.add_argument("--shard", default=None, metavar="NAME",
+                   help="publish on shard NAME's key, hit/tracks/NAME/<source>, for runtimes started with "
+                        "--shard NAME (docs/scale-out.md; default: hit/tracks/<source>)")
     add_tls_arguments(p)
     args = p.parse_args(argv)
     try:
+        shard = {} if args.shard is None else {"tracks_prefix": shard_tracks_prefix(args.shard)}
         zcfg = ZenohConfig(mode=args.mode, connect=(args.connect,), listen=(), wire_format=args.wire_format,
-                           tls=tls_from_args(args))
+                           tls=tls_from_args(args), **shard)
         with open_replay(args.recording, realtime=args.realtime, speed=args.speed,
                          max_frames=args.max_frames) as source, ZenohSink(zcfg) as sink:
             first = None

@@ -3,7 +3,8 @@ possible.
 
 - ``TracksReplaySource``: any file ``hit.data.loaders.load`` reads (NGSIM CSV, highD,
   SUMO FCD, our ``.npz``) -- rows grouped into one frame per (source, timestamp), frames in
-  time order; or a ``Tracks`` given directly.
+  time order; or a ``Tracks`` given directly. Malformed lines of NGSIM and SUMO FCD files are
+  skipped and counted (``strict`` raises instead); see the class docstring.
 - ``CanLogReplaySource``: a CAN log python-can reads (chosen by suffix: candump ``.log``,
   ``.asc``, ``.blf``, ``.trc``), decoded by ``Ars408Decoder``: one frame per complete radar
   cycle. Malformed lines of the text formats are skipped and counted (``strict`` raises
@@ -19,6 +20,7 @@ the recorded ones.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,8 +41,10 @@ CAN_LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 class ReplayConfig:
     """realtime: release frames at recorded pace; speed: pace factor (2.0 = twice as fast);
     max_frames: stop after this many frames (None: the whole file); strict: a malformed line
-    (or unreadable record) of a CAN log raises ``DataFormatError`` naming the file and line
-    instead of being skipped and counted (``CanLogReplaySource``)."""
+    (or unreadable record) of a CAN log, an NGSIM CSV or a SUMO FCD file raises
+    ``DataFormatError`` naming the file, the line and why, instead of being skipped and counted
+    (``CanLogReplaySource``, ``TracksReplaySource``; highD and ``.npz`` files have no lenient
+    mode: their loaders' errors are fatal either way)."""
 
     realtime: bool = False
     speed: float = checked(1.0, gt=0)
@@ -80,13 +84,45 @@ def _deadline(timeout: float | None) -> float | None:
     return None if timeout is None else time.monotonic() + timeout
 
 
-class TracksReplaySource(Source):
+class _CountsMalformed:
+    """What both replay sources do with a malformed line they skip: count it in ``dropped``
+    under its reason, log it rate-limited with its line number (``Source.drop``), and keep the
+    line numbers and errors of the first ``MAX_MALFORMED_EXAMPLES`` in ``malformed_lines``
+    [(line, "what")]."""
+
+    MAX_MALFORMED_EXAMPLES = 10
+    malformed_lines: list[tuple[int, str]]
+
+    def _count_malformed(self, reason: str, line: int, what: str) -> None:
+        if len(self.malformed_lines) < self.MAX_MALFORMED_EXAMPLES:
+            self.malformed_lines.append((line, what))
+        self.drop(reason, 1, f"line {line}: {what}")
+
+
+#: loader formats (``hit.data.loaders.FORMATS``) with a lenient ``bad_lines`` mode
+LENIENT_FORMATS = ("ngsim", "ngsim_us101_extract", "sumo_fcd")
+
+
+class TracksReplaySource(_CountsMalformed, Source):
     """Frames from a loader-readable file (``path``) or a ``Tracks`` (``tracks=``).
 
     One frame per (source, t); frames ordered by t (ties by source name index); each
     source numbers its frames 0, 1, 2, ...; a repeated track_id at one (source, t) keeps the
     first row and counts the others in ``dropped``. ``load_report`` holds the loader's
     report after ``open()``.
+
+    **Malformed lines.** NGSIM CSV and SUMO FCD files (``LENIENT_FORMATS``) are loaded with
+    ``bad_lines="skip"``: a malformed line (NGSIM: wrong field count, a non-number, a missing /
+    NaN / inf value, a negative id; SUMO: a ``<vehicle>`` with a missing or non-numeric
+    attribute; a truncated or malformed XML file ends the readable part, every record before
+    the break is replayed and the break counted once) is skipped, counted in ``dropped``
+    under the loader's reason, logged rate-limited with its line number, the first
+    ``MAX_MALFORMED_EXAMPLES`` kept in ``malformed_lines``; every other line is replayed.
+    Every other row the loader skipped (duplicate (id, time), out of order, blank line,
+    ``<person>``) is counted in ``dropped`` under the loader's reason too, so ``dropped`` holds
+    all that the file had and the replay does not. ``strict`` (``ReplayConfig``) loads with
+    ``bad_lines="strict"``: the first malformed line raises ``DataFormatError`` naming the file,
+    the line and why (``hit.data.loaders._common``).
     """
 
     def __init__(self, path=None, *, tracks: Tracks | None = None, config: ReplayConfig | None = None,
@@ -98,6 +134,7 @@ class TracksReplaySource(Source):
         self.path = None if path is None else Path(path)
         self._tracks, self._fmt, self._loader_options = tracks, fmt, dict(loader_options or {})
         self.load_report = None
+        self.malformed_lines: list[tuple[int, str]] = []
         self._pacer = _Pacer(self.config)
         self._bounds: np.ndarray = np.zeros(0, np.int64)
         self._next = 0
@@ -106,9 +143,14 @@ class TracksReplaySource(Source):
 
     def _open(self) -> None:
         if self._tracks is None:
-            from hit.data.loaders import load
+            from hit.data.loaders import detect_format, load
 
-            self._tracks, self.load_report = load(self.path, self._fmt, **self._loader_options)
+            fmt = detect_format(self.path) if self._fmt == "auto" and self.path.exists() else self._fmt
+            options = dict(self._loader_options)
+            if fmt in LENIENT_FORMATS:
+                options.setdefault("bad_lines", "strict" if self.config.strict else "skip")
+            self._tracks, self.load_report = load(self.path, fmt, **options)
+            self._count_skipped(self.load_report)
         tr = self._tracks
         order = np.lexsort((tr.track_id, tr.source, tr.t))
         tr = tr.take(order)
@@ -126,6 +168,19 @@ class TracksReplaySource(Source):
         starts = np.concatenate([[0], np.nonzero(~same_key)[0] + 1]) if n else np.zeros(0, np.int64)
         self._bounds = np.concatenate([starts, [n]]).astype(np.int64)
         self._tracks = tr
+
+    def _count_skipped(self, report) -> None:
+        """Every row the loader skipped into ``dropped``: malformed lines one by one (with their
+        line numbers), the other reasons in one count each (with their first line)."""
+        listed = Counter()
+        for line, reason, detail in getattr(report, "malformed", ()):
+            self._count_malformed(reason, line, detail)
+            listed[reason] += 1
+        for reason, n in report.skipped.items():
+            rest = n - listed[reason]
+            if rest > 0:
+                first = report.examples.get(reason)
+                self.drop(reason, rest, None if first is None else f"first at line {first}")
 
     @property
     def n_frames(self) -> int:
@@ -199,7 +254,7 @@ def _resumable_text_reader(suffix: str, lines: _NumberedLines):
     return reader
 
 
-class CanLogReplaySource(Source):
+class CanLogReplaySource(_CountsMalformed, Source):
     """Frames from an ARS408 CAN log (read by python-can), one per complete radar cycle.
 
     ``radar``: the decoder's ``Ars408Config`` (its DBC and the sensor id the log was recorded
@@ -230,7 +285,6 @@ class CanLogReplaySource(Source):
     """
 
     READY_CYCLES = 64
-    MAX_MALFORMED_EXAMPLES = 10
     MALFORMED_LINE = "CAN log line skipped: malformed"
     UNREADABLE_RECORD = "CAN log record unreadable: rest of the file skipped"
 
@@ -306,9 +360,7 @@ class CanLogReplaySource(Source):
         if self.config.strict or not self._reader.header_read:
             reason = "malformed CAN log line" if self._reader.header_read else "CAN log header unreadable"
             raise DataFormatError(self.path, f"{reason} ({what})", line=line) from exc
-        if len(self.malformed_lines) < self.MAX_MALFORMED_EXAMPLES:
-            self.malformed_lines.append((line, what))
-        self.drop(self.MALFORMED_LINE, 1, f"line {line}: {what}")
+        self._count_malformed(self.MALFORMED_LINE, line, what)
         return True
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:

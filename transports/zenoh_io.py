@@ -4,7 +4,9 @@ Key expressions (configurable in ``ZenohConfig``):
 
 - sources subscribe on ``tracks_key`` (default ``hit/tracks/**``);
 - track publishers (replay) put on ``hit/tracks/<source>``;
-- predictions go to ``hit/predictions/<source>``, diagnostics to ``hit/diagnostics/<node>``.
+- predictions go to ``hit/predictions/<source>``, diagnostics to ``hit/diagnostics/<node>``;
+- shards (``ZenohConfig.shards``, docs/scale-out.md): tracks of shard S on
+  ``hit/tracks/S/<source>``, its predictions on ``hit/predictions/S/<source>``.
 
 Payloads are ``transports.wire`` messages (binary by default, JSON with
 ``wire_format="json"``; the Zenoh encoding is ``application/octet-stream`` resp.
@@ -130,7 +132,10 @@ class ZenohConfig:
     an input gap even when no ``seq`` is missing;
     tls: the TLS files (``TlsFiles``) of ``tls/`` endpoints (needed by them; None: plain TCP);
     access_control: a router's Zenoh ACL section (a dict as zenoh's ``access_control``
-    config, e.g. ``transports.acl.load_policy()``; None: no ACL); router mode only.
+    config, e.g. ``transports.acl.load_policy()``; None: no ACL); router mode only;
+    shards: shard names (each one key chunk, distinct); when given, a source subscribes to
+    ``<tracks_prefix>/<shard>/**`` of each shard instead of ``tracks_key`` and records the
+    shard of every source it hears (``ZenohSource.shard_of``; see ``shard_tracks_key``).
     """
 
     mode: str = checked("client", choices=MODES)
@@ -150,11 +155,18 @@ class ZenohConfig:
     gap_report_s: float = checked(1.0, gt=0, unit="s")
     tls: TlsFiles | None = None
     access_control: dict | None = None
+    shards: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "connect", tuple(self.connect))
         object.__setattr__(self, "listen", tuple(self.listen))
+        object.__setattr__(self, "shards", tuple(self.shards))
         check_fields(self)
+        for shard in self.shards:
+            if not isinstance(shard, str) or not _KEY_CHUNK.match(shard):
+                bad(self, "shards", f"shard {shard!r} must be one key chunk (no '/', '*', '$', '?', '#', spaces)")
+        if len(set(self.shards)) != len(self.shards):
+            bad(self, "shards", f"names a shard twice: {list(self.shards)}")
         for e in (*self.connect, *self.listen):
             check_endpoint(e)
         if self.mode == "client" and not self.connect:
@@ -303,6 +315,23 @@ def pick_free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def shard_tracks_key(shard: str, tracks_prefix: str = "hit/tracks") -> str:
+    """The key expression of a shard's track frames, ``<tracks_prefix>/<shard>/**`` (a shard's
+    publishers put on ``<tracks_prefix>/<shard>/<source>``: a ``ZenohSink`` with
+    ``tracks_prefix=shard_tracks_prefix(shard)``)."""
+    return f"{shard_tracks_prefix(shard, tracks_prefix)}/**"
+
+
+def shard_tracks_prefix(shard: str, tracks_prefix: str = "hit/tracks") -> str:
+    """Where a shard's track publishers put: ``<tracks_prefix>/<shard>``."""
+    return f"{tracks_prefix}/{_key_chunk(shard, 'shard name')}"
+
+
+def shard_predictions_prefix(shard: str, predictions_prefix: str = "hit/predictions") -> str:
+    """Where the predictions of a shard go: ``<predictions_prefix>/<shard>`` (then ``/<source>``)."""
+    return f"{predictions_prefix}/{_key_chunk(shard, 'shard name')}"
 
 
 def _key_chunk(name: str, what: str) -> str:
@@ -460,15 +489,19 @@ class InputGap:
 
 
 class ZenohSource(Source):
-    """Track frames from ``tracks_key``. ``session``: share an open session (not closed
-    here); otherwise one is opened from the config. Payloads that do not decode or are not
-    track frames are dropped and counted by reason."""
+    """Track frames from ``tracks_key`` (or, with ``config.shards``, from each shard's
+    ``shard_tracks_key``). ``session``: share an open session (not closed here); otherwise
+    one is opened from the config. Payloads that do not decode or are not track frames are
+    dropped and counted by reason. With shards, ``shard_of`` maps each source id to the shard
+    its first frame came on; a later frame of that source on another shard is dropped
+    (``dropped["source on a second shard"]``: one source's frames are one track history)."""
 
     def __init__(self, config: ZenohConfig | None = None, *, session=None, **overrides):
         self.config = checked_replace(config or ZenohConfig(), overrides, "ZenohSource")
         super().__init__(f"zenoh:{self.config.tracks_key}")
         self._session, self._own = session, session is None
-        self._sub = None
+        self._subs: list = []
+        self.shard_of: dict[str, str] = {}                    # source id -> shard (with config.shards)
         self._queue = DropOldestQueue(self.config.queue_size, what="ZenohConfig.queue_size")
         self.link: LinkMonitor | None = None
         self.gaps: deque[InputGap] = deque(maxlen=1000)      # the newest 1000; counts keep the totals
@@ -476,19 +509,28 @@ class ZenohSource(Source):
         self._gap_log_at: float | None = None
         self._gap_log_pending = 0
 
-    def _on_sample(self, sample) -> None:  # runs on a zenoh thread: copy and queue only
-        if not self._queue.put((sample.payload.to_bytes(), time.monotonic())):
+    def _on_sample(self, sample, shard: str | None = None) -> None:  # a zenoh thread: copy and queue only
+        if not self._queue.put((sample.payload.to_bytes(), time.monotonic(), shard)):
             self.drop("receive queue full: oldest dropped")
+
+    def _subscriptions(self) -> list[tuple[str, str | None]]:
+        """(key expression, shard or None) of each subscriber this source declares."""
+        c = self.config
+        if not c.shards:
+            return [(c.tracks_key, None)]
+        return [(shard_tracks_key(s, c.tracks_prefix), s) for s in c.shards]
 
     def _open(self) -> None:
         if self._session is None:
             self._session = open_session(self.config)
         self.link = LinkMonitor(self._session, self.counts, self.name)
-        self._sub = self._session.declare_subscriber(self.config.tracks_key, self._on_sample)
+        for key, shard in self._subscriptions():
+            on_sample = self._on_sample if shard is None else (lambda s, _shard=shard: self._on_sample(s, _shard))
+            self._subs.append(self._session.declare_subscriber(key, on_sample))
 
     def _close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
         if self.link is not None:
             self.link.close()
         if self._own and self._session is not None:
@@ -501,8 +543,12 @@ class ZenohSource(Source):
             item = self._queue.get(left)
             if item is None:
                 return None
-            payload, arrival = item
+            payload, arrival, shard = item
             frame = self._accept(payload)
+            if frame is not None and shard is not None and self.shard_of.setdefault(frame.source, shard) != shard:
+                self.drop("source on a second shard", detail=f"source {frame.source!r} of shard "
+                          f"{self.shard_of[frame.source]!r} also published on shard {shard!r}")
+                continue
             if frame is not None:
                 self._check_continuity(frame, arrival)
                 return frame

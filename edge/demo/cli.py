@@ -99,6 +99,7 @@ class DemoConfig:
     idle_s: float = 2.0
     timeout_s: float | None = None
     secure: bool = checked(False, choices=(False, True))
+    mcap: Path | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -128,12 +129,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="hard limit on the streaming phase")
     p.add_argument("--secure", action="store_true",
                    help="mutual TLS (certificates made in OUT/certs) + the shipped Zenoh ACL policy (docs/security.md)")
+    p.add_argument("--mcap", type=Path, default=None, metavar="FILE.mcap",
+                   help="also write the answers as a Foxglove scene (foxglove.SceneUpdate: one entity per object, "
+                        "one line per mode with opacity = its probability, 1-sigma ellipses at 1/3/5 s; the "
+                        "[ros2] extra; docs/ros2.md)")
 
 
 def config_from_args(args) -> DemoConfig:
     return DemoConfig(data=args.data, start_s=args.start, duration_s=args.duration, speed=args.speed,
                       model=args.model, out=args.out, n_plot=args.plot_objects, wire_format=args.wire_format,
-                      timeout_s=args.timeout, secure=args.secure)
+                      timeout_s=args.timeout, secure=args.secure, mcap=args.mcap)
 
 
 #: hit.data.split's period names, as the summary words them
@@ -363,7 +368,7 @@ def stream(cfg: DemoConfig, clip_path: Path, n_frames: int, deadline_ms: float, 
         runtime = subprocess.Popen(runtime_command(router.endpoint, cfg, deadline_ms, sec.runtime if sec else None),
                                    stdout=rt_log, stderr=subprocess.STDOUT, env=env)
         publisher = None
-        watcher = None
+        watcher = recorder = None
         try:
             source_key = f"hit/tracks/{truth.source_name}"
             print(f"[2/3] router {router.endpoint}; runtime pid {runtime.pid} (hit-edge run --source zenoh "
@@ -372,6 +377,10 @@ def stream(cfg: DemoConfig, clip_path: Path, n_frames: int, deadline_ms: float, 
             if cfg.settle_s > 0:
                 time.sleep(cfg.settle_s)
             watcher = Watcher(session, truth.table, sample_every=SAMPLE_EVERY)
+            if cfg.mcap is not None:
+                from transports.ros2.foxglove import DemoRecorder
+
+                recorder = DemoRecorder(session, cfg.mcap)
             publisher = subprocess.Popen(publisher_command(router.endpoint, clip_path, cfg,
                                                            sec.publisher if sec else None),
                                          stdout=pub_log, stderr=subprocess.STDOUT, env=env)
@@ -415,6 +424,7 @@ def stream(cfg: DemoConfig, clip_path: Path, n_frames: int, deadline_ms: float, 
             _stop(runtime)
             if watcher is not None:
                 watcher.close()
+            scene_messages = recorder.close() if recorder is not None else None
     if runtime.returncode not in (0, -signal.SIGINT):
         raise HitEdgeError(f"the runtime failed (code {runtime.returncode}):\n{_tail(out / 'runtime.log')}")
     c = watcher.counts
@@ -441,6 +451,8 @@ def stream(cfg: DemoConfig, clip_path: Path, n_frames: int, deadline_ms: float, 
         "runtime summary": _runtime_summary(out / "runtime.log"),
         "secure": sec.describe() if sec else "no (plain TCP on loopback, no access control)",
     }
+    if scene_messages is not None:
+        summary["foxglove scene"] = f"{cfg.mcap}: {scene_messages} foxglove.SceneUpdate messages"
     return summary, watcher.samples
 
 
@@ -545,6 +557,8 @@ def run_demo(cfg: DemoConfig) -> int:
         print(f"plot        {png}")
     else:
         print("plot        none: no object had a model prediction with 5 s of recorded future", file=sys.stderr)
+    if "foxglove scene" in summary:
+        print(f"scene       {summary['foxglove scene']}")
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     print(f"summary     {out / 'summary.json'}; logs {out / 'runtime.log'}, {out / 'publisher.log'}")
     print(f"demo finished in {time.monotonic() - t_all:.1f} s")

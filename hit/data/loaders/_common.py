@@ -13,6 +13,16 @@ Every loader turns its file into flat per-row arrays, then calls these in order:
    the key as track id, the k-th reuse gets ``key + k * stride`` (see ``id_stride``).
 
 The skipped-row counts carry the 1-based file line of the first example.
+
+Malformed lines (``bad_lines``, the NGSIM and SUMO FCD loaders). ``BAD_LINES``: "error" (the
+default) -- a line that breaks the file's structure (wrong field count, a non-number; an XML
+record without a required attribute) raises ``DataFormatError``, a missing / NaN / inf value
+in a required column is skipped and counted; "skip" -- every malformed line (those, and a
+missing / NaN / inf value or a negative id) is skipped, counted by reason and listed in
+``SourceLoadReport.malformed`` with its line, and the rest of the file is read; "strict" --
+the first malformed line (in file order) raises ``DataFormatError`` naming file, line and
+reason (``raise_first_malformed``). Duplicate, out-of-order and blank lines are content in
+every mode (skipped and counted as above).
 """
 from __future__ import annotations
 
@@ -22,7 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hit.errors import ConfigError, DataFormatError
 from hit.schema import LoadReport, Tracks
+
+#: the ``bad_lines`` modes of the NGSIM and SUMO FCD loaders (module docstring)
+BAD_LINES = ("error", "skip", "strict")
 
 
 @dataclass
@@ -33,7 +47,9 @@ class SourceLoadReport(LoadReport):
     no length"), with ``flag_examples`` (first line). ``notes``: free-text remarks
     (clock form, id splits). ``track_ids``: source object id (str, as written in the
     file) -> int64 track id, for sources whose ids are not plain integers (SUMO).
-    ``split_tracks``: number of extra tracks made by splitting reused ids.
+    ``split_tracks``: number of extra tracks made by splitting reused ids. ``malformed``:
+    the lines skipped as malformed (``bad_lines`` "skip" / "strict"), as (1-based line,
+    reason, detail) in file order; each is also counted in ``skipped`` under its reason.
     """
 
     flagged: Counter = field(default_factory=Counter)
@@ -41,6 +57,12 @@ class SourceLoadReport(LoadReport):
     notes: list[str] = field(default_factory=list)
     track_ids: dict[str, int] = field(default_factory=dict)
     split_tracks: int = 0
+    malformed: list[tuple[int, str, str]] = field(default_factory=list)
+
+    def skip_malformed(self, line: int, reason: str, detail: str) -> None:
+        """Count one malformed line under ``reason`` and list it (line, reason, detail)."""
+        self.skip(reason, 1, line)
+        self.malformed.append((int(line), reason, detail))
 
     def flag(self, reason: str, count: int = 1, line: int | None = None) -> None:
         if count <= 0:
@@ -66,12 +88,20 @@ def source_name(path) -> str:
     return Path(name).stem
 
 
+def check_bad_lines(bad_lines: str) -> None:
+    """ConfigError unless ``bad_lines`` is one of ``BAD_LINES``."""
+    if bad_lines not in BAD_LINES:
+        raise ConfigError(f"bad_lines must be one of {list(BAD_LINES)}, got {bad_lines!r}")
+
+
 def drop_nonfinite(cols: dict[str, np.ndarray], required: list[str], line: np.ndarray,
-                   report: LoadReport, labels: dict[str, str] | None = None) -> np.ndarray:
+                   report: LoadReport, labels: dict[str, str] | None = None, listing: bool = False) -> np.ndarray:
     """Boolean keep-mask over rows: False where a required column is not finite.
 
     Each skipped row is counted once, under the first required column (in ``required``
     order) that is bad; ``labels`` maps a key of ``cols`` to the name the file uses.
+    ``listing`` (a ``SourceLoadReport`` read with ``bad_lines`` "skip" / "strict"): each
+    skipped row is also listed in ``report.malformed`` with its line.
     """
     labels = labels or {}
     n = line.shape[0]
@@ -79,10 +109,48 @@ def drop_nonfinite(cols: dict[str, np.ndarray], required: list[str], line: np.nd
     for name in required:
         bad = keep & ~np.isfinite(cols[name])
         if bad.any():
-            report.skip(f"missing or NaN value in column {labels.get(name, name)!r}", int(bad.sum()),
-                        int(line[np.argmax(bad)]))
+            label = labels.get(name, name)
+            reason = f"missing or NaN value in column {label!r}"
+            if listing:
+                for i in np.nonzero(bad)[0].tolist():
+                    v = cols[name][i]
+                    report.skip_malformed(int(line[i]), reason, f"{label} is {'empty or NaN' if np.isnan(v) else v}")
+            else:
+                report.skip(reason, int(bad.sum()), int(line[np.argmax(bad)]))
             keep &= ~bad
     return keep
+
+
+def drop_negative(cols: dict[str, np.ndarray], names: list[str], line: np.ndarray, report: SourceLoadReport,
+                  labels: dict[str, str] | None = None, listing: bool = False) -> np.ndarray:
+    """Boolean keep-mask over rows: False where a column of ``names`` (ids, frame numbers:
+    never negative) is below 0; counted (and with ``listing`` listed) like ``drop_nonfinite``,
+    as "negative value in column 'X'". NaN counts as not negative."""
+    labels = labels or {}
+    keep = np.ones(line.shape[0], dtype=bool)
+    for name in names:
+        with np.errstate(invalid="ignore"):
+            bad = keep & (cols[name] < 0)
+        if bad.any():
+            label = labels.get(name, name)
+            reason = f"negative value in column {label!r}"
+            if listing:
+                for i in np.nonzero(bad)[0].tolist():
+                    report.skip_malformed(int(line[i]), reason, f"{label} is {cols[name][i]:g}")
+            else:
+                report.skip(reason, int(bad.sum()), int(line[np.argmax(bad)]))
+            keep &= ~bad
+    return keep
+
+
+def raise_first_malformed(path, report: SourceLoadReport, bad_lines: str, whole: tuple[str, ...] = ()) -> None:
+    """Sort ``report.malformed`` into file order; with ``bad_lines="strict"`` raise
+    ``DataFormatError`` for the first one (file, line, "reason (detail)"; for a reason in
+    ``whole`` the detail alone, which then is the whole message)."""
+    report.malformed.sort(key=lambda m: m[0])
+    if bad_lines == "strict" and report.malformed:
+        line, reason, detail = report.malformed[0]
+        raise DataFormatError(path, detail if reason in whole else f"{reason} ({detail})", line=line)
 
 
 def clean_order(key: np.ndarray, t: np.ndarray, line: np.ndarray, report: LoadReport,

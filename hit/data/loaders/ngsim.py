@@ -42,10 +42,18 @@ vehicle); the k-th reuse gets ``track_id = Vehicle_ID + k * stride`` (stride =
 1,000,000 unless ids are larger), counted in ``report.split_tracks`` and noted.
 
 Skipped rows (counted by reason in the report, with the first line): missing/NaN
-value in a required column, duplicate (Vehicle_ID, time) (the first row in file order
-is kept), and with ``strict_order=True`` rows whose time goes back within a vehicle
-in file order (default False: NGSIM samples are often not in time order; rows are
-sorted). Fatal format errors: see ``hit.data.loaders._csv``.
+value in a required column, a negative Vehicle_ID or Frame_ID, duplicate (Vehicle_ID, time)
+(the first row in file order is kept), and with ``strict_order=True`` rows whose time goes
+back within a vehicle in file order (default False: NGSIM samples are often not in time
+order; rows are sorted). Fatal format errors: see ``hit.data.loaders._csv``.
+
+Malformed lines (``bad_lines``, ``hit.data.loaders._common``): "error" (default) as above;
+"skip" -- a line with the wrong number of fields, a cell that is not a number (an integer),
+not UTF-8 or with a NUL byte, a missing / NaN / inf value in a required column or a negative
+id is skipped, counted by reason and listed with its line in ``report.malformed``, and every
+other line is loaded (a clean file is parsed by the same vectorised path; only a chunk with a
+bad line is re-read line by line); "strict" -- the first such line raises ``DataFormatError``
+with file, line and reason (reading stops after the chunk of the first structural problem).
 """
 from __future__ import annotations
 
@@ -57,10 +65,13 @@ from hit.schema import ObjectClass, Tracks
 from . import _kinematics as kin
 from ._common import (
     SourceLoadReport,
+    check_bad_lines,
     clean_order,
+    drop_negative,
     drop_nonfinite,
     flag_unterminated,
     make_tracks,
+    raise_first_malformed,
     segment_starts,
     source_name,
     split_tracks,
@@ -84,24 +95,26 @@ V_CLASS = {1: ObjectClass.MOTORCYCLE, 2: ObjectClass.CAR, 3: ObjectClass.TRUCK}
 
 def load_ngsim_native(path, *, name: str | None = None, position: str = "centre", clock: str = "auto",
                       split_gap_s: float = 5.0, strict_order: bool = False,
-                      progress: bool | None = None) -> tuple[Tracks, SourceLoadReport]:
+                      progress: bool | None = None, bad_lines: str = "error") -> tuple[Tracks, SourceLoadReport]:
     """Load a native NGSIM CSV (25 columns, feet, ft/s, ft/s^2, Global_Time in ms).
 
     Returns (Tracks sorted by (track_id, t), report). Units converted exactly:
     feet * 0.3048 -> m (positions, v_length -> length, v_Width -> width), ft/s -> m/s,
     ft/s^2 -> m/s^2. lane = Lane_ID; cls from v_Class (1 motorcycle, 2 car, 3 truck,
     other -> UNKNOWN, flagged). ``position``: "centre" (default) or "front" (raw
-    Local_X/Y); ``clock``: "auto", "epoch_ms" or "scaled" (see module docstring).
+    Local_X/Y); ``clock``: "auto", "epoch_ms" or "scaled"; ``bad_lines``: "error", "skip" or
+    "strict" (see module docstring).
     """
     if position not in ("centre", "front"):
         raise ConfigError(f"position must be 'centre' or 'front', got {position!r}")
+    check_bad_lines(bad_lines)
     report = SourceLoadReport(path=str(path))
     table = read_csv(
         path,
         numeric=("Local_X", "Local_Y", "v_length", "v_Width", "v_Vel", "v_Acc"),
         integer=("Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "v_Class", "Lane_ID"),
         optional=("Total_Frames",),
-        progress=progress,
+        progress=progress, **_csv_mode(bad_lines),
     )
     c = table.cols
     raw = {
@@ -116,25 +129,28 @@ def load_ngsim_native(path, *, name: str | None = None, position: str = "centre"
     names = {"vid": "Vehicle_ID", "frame": "Frame_ID", "gt": "Global_Time", "x": "Local_X", "y": "Local_Y",
              "speed": "v_Vel", "accel": "v_Acc"}
     return _finish(raw, required, names, table, report, name or source_name(path), clock=clock,
-                   split_gap_s=split_gap_s, strict_order=strict_order, to_centre=(position == "centre"))
+                   split_gap_s=split_gap_s, strict_order=strict_order, to_centre=(position == "centre"),
+                   bad_lines=bad_lines)
 
 
 def load_ngsim_us101_extract(path, *, name: str | None = None, clock: str = "auto", split_gap_s: float = 5.0,
-                             strict_order: bool = False,
-                             progress: bool | None = None) -> tuple[Tracks, SourceLoadReport]:
+                             strict_order: bool = False, progress: bool | None = None,
+                             bad_lines: str = "error") -> tuple[Tracks, SourceLoadReport]:
     """Load the metric NGSIM US-101 extract (``us101-0750-extract.csv``: metres, m/s, m/s^2).
 
     Time is keyed on Global_Time (epoch ms) because Frame_ID restarts per 15-minute
     file. No lane (-1), no size (NaN), no class (UNKNOWN); positions are the front
-    centre (no length to move them). Returns (Tracks sorted, report).
+    centre (no length to move them). ``bad_lines``: "error", "skip" or "strict" (module
+    docstring). Returns (Tracks sorted, report).
     """
+    check_bad_lines(bad_lines)
     report = SourceLoadReport(path=str(path))
     table = read_csv(
         path,
         numeric=("local_x(m)", "local_y(m)", "v_Vel(m)", "v_Acc(m)"),
         integer=("Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time"),
         optional=("Frame_ID", "Total_Frames"),
-        progress=progress,
+        progress=progress, **_csv_mode(bad_lines),
     )
     c = table.cols
     n = len(table)
@@ -148,22 +164,36 @@ def load_ngsim_us101_extract(path, *, name: str | None = None, clock: str = "aut
     required = ["vid", "gt", "x", "y", "speed", "accel"]
     names = {"vid": "Vehicle_ID", "gt": "Global_Time", "x": "local_x(m)", "y": "local_y(m)",
              "speed": "v_Vel(m)", "accel": "v_Acc(m)"}
+    names["frame"] = "Frame_ID"
     tracks, report = _finish(raw, required, names, table, report, name or source_name(path), clock=clock,
-                             split_gap_s=split_gap_s, strict_order=strict_order, to_centre=False)
+                             split_gap_s=split_gap_s, strict_order=strict_order, to_centre=False,
+                             bad_lines=bad_lines)
     if len(tracks):
         report.notes.append("positions are the vehicle's front centre (the extract has no vehicle length)")
     return tracks, report
 
 
-def _finish(raw, required, names, table, report, source, *, clock, split_gap_s, strict_order, to_centre):
+def _csv_mode(bad_lines: str) -> dict:
+    """``read_csv`` options for a loader's ``bad_lines`` mode."""
+    return {"bad_lines": "error" if bad_lines == "error" else "skip", "stop_after_bad": bad_lines == "strict"}
+
+
+def _finish(raw, required, names, table, report, source, *, clock, split_gap_s, strict_order, to_centre,
+            bad_lines="error"):
     if clock not in ("auto", "epoch_ms", "scaled"):
         raise ConfigError(f"clock must be 'auto', 'epoch_ms' or 'scaled', got {clock!r}")
-    report.rows_read = len(table) + table.blank_lines
+    report.rows_read = len(table) + table.blank_lines + len(table.malformed)
     if table.blank_lines:
         report.skip("blank line", table.blank_lines, table.first_blank_line)
+    for ln, reason, detail in table.malformed:
+        report.skip_malformed(ln, reason, detail)
     flag_unterminated(table, report)
     line = table.line
-    keep = drop_nonfinite(raw, required, line, report, labels=names)
+    listing = bad_lines != "error"
+    keep = drop_nonfinite(raw, required, line, report, labels=names, listing=listing)
+    keep &= drop_negative({k: np.where(keep, raw[k], np.nan) for k in ("vid", "frame")}, ["vid", "frame"], line,
+                          report, labels=names, listing=listing)
+    raise_first_malformed(table.path, report, bad_lines)
     sel = np.nonzero(keep)[0]
     r = {k: v[sel] for k, v in raw.items()}
     line = line[sel]

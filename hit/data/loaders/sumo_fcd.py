@@ -37,6 +37,17 @@ reported with its line; memory stays bounded to the output arrays.
 Fatal: malformed or truncated XML, a root other than ``fcd-export``, a missing
 required attribute, a non-number. Skipped, counted: NaN values, duplicate (id, time),
 rows whose time goes back within a vehicle (FCD is written in time order).
+
+Malformed records (``bad_lines``, ``hit.data.loaders._common``): "error" (default) as above;
+"skip" -- a ``<vehicle>`` that lacks a required attribute, has one that is not a number or a
+missing / NaN / inf one, or stands outside a ``<timestep>`` (and the vehicles of a
+``<timestep>`` whose time is not a number) is skipped, counted by reason and listed with its
+line in ``report.malformed``; malformed or truncated XML (or a broken gzip stream) ends the
+readable part: every record before the break is loaded and the break is counted once
+(``XML_BREAK`` / ``GZIP_BREAK``) with its line. Clean chunks are converted vectorised as with
+"error"; only a chunk with a bad number is converted value by value. "strict" -- the first
+malformed record (or the break) raises ``DataFormatError`` with file, line and reason. The
+root element and an empty file stay fatal in every mode.
 """
 from __future__ import annotations
 
@@ -55,9 +66,11 @@ from hit.schema import ObjectClass, Tracks
 from . import _kinematics as kin
 from ._common import (
     SourceLoadReport,
+    check_bad_lines,
     clean_order,
     drop_nonfinite,
     make_tracks,
+    raise_first_malformed,
     segment_starts,
     source_name,
 )
@@ -76,27 +89,45 @@ NUMERIC_SUFFIX = re.compile(r"(\d+)$")
 NORMAL_SPAN = 1
 PROGRESS_MIN_BYTES = 64 * 2**20
 
+#: reasons of the records ``bad_lines="skip"`` leaves out (besides "missing or NaN value in column 'X'")
+NOT_A_NUMBER = "malformed <vehicle>: attribute not a number"
+OUTSIDE_TIMESTEP = "malformed <vehicle>: outside a <timestep>"
+TIMESTEP_TIME = "malformed <vehicle>: its <timestep> has no valid time"
+XML_BREAK = "malformed or truncated XML: rest of the file skipped"
+GZIP_BREAK = "broken gzip stream: rest of the file skipped"
+
+
+def lacks_attribute(name: str) -> str:
+    """The skip reason of a ``<vehicle>`` without the required attribute ``name``."""
+    return f"malformed <vehicle>: lacks attribute {name!r}"
+
 
 def load_sumo_fcd(path, road_axis: str = "x", lengths: dict[str, float] | None = None, *,
                   widths: dict[str, float] | None = None, classes: dict[str, int] | None = None,
-                  name: str | None = None, progress: bool | None = None) -> tuple[Tracks, SourceLoadReport]:
+                  name: str | None = None, progress: bool | None = None,
+                  bad_lines: str = "error") -> tuple[Tracks, SourceLoadReport]:
     """Load a SUMO FCD file (``.xml`` or ``.xml.gz``; metres, m/s, m/s^2, s).
 
     ``lengths`` / ``widths``: vType id -> metres, used where the FCD has no
-    ``length`` / ``width`` attribute. Returns (Tracks sorted by (track_id, t), report
-    with ``track_ids`` = SUMO id -> track id).
+    ``length`` / ``width`` attribute. ``bad_lines``: "error", "skip" or "strict" (module
+    docstring). Returns (Tracks sorted by (track_id, t), report with ``track_ids`` = SUMO id
+    -> track id).
     """
     if road_axis not in ROAD_AXES:
         raise ConfigError(f"road_axis must be one of {sorted(ROAD_AXES)}, got {road_axis!r}")
+    check_bad_lines(bad_lines)
     path = Path(path)
     report = SourceLoadReport(path=str(path))
-    rows = _parse(path, report, progress)
+    rows = _parse(path, report, progress, bad_lines)
     lengths = lengths or {}
     widths = widths or {}
     classes = classes or {}
 
     n = len(rows["time"])
-    report.rows_read = n + sum(v for k, v in report.skipped.items() if k.endswith("(not a vehicle)"))
+    for ln, reason, detail in rows["malformed"]:
+        report.skip_malformed(ln, reason, detail)
+    report.rows_read = n + sum(v for k, v in report.skipped.items() if k.endswith("(not a vehicle)")) \
+        + len(rows["malformed"])
     line = rows["line"]
     col = {k: rows[k] for k in ("time", *FLOAT_ATTRS)}
     vidx, tidx, lane = rows["vid"], rows["type"], rows["lane"]
@@ -108,7 +139,8 @@ def load_sumo_fcd(path, road_axis: str = "x", lengths: dict[str, float] | None =
         missing = ~np.isfinite(col[key])
         col[key][missing] = by_type[tidx[missing]] if n else col[key][missing]
 
-    keep = drop_nonfinite(col, ["time", "x", "y", "angle", "speed"], line, report)
+    keep = drop_nonfinite(col, ["time", "x", "y", "angle", "speed"], line, report, listing=bad_lines != "error")
+    raise_first_malformed(path, report, bad_lines, whole=(XML_BREAK, GZIP_BREAK))
     sel = np.nonzero(keep)[0]
 
     # SUMO id -> track id
@@ -196,10 +228,14 @@ CHUNK_ROWS = 200_000
 
 
 class _Columns:
-    """Per-row attribute strings of the current chunk, converted to numbers every CHUNK_ROWS rows."""
+    """Per-row attribute strings of the current chunk, converted to numbers every CHUNK_ROWS rows;
+    ``skip_bad``: a row with a non-number is left out and listed in ``malformed`` (line, reason,
+    detail) instead of raising."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, skip_bad: bool = False):
         self.path = path
+        self.skip_bad = skip_bad
+        self.malformed: list[tuple[int, str, str]] = []
         self.raw = {k: [] for k in (*FLOAT_ATTRS, "time", "id", "type", "lane", "line")}
         self.parts = {k: [] for k in (*FLOAT_ATTRS, "time", "vid", "type", "lane", "line")}
         self.vid_index: dict[str, int] = {}
@@ -214,9 +250,14 @@ class _Columns:
         if not raw["line"]:
             return
         line = np.array(raw["line"], dtype=np.int64)
-        for k in FLOAT_ATTRS:
-            self.parts[k].append(self._floats(raw[k], line, k))
-        self.parts["time"].append(np.array(raw["time"], dtype=np.float64))
+        failed: list[str] = []
+        floats = {k: self._floats(raw[k], line, k, failed) for k in FLOAT_ATTRS}
+        floats["time"] = np.array(raw["time"], dtype=np.float64)
+        if failed:
+            self._drop_non_numbers(floats, line, failed)
+            line = np.array(raw["line"], dtype=np.int64)
+        for k, v in floats.items():
+            self.parts[k].append(v)
         vi, ti, lc = self.vid_index, self.type_index, self.lane_cache
         self.parts["vid"].append(np.array([vi.setdefault(v, len(vi)) for v in raw["id"]], dtype=np.int64))
         self.parts["type"].append(np.array([ti.setdefault(v, len(ti)) for v in raw["type"]], dtype=np.int64))
@@ -226,11 +267,39 @@ class _Columns:
         for v in raw.values():
             v.clear()
 
-    def _floats(self, cells: list, line: np.ndarray, name: str) -> np.ndarray:
+    def _drop_non_numbers(self, floats: dict[str, np.ndarray], line: np.ndarray, failed: list[str]) -> None:
+        """Leave out the rows of the chunk whose attribute of ``failed`` did not convert (NaN in
+        ``floats`` where the text is no NaN), listing each in ``malformed``; ``floats`` and
+        ``raw`` are cut to the good rows in place."""
+        bad: dict[int, str] = {}
+        for k in failed:
+            for i in np.nonzero(np.isnan(floats[k]))[0].tolist():
+                c = self.raw[k][i]
+                if i not in bad and not _is_nan_text(c):
+                    bad[i] = f"{k}: expected a number, got {c!r}"
+        if not bad:
+            return
+        for i in sorted(bad):
+            self.malformed.append((int(line[i]), NOT_A_NUMBER, bad[i]))
+        ok = np.ones(line.shape[0], dtype=bool)
+        ok[list(bad)] = False
+        for k in floats:
+            floats[k] = floats[k][ok]
+        keep = np.nonzero(ok)[0].tolist()
+        for k, v in self.raw.items():
+            if k not in floats:
+                v[:] = [v[i] for i in keep]
+
+    def _floats(self, cells: list, line: np.ndarray, name: str, failed: list[str]) -> np.ndarray:
+        """float64 of ``cells``; a non-number raises (``skip_bad``: becomes NaN, ``name`` is
+        added to ``failed`` for ``_drop_non_numbers``)."""
         try:
             return np.array(cells, dtype=np.float64)
         except (ValueError, TypeError):
             pass
+        if self.skip_bad:
+            failed.append(name)
+            return np.array([_float_or_nan(c) for c in cells], dtype=np.float64)
         for i, c in enumerate(cells):  # find the first bad one, for the message
             try:
                 float(c)
@@ -247,7 +316,23 @@ class _Columns:
             out[k] = np.concatenate(parts) if parts else np.zeros(0, dtype)
         out["vid_names"] = list(self.vid_index)
         out["type_names"] = list(self.type_index)
+        out["malformed"] = sorted(self.malformed)
         return out
+
+
+def _float_or_nan(text: str) -> float:
+    try:
+        return float(text)
+    except (ValueError, TypeError):
+        return float("nan")
+
+
+def _is_nan_text(text: str) -> bool:
+    """True if ``text`` converts to NaN (a NaN value, not a non-number)."""
+    try:
+        return np.isnan(float(text))
+    except (ValueError, TypeError):
+        return False
 
 
 def _lane_index(lane: str) -> int:
@@ -256,30 +341,40 @@ def _lane_index(lane: str) -> int:
     return int(idx) if idx.isdigit() else -1
 
 
-def _parse(path: Path, report: SourceLoadReport, progress: bool | None) -> dict:
-    """Stream the FCD file into flat arrays plus the id / type name tables (first-appearance order)."""
-    cols = _Columns(path)
+def _parse(path: Path, report: SourceLoadReport, progress: bool | None, bad_lines: str = "error") -> dict:
+    """Stream the FCD file into flat arrays plus the id / type name tables (first-appearance order)
+    and the malformed records (``bad_lines`` "skip" / "strict": (line, reason, detail))."""
+    skip_bad = bad_lines != "error"
+    cols = _Columns(path, skip_bad)
     raw = cols.raw
     ap = {k: v.append for k, v in raw.items()}
     ap_x, ap_y, ap_angle, ap_speed = ap["x"], ap["y"], ap["angle"], ap["speed"]
     ap_acc, ap_len, ap_wid, ap_time = ap["acceleration"], ap["length"], ap["width"], ap["time"]
     ap_id, ap_type, ap_lane, ap_line = ap["id"], ap["type"], ap["lane"], ap["line"]
-    state = {"time": 0.0, "root": None, "in_timestep": False}
+    state = {"time": 0.0, "root": None, "in_timestep": False, "bad_time": None}
     p = expat.ParserCreate()
 
     def fail(reason, column=None):
         raise DataFormatError(path, reason, line=p.CurrentLineNumber, column=column)
 
+    def reject(reason, message, column=None):
+        """A malformed record: fatal (``bad_lines="error"``), else listed and skipped."""
+        if not skip_bad:
+            fail(message, column)
+        cols.malformed.append((p.CurrentLineNumber, reason, message))
+
     def start(tag, a):
         if tag == "vehicle":
             if not state["in_timestep"]:
-                fail("<vehicle> outside a <timestep>")
+                return reject(OUTSIDE_TIMESTEP, "<vehicle> outside a <timestep>")
+            if state["bad_time"] is not None:
+                return reject(TIMESTEP_TIME, state["bad_time"], "time")
             vid = a.get("id")
             if vid is None:
-                fail("<vehicle> lacks attribute 'id'", "id")
+                return reject(lacks_attribute("id"), "<vehicle> lacks attribute 'id'", "id")
             for k in REQUIRED[1:]:
                 if k not in a:
-                    fail(f"<vehicle> lacks attribute {k!r}", k)
+                    return reject(lacks_attribute(k), f"<vehicle> lacks attribute {k!r}", k)
             ap_time(state["time"])
             ap_x(a["x"])
             ap_y(a["y"])
@@ -296,13 +391,18 @@ def _parse(path: Path, report: SourceLoadReport, progress: bool | None) -> dict:
                 cols.flush()
         elif tag == "timestep":
             tv = a.get("time")
+            state["in_timestep"], state["bad_time"] = True, None
             if tv is None:
-                fail("<timestep> lacks attribute 'time'", "time")
+                if not skip_bad:
+                    fail("<timestep> lacks attribute 'time'", "time")
+                state["bad_time"] = f"its <timestep> (line {p.CurrentLineNumber}) lacks attribute 'time'"
+                return None
             try:
                 state["time"] = float(tv)
             except ValueError:
-                fail(f"expected a number, got {tv!r}", "time")
-            state["in_timestep"] = True
+                if not skip_bad:
+                    fail(f"expected a number, got {tv!r}", "time")
+                state["bad_time"] = f"its <timestep> (line {p.CurrentLineNumber}) has time {tv!r}, not a number"
         elif state["root"] is None:
             state["root"] = tag
             if tag != "fcd-export":
@@ -328,24 +428,31 @@ def _parse(path: Path, report: SourceLoadReport, progress: bool | None) -> dict:
                      leave=False) as bar:
             under = f.fileobj if gz else f
             last = 0
-            while True:
-                block = f.read(1 << 20)
+            stopped = False
+            while not stopped:
+                block = f.read1(1 << 20)     # read1: what a broken gzip stream gave before the break is parsed
                 if not block:
                     break
                 p.Parse(block, False)
                 pos = under.tell()
                 bar.update(max(0, pos - last))
                 last = pos
-            p.Parse(b"", True)
+                stopped = bad_lines == "strict" and bool(cols.malformed)    # it raises: no need to read on
+            if not stopped:
+                p.Parse(b"", True)
     except expat.ExpatError as exc:
         reason = expat.ErrorString(exc.code)
         cut = {expat.errors.codes[expat.errors.XML_ERROR_NO_ELEMENTS],
                expat.errors.codes[expat.errors.XML_ERROR_UNCLOSED_TOKEN]}
         hint = " (file truncated?)" if exc.code in cut else ""
-        raise DataFormatError(path, f"malformed XML: {reason}{hint} (column {exc.offset + 1})",
-                              line=exc.lineno) from exc
+        message = f"malformed XML: {reason}{hint} (column {exc.offset + 1})"
+        if not skip_bad or state["root"] is None:
+            raise DataFormatError(path, message, line=exc.lineno) from exc
+        cols.malformed.append((exc.lineno, XML_BREAK, message))
     except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
-        raise DataFormatError(path, f"broken gzip stream ({exc})") from exc
+        if not skip_bad or state["root"] is None:
+            raise DataFormatError(path, f"broken gzip stream ({exc})") from exc
+        cols.malformed.append((p.CurrentLineNumber, GZIP_BREAK, f"broken gzip stream ({exc})"))
     if state["root"] is None:
         raise DataFormatError(path, "empty file, expected <fcd-export>", line=1)
     return cols.result()
