@@ -49,7 +49,11 @@ def test_loop_answers_every_frame_of_us101_replay(onnx_path, us101_path, us101_f
                      # a queue for every answer: this test is about answering each frame; a publisher
                      # thread starved on a loaded machine must not drop any (dropping under a slow
                      # sink is test_slow_sink_never_blocks_the_loop's subject)
-                     loop=LoopConfig(answer="every", deadline_ms=50.0, warmup=False, publish_queue=2 * N_FRAMES))
+                     # gc_freeze off: the loop's start-up full collection over this process (torch loaded) can
+                     # take most of a second on a loaded host, while the replay thread already publishes; the
+                     # frames then queue and the cyclic times below measure the backlog, not the pace
+                     loop=LoopConfig(answer="every", deadline_ms=50.0, warmup=False, publish_queue=2 * N_FRAMES,
+                                     gc_freeze=False))
     rt = EdgeRuntime(cfg)
     tracks_in, preds_out = InprocChannel(4 * N_FRAMES), InprocChannel(4 * N_FRAMES)
     rt.warmup()

@@ -17,10 +17,8 @@ import numpy as np
 import pytest
 
 from hit import paths
-from hit.data.loaders import load
-from hit.data.store import save_tracks
-from transports.replay import TracksReplaySource
 from transports.zenoh_io import EmbeddedRouter, pick_free_port
+from process_helpers import kill_all, us101_clip
 
 pytest.importorskip("rosbags")
 
@@ -89,24 +87,11 @@ SUBSCRIBER = textwrap.dedent("""
 """)
 
 
-def _kill(*procs):
-    for p in procs:
-        if p is not None and p.poll() is None:
-            p.kill()
-            p.wait(5)
-
-
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory, us101_path):
-    tracks, _ = load(us101_path)
-    t = np.unique(tracks.t)
-    t_first = t[np.searchsorted(t, t[0] + CLIP_START_S)]
-    keep = (tracks.t >= t_first) & (tracks.t <= t[np.searchsorted(t, t_first) + N_FRAMES - 1])
-    path = save_tracks(tmp_path_factory.mktemp("ros2_roundtrip") / "clip.npz", tracks.take(np.nonzero(keep)[0]))
-    with TracksReplaySource(path) as src:
-        frames = list(src)
-    assert len(frames) == N_FRAMES
-    return path, frames
+    """N_FRAMES frames of the US-101 extract from CLIP_START_S, as an .npz the publisher plays,
+    and the frames a local replay of it yields (what the runtime must answer)."""
+    return us101_clip(us101_path, CLIP_START_S, N_FRAMES, tmp_path_factory.mktemp("ros2_roundtrip"))
 
 
 def test_tracked_objects_in_predicted_objects_out_three_processes(clip, tmp_path):
@@ -114,7 +99,7 @@ def test_tracked_objects_in_predicted_objects_out_three_processes(clip, tmp_path
 
     clip_path, frames = clip
     cfg = tmp_path / "edge.json"
-    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.FP32_ONNX)},
+    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.RUNTIME_ONNX)},
                                "loop": {"answer": "every", "publish_full": "wait", "deadline_ms": 1000.0}}))
     sub = rt = pub = None
     with EmbeddedRouter(pick_free_port()) as router:
@@ -133,7 +118,7 @@ def test_tracked_objects_in_predicted_objects_out_three_processes(clip, tmp_path
             sub_out, sub_err = sub.communicate(timeout=180)
             _, rt_err = rt.communicate(timeout=60)
         finally:
-            _kill(pub, sub, rt)
+            kill_all(pub, sub, rt)
     assert pub.returncode == 0, pub_err + pub_out
     assert f"published {N_FRAMES} frames" in pub_out
     assert sub.returncode == 0, sub_err

@@ -19,6 +19,7 @@ import pytest
 
 from hit import paths
 from hit.errors import ConfigError
+from process_helpers import kill_all
 
 pytest.importorskip("cryptography")
 pytest.importorskip("zenoh")
@@ -97,13 +98,6 @@ PUBLISHER = textwrap.dedent("""
 """)
 
 
-def _kill(*procs):
-    for p in procs:
-        if p is not None and p.poll() is None:
-            p.kill()
-            p.wait(5)
-
-
 def _args(ep, tls: TlsFiles) -> list[str]:
     return [ep, tls.ca, tls.cert or "-", tls.key or "-", "1" if tls.mtls else "0"]
 
@@ -126,7 +120,7 @@ def _received(ep, sub_tls: TlsFiles, sub_keys: list[str], expected: int, publish
         reports = [_publish(ep, tls, keys) for tls, keys in publishers]
         out, err = sub.communicate(timeout=90)
     finally:
-        _kill(sub)
+        kill_all(sub)
     assert sub.returncode == 0, err
     return json.loads(out.strip().splitlines()[-1]), reports
 

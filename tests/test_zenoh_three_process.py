@@ -16,18 +16,15 @@ import subprocess
 import sys
 import textwrap
 
-import numpy as np
 import pytest
 
 from edge.config import load_config
 from edge.predictor import OnnxPredictor
 from edge.runtime import EdgeRuntime
 from hit import paths
-from hit.data.loaders import load
-from hit.data.store import save_tracks
 from transports import wire
-from transports.replay import TracksReplaySource
 from transports.zenoh_io import EmbeddedRouter, ZenohConfig, pick_free_port
+from process_helpers import kill_all, us101_clip
 
 N_FRAMES = 120          # 12 s of the recording at 10 Hz
 CLIP_START_S = 420.0    # a dense part: 20-30 vehicles per frame
@@ -75,26 +72,11 @@ SUBSCRIBER = textwrap.dedent("""
 """)
 
 
-def _kill(*procs):
-    for p in procs:
-        if p is not None and p.poll() is None:
-            p.kill()
-            p.wait(5)
-
-
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory, us101_path):
     """N_FRAMES frames of the US-101 extract from CLIP_START_S, as an .npz the publisher plays,
     and the frames a local replay of it yields (what the runtime must answer)."""
-    tracks, _ = load(us101_path)
-    t = np.unique(tracks.t)
-    t_first = t[np.searchsorted(t, t[0] + CLIP_START_S)]
-    keep = (tracks.t >= t_first) & (tracks.t <= t[np.searchsorted(t, t_first) + N_FRAMES - 1])
-    path = save_tracks(tmp_path_factory.mktemp("three_process") / "clip.npz", tracks.take(np.nonzero(keep)[0]))
-    with TracksReplaySource(path) as src:
-        frames = list(src)
-    assert len(frames) == N_FRAMES
-    return path, frames
+    return us101_clip(us101_path, CLIP_START_S, N_FRAMES, tmp_path_factory.mktemp("three_process"))
 
 
 def test_publisher_runtime_subscriber_processes(clip, tmp_path):
@@ -122,7 +104,7 @@ def test_publisher_runtime_subscriber_processes(clip, tmp_path):
             sub_out, sub_err = sub.communicate(timeout=150)
             _, rt_err = rt.communicate(timeout=60)
         finally:
-            _kill(pub, sub, rt)
+            kill_all(pub, sub, rt)
     assert pub.returncode == 0, pub_err + pub_out
     assert f"published {N_FRAMES} frames" in pub_out
     assert sub.returncode == 0, sub_err

@@ -84,6 +84,19 @@ class DropOldestQueue:
         with self._cond:
             return len(self._items)
 
+    def first_accepted(self, timeout: float | None, accept):
+        """The first ``accept(item)`` that is not None, taking items in order until ``timeout``
+        s have passed (None: wait forever): how a source turns queued payloads into a frame,
+        skipping the ones it rejects (``accept`` counts those). None at the deadline."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            item = self.get(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            if item is None:
+                return None
+            out = accept(item)
+            if out is not None:
+                return out
+
 
 class _Endpoint:
     """Shared open/close state and drop accounting."""

@@ -537,21 +537,20 @@ class ZenohSource(Source):
             self._session.close()
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            item = self._queue.get(left)
-            if item is None:
-                return None
-            payload, arrival, shard = item
-            frame = self._accept(payload)
-            if frame is not None and shard is not None and self.shard_of.setdefault(frame.source, shard) != shard:
-                self.drop("source on a second shard", detail=f"source {frame.source!r} of shard "
-                          f"{self.shard_of[frame.source]!r} also published on shard {shard!r}")
-                continue
-            if frame is not None:
-                self._check_continuity(frame, arrival)
-                return frame
+        return self._queue.first_accepted(timeout, self._accept_item)
+
+    def _accept_item(self, item) -> TrackFrame | None:
+        """A queued (payload, arrival, shard) as a frame, or None (undecodable, or its source
+        already seen on another shard: counted)."""
+        payload, arrival, shard = item
+        frame = self._accept(payload)
+        if frame is not None and shard is not None and self.shard_of.setdefault(frame.source, shard) != shard:
+            self.drop("source on a second shard", detail=f"source {frame.source!r} of shard "
+                      f"{self.shard_of[frame.source]!r} also published on shard {shard!r}")
+            return None
+        if frame is not None:
+            self._check_continuity(frame, arrival)
+        return frame
 
     def _check_continuity(self, frame: TrackFrame, arrival: float) -> None:
         last = self._last.get(frame.source)

@@ -230,15 +230,7 @@ class Ros2Source(Source):
         return [f"ROS input {self.config.in_topic}: {odd}"] if odd else []
 
     def _recv(self, timeout: float | None) -> TrackFrame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            item = self._queue.get(left)
-            if item is None:
-                return None
-            frame = self.accept(*item)
-            if frame is not None:
-                return frame
+        return self._queue.first_accepted(timeout, lambda item: self.accept(*item))
 
 
 class _Publisher:
