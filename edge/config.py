@@ -168,11 +168,7 @@ class LoopConfig:
     budget harness, which records every collection, saw 4-5 young-generation collections in
     3000 frames and no full one), so such a pause is rare -- hours apart -- but it would land
     in a frame. Undone (``gc.unfreeze``) when the loop ends, unless something else had frozen
-    objects first. heap_trim_s: every this many seconds (after the frame in hand is answered
-    and queued), give the C heap's free memory back to the OS (``edge.heap.malloc_trim``; None:
-    never). Why: without it a long run's RSS creeps up in steps that are freed memory glibc
-    keeps, not a leak (``edge.heap`` has the measurement); a trim takes a few ms between two
-    frames, counted in ``stats["heap trims"]``, its slowest in ``stats["heap trim max ms"]``.
+    objects first.
     """
 
     node: str = "hit-edge"
@@ -186,7 +182,6 @@ class LoopConfig:
     warmup: bool = True
     gil_switch_interval_ms: float | None = checked(None, gt=0, le=1000, optional=True, unit="ms")
     gc_freeze: bool = True
-    heap_trim_s: float | None = checked(60.0, gt=0, optional=True, unit="s")
 
     def __post_init__(self) -> None:
         check_fields(self)

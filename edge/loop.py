@@ -42,7 +42,6 @@ from collections import Counter, deque
 from hit.errors import HitEdgeError
 from transports.base import Sink, Source
 
-from .heap import malloc_trim
 from .runtime import EdgeRuntime
 
 
@@ -170,7 +169,6 @@ class StreamingLoop:
         pub = _Publisher(self.sink, self.cfg.publish_queue, self.stats, wait=self.cfg.publish_full == "wait")
         pub.start()
         last_frame = None                      # idle time counts from the first frame
-        last_trim = time.monotonic()
         switch = sys.getswitchinterval()
         if self.cfg.gil_switch_interval_ms is not None:
             sys.setswitchinterval(self.cfg.gil_switch_interval_ms / 1e3)
@@ -200,9 +198,6 @@ class StreamingLoop:
                             break
                         self._take(newer, batch)
                 self._run_batch(batch, pub)
-                if self.cfg.heap_trim_s is not None and time.monotonic() - last_trim >= self.cfg.heap_trim_s:
-                    last_trim = time.monotonic()
-                    self._trim_heap()
         finally:
             sys.setswitchinterval(switch)
             if froze:
@@ -211,13 +206,6 @@ class StreamingLoop:
         if pub.error is not None:
             raise HitEdgeError(f"publisher thread failed: {type(pub.error).__name__}: {pub.error}") from pub.error
         return self.stats
-
-    def _trim_heap(self) -> None:
-        """``LoopConfig.heap_trim_s``: the C heap's free memory back to the OS, timed and counted."""
-        ms = malloc_trim()
-        if ms is not None:
-            self.stats["heap trims"] += 1
-            self.stats["heap trim max ms"] = max(self.stats["heap trim max ms"], round(ms, 3))
 
     def _take(self, frame, batch: list) -> None:
         """Count ``frame`` received and, unless the source checks drop it (allow-list,

@@ -311,10 +311,6 @@ def _soak_rows(s: dict) -> list[tuple[str, str]]:
         rows.append(("sent -> answer received ms p50 / p99 / max", f"{e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f}"))
     if "deadline_misses" in s:
         rows.append((f"deadline misses (processing > {s.get('deadline_ms', 100.0):g} ms)", _misses(s)))
-    if "heap_trims" in s:
-        rows.append(("C-heap trims between frames (`edge.heap`; slowest)",
-                     f"{_n(s['heap_trims'])} every {s['heap_trim_s']:g} s ({s['heap_trim_max_ms']:.2f} ms)"
-                     if s.get("heap_trim_s") else "off"))
     if s.get("host_steal_s") is not None:
         rows.append(("host steal over the run (`/proc/stat`, all CPUs)", f"{s['host_steal_s']:.2f} s"))
     m = s.get("machine", {})

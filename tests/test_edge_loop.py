@@ -335,26 +335,3 @@ def test_sigterm_ends_hit_edge_run_cleanly_with_its_summary(tmp_path, ars408_log
     assert "hit-edge run: " in err and "frames" in err
     lines = out.read_text().splitlines()
     assert lines and all(json.loads(line) for line in lines)          # every written answer whole
-
-
-@pytest.mark.parametrize("trim_s", [None, 1e-6])
-def test_the_loop_gives_freed_heap_back_between_frames(us101_frames, trim_s):
-    """LoopConfig.heap_trim_s: with a period shorter than a frame every answered frame is followed
-    by one malloc_trim (counted, its slowest time kept); None: never."""
-    import edge.heap
-
-    if edge.heap.malloc_trim() is None:
-        pytest.skip("this C library has no malloc_trim")
-    rt = EdgeRuntime(EdgeConfig(loop=LoopConfig(answer="every", warmup=False, heap_trim_s=trim_s,
-                                                publish_queue=2 * N_FRAMES)))
-    frames = us101_frames[:20]
-    tracks_in, preds_out = InprocChannel(64), InprocChannel(256)
-    for f in frames:
-        tracks_in.put(f)
-    with InprocSource(tracks_in) as src, InprocSink(preds_out) as sink:
-        stats = StreamingLoop(src, sink, rt, max_frames=len(frames)).run()
-    assert stats["frames answered"] == len(frames)
-    if trim_s is None:
-        assert stats["heap trims"] == 0 and "heap trim max ms" not in stats
-    else:
-        assert stats["heap trims"] == len(frames) and stats["heap trim max ms"] > 0
