@@ -299,6 +299,7 @@ def _soak_rows(s: dict) -> list[tuple[str, str]]:
         ("predictions by the model / by CV", f"{_n(s['model_predictions'])} / {_n(s['cv_predictions'])}"),
         ("predictor", f"{c['predictor']} {_model(s)}"
          + f", {c['threads']} thread(s), max_targets {c['max_targets'] or c['objects']}"),
+        ("model sha256", f"`{s['model_sha256']}`" if s.get("model_sha256") else "-"),
         ("track ids used (id churn)", _n(s["ids_used"])),
         ("pace", "real: one frame per 0.1 s of wall time" if _pace(s) == "real"
          else "accelerated: the next frame as soon as the loop has room"),
