@@ -133,7 +133,7 @@ def _fault_line(name: str, r: dict) -> str:
         return (f"{r['failures_injected']} failing model calls of {r['model_calls']} (raise / non-finite) over "
                 f"{r['frames']} frames: {r['targets_answered_by_cv']} targets answered by CV and counted, "
                 f"{r['frames_answered']} of {r['frames']} frames answered"
-                + (f"; NaN inputs refused by the real session {r['nan_refused_by_session']} of {r['nan_calls']}"
+                + (f"; NaN inputs whose non-finite model output was refused {r['nan_refused_by_session']} of {r['nan_calls']}"
                    if "nan_calls" in r else ""))
     if name == "crash":
         return (f"child SIGKILLed after {r['answers_before_kill']} answers; supervisor restarts counted: "

@@ -14,6 +14,16 @@ def kill_all(*procs) -> None:
             p.wait(5)
 
 
+def answer_every_config(path: Path, onnx_path: Path) -> Path:
+    """A ``--config`` file at ``path`` for a runtime under test: model ``onnx_path``, every frame
+    answered, nothing dropped for a slow publisher, a deadline no loaded host misses."""
+    import json
+
+    Path(path).write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(onnx_path)},
+                                      "loop": {"answer": "every", "publish_full": "wait", "deadline_ms": 1000.0}}))
+    return Path(path)
+
+
 def us101_clip(us101_path: Path, start_s: float, n_frames: int, out_dir: Path):
     """``n_frames`` frames of the US-101 extract from ``start_s`` (s after its first timestamp),
     saved as ``out_dir/clip.npz`` for a publisher to play; returns (that path, the frames a local

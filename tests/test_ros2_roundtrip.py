@@ -18,7 +18,7 @@ import pytest
 
 from hit import paths
 from transports.zenoh_io import EmbeddedRouter, pick_free_port
-from process_helpers import kill_all, us101_clip
+from process_helpers import answer_every_config, kill_all, us101_clip
 
 pytest.importorskip("rosbags")
 
@@ -98,9 +98,7 @@ def test_tracked_objects_in_predicted_objects_out_three_processes(clip, tmp_path
     from transports.ros2.mapping import track_uuid
 
     clip_path, frames = clip
-    cfg = tmp_path / "edge.json"
-    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.RUNTIME_ONNX)},
-                               "loop": {"answer": "every", "publish_full": "wait", "deadline_ms": 1000.0}}))
+    cfg = answer_every_config(tmp_path / "edge.json", paths.RUNTIME_ONNX)
     sub = rt = pub = None
     with EmbeddedRouter(pick_free_port()) as router:
         ep = router.endpoint

@@ -24,7 +24,7 @@ from edge.runtime import EdgeRuntime
 from hit import paths
 from transports import wire
 from transports.zenoh_io import EmbeddedRouter, ZenohConfig, pick_free_port
-from process_helpers import kill_all, us101_clip
+from process_helpers import answer_every_config, kill_all, us101_clip
 
 N_FRAMES = 120          # 12 s of the recording at 10 Hz
 CLIP_START_S = 420.0    # a dense part: 20-30 vehicles per frame
@@ -81,10 +81,8 @@ def clip(tmp_path_factory, us101_path):
 
 def test_publisher_runtime_subscriber_processes(clip, tmp_path):
     clip_path, frames = clip
-    cfg = tmp_path / "edge.json"
     assert OnnxPredictor(paths.RUNTIME_ONNX).is_scene          # the scene-level path is the one run
-    cfg.write_text(json.dumps({"model": {"kind": "onnx", "onnx_path": str(paths.RUNTIME_ONNX)},
-                               "loop": {"answer": "every", "publish_full": "wait", "deadline_ms": 1000.0}}))
+    cfg = answer_every_config(tmp_path / "edge.json", paths.RUNTIME_ONNX)
     sub = rt = pub = None
     with EmbeddedRouter(pick_free_port()) as router:
         ep = router.endpoint

@@ -584,6 +584,16 @@ class ZenohSource(Source):
         self._gap_log_at, self._gap_log_pending = now, 0
 
 
+def wait_matching(publisher, timeout: float) -> bool:
+    """Block until a subscriber matches the zenoh ``publisher`` (True) or ``timeout`` s pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if publisher.matching_status.matching:
+            return True
+        time.sleep(0.005)
+    return bool(publisher.matching_status.matching)
+
+
 class ZenohSink(Sink):
     """Publishes predictions on ``<predictions_prefix>/<source>``, diagnostics on
     ``<diagnostics_prefix>/<node>`` and track frames on ``<tracks_prefix>/<source>``.
@@ -624,13 +634,7 @@ class ZenohSink(Sink):
 
     def wait_for_subscribers(self, key: str, timeout: float) -> bool:
         """Block until a subscriber matches ``key`` (True) or ``timeout`` s pass (False)."""
-        pub = self.publisher(key)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if pub.matching_status.matching:
-                return True
-            time.sleep(0.005)
-        return bool(pub.matching_status.matching)
+        return wait_matching(self.publisher(key), timeout)
 
     def _send(self, frame: OutFrame) -> None:
         if self.link is not None and not self.link.connected:

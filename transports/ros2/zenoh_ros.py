@@ -30,7 +30,7 @@ from hit.errors import DecodeError
 
 from ..base import DropOldestQueue, OutFrame, Sink, Source, checked_replace
 from ..frames import Diagnostics, PredictionFrame, TrackFrame
-from ..zenoh_io import ZenohConfig, open_session
+from ..zenoh_io import ZenohConfig, open_session, wait_matching
 from . import keys
 from . import types as rtypes
 from .options import PREDICTED_TOPIC, TRACKED_TOPIC, sigma_topic
@@ -286,13 +286,7 @@ class Ros2Sink(Sink):
     def wait_for_subscribers(self, timeout: float, topic: str | None = None) -> bool:
         """Block until a subscriber matches the TrackedObjects key of ``topic`` (default
         ``in_topic``) (True) or ``timeout`` s pass (False)."""
-        pub = self.publisher(topic or self.config.in_topic, rtypes.TRACKED_OBJECTS).pub
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if pub.matching_status.matching:
-                return True
-            time.sleep(0.005)
-        return bool(pub.matching_status.matching)
+        return wait_matching(self.publisher(topic or self.config.in_topic, rtypes.TRACKED_OBJECTS).pub, timeout)
 
     def mapping_report(self) -> list[str]:
         """One line of the objects answered by constant velocity, by reason (none when none were)."""
